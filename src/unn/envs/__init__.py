@@ -1,0 +1,29 @@
+"""Environments: the catcher and double-catcher tasks as Gymnasium envs and native vector envs."""
+
+from gymnasium.envs.registration import register, registry
+
+from unn.envs.catcher import CatcherEnv, CatcherTask, CatcherVectorEnv
+from unn.envs.physics import PhysicsConfig
+
+CATCHER_ID = "unn/Catcher-v0"
+DOUBLE_CATCHER_ID = "unn/DoubleCatcher-v0"
+
+
+def register_envs() -> None:
+    """Register the envs with Gymnasium (done on ``import unn``)."""
+    if CATCHER_ID not in registry:
+        register(
+            CATCHER_ID,
+            entry_point="unn.envs.catcher:CatcherEnv",
+            vector_entry_point="unn.envs.catcher:CatcherVectorEnv",
+        )
+
+
+__all__ = [
+    "CATCHER_ID",
+    "DOUBLE_CATCHER_ID",
+    "CatcherEnv",
+    "CatcherTask",
+    "CatcherVectorEnv",
+    "PhysicsConfig",
+]

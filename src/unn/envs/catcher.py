@@ -1,0 +1,255 @@
+"""The catcher task (paper, section IV-B): an arm catches a falling ball on its bar and lifts it."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pymunk
+
+from unn.envs import presets as P
+from unn.envs.base import BatchedTask, TaskEnv, TaskVectorEnv
+from unn.envs.physics import (
+    ANGLE,
+    BAR_LENGTH,
+    BAR_RADIUS,
+    OMEGA,
+    VX,
+    VY,
+    BatchedWorlds,
+    PhysicsConfig,
+    X,
+    Y,
+    arm_joint_state,
+)
+from unn.envs.render import Scene, draw_scene
+from unn.robots.spec import ArmSpec, resolve_arm
+
+BALL_RADIUS = 0.05
+BALL_MASS = 0.1
+BALL_ELASTICITY = 0.2
+BALL_FRICTION = 0.9
+FALL_HEIGHT = 0.25
+"""The episode terminates when the ball's centre is below this height (m)."""
+CONTACT_TOLERANCE = 0.005
+"""Ball and bar touch when their surfaces are closer than this (m), about twice the solver's slop."""
+SUCCESS_STEPS = 450
+MAX_SPEED = 50.0
+MAX_SPIN = 1000.0
+"""A body faster than MAX_SPEED (m/s) or spinning faster than MAX_SPIN (rad/s) means the
+simulation blew up; the episode ends."""
+
+
+class CatcherTask(BatchedTask):
+    """``n_worlds`` catcher episodes of one arm, stepped in one pymunk space."""
+
+    n_presets = P.CATCHER_PRESETS
+
+    def __init__(
+        self,
+        robot: str | Path | ArmSpec = "arm3",
+        n_worlds: int = 1,
+        max_episode_steps: int = 500,
+        physics: PhysicsConfig | None = None,
+    ) -> None:
+        if max_episode_steps < 1:
+            raise ValueError(f"max_episode_steps must be at least 1, got {max_episode_steps}")
+        self.arm = resolve_arm(robot)
+        self.n_worlds = n_worlds
+        self.max_episode_steps = max_episode_steps
+        self.physics = physics or PhysicsConfig()
+        n = self.arm.n_joints
+        self.observation_space = gym.spaces.Dict(
+            {
+                "robot": gym.spaces.Box(-np.inf, np.inf, (2 * n,), np.float32),
+                "task": gym.spaces.Box(
+                    np.array([-np.inf] * 4 + [0.0], np.float32),
+                    np.array([np.inf] * 4 + [1.0], np.float32),
+                ),
+            }
+        )
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (n,), np.float32)
+        self.worlds = BatchedWorlds([self.arm], n_worlds, self._add_ball, self.physics)
+        self.ball = n  # index of the ball among a world's bodies
+        self.steps = np.zeros(n_worlds, dtype=np.int64)
+        self.held = np.zeros(n_worlds, dtype=np.int64)
+        self.physics_error = np.zeros(n_worlds, dtype=bool)
+        self._update(self.worlds.read())
+
+    def _add_ball(self, space: pymunk.Space, offset: tuple[float, float]) -> list[pymunk.Body]:
+        body = pymunk.Body()
+        circle = pymunk.Circle(body, BALL_RADIUS)
+        circle.mass = BALL_MASS
+        circle.elasticity = BALL_ELASTICITY
+        circle.friction = BALL_FRICTION
+        body.position = (offset[0], offset[1] + 2.0)
+        space.add(body, circle)
+        return [body]
+
+    # ------------------------------------------------------------------ episodes
+    def reset_worlds(self, worlds: np.ndarray, presets: list[int | None], rng: np.random.Generator) -> None:
+        worlds = np.asarray(worlds, dtype=np.int64)
+        if len(worlds) == self.n_worlds:
+            self.worlds.build()  # a clean solver cache for every world
+        q = P.draw_arm_start(self.arm, rng, len(worlds))
+        ball = P.draw_ball(rng, len(worlds))
+        for k, preset in enumerate(presets):
+            if preset is not None:
+                q[k], ball[k] = P.catcher_arm_start(self.arm, preset), P.catcher_ball(preset)
+        self.worlds.set_arms(worlds, 0, q)
+        self.worlds.set_bodies(worlds, self.ball, ball[:, :2], ball[:, 2:])
+        self.steps[worlds] = 0
+        self.held[worlds] = 0
+        self.physics_error[worlds] = False
+        self._update(self.worlds.read())
+
+    def step(self, actions: np.ndarray):
+        self.worlds.step(actions * self.arm.max_joint_speed)
+        self._update(self.worlds.read())
+        self.steps += 1
+        self.held += self.contact
+        reward = self.contact * self.state[:, self.ball, Y]
+        self.physics_error |= blown_up(self.state)
+        reward = np.where(self.physics_error, 0.0, reward)
+        terminated = (self.state[:, self.ball, Y] < FALL_HEIGHT) | self.physics_error
+        truncated = (self.steps >= self.max_episode_steps) & ~terminated
+        return reward, terminated, truncated, self.last_info()
+
+    def last_info(self) -> dict[str, np.ndarray]:
+        return {
+            "contact": self.contact.copy(),
+            "held": self.held.copy(),
+            "success": self.held > SUCCESS_STEPS,
+            "physics_error": self.physics_error.copy(),
+        }
+
+    # ------------------------------------------------------------------ observations
+    def _update(self, state: np.ndarray) -> None:
+        self.state = state
+        self.q, self.qdot = arm_joint_state(state, self.worlds.link_slices[0])
+        self.bar = bar_frame(self.arm, state[:, self.arm.n_joints - 1])
+        self.contact = touches_bar(self.bar, state[:, self.ball, X : Y + 1], BALL_RADIUS)
+
+    def observe(self) -> dict[str, np.ndarray]:
+        ball = self.state[:, self.ball]
+        task = np.stack([ball[:, X], ball[:, Y], ball[:, VX], ball[:, VY], self.contact], axis=-1)
+        robot = np.concatenate([self.q, self.qdot], axis=-1)
+        return {"robot": robot.astype(np.float32), "task": task.astype(np.float32)}
+
+    def frame(self, world: int, size: int) -> np.ndarray:
+        scene = Scene(
+            arms=[(self.arm, self.q[world])], balls=[(self.state[world, self.ball, X : Y + 1], BALL_RADIUS)]
+        )
+        return draw_scene(scene, size)
+
+
+def blown_up(state: np.ndarray) -> np.ndarray:
+    """Worlds whose body states ``(W, B, 6)`` are not finite or move impossibly fast."""
+    speed = np.abs(state[..., VX : VY + 1]).max(axis=(1, 2))
+    spin = np.abs(state[..., OMEGA]).max(axis=1)
+    return ~np.isfinite(state).all(axis=(1, 2)) | (speed > MAX_SPEED) | (spin > MAX_SPIN)
+
+
+def bar_frame(arm: ArmSpec, last_link: np.ndarray) -> np.ndarray:
+    """Bar centre and direction ``(W, 4)``: x, y, ux, uy, from the last link's body states."""
+    phi = last_link[:, ANGLE]
+    cos, sin = np.cos(phi), np.sin(phi)
+    length = arm.link_lengths[-1]
+    return np.stack([last_link[:, X] + length * cos, last_link[:, Y] + length * sin, -sin, cos], axis=-1)
+
+
+def touches_bar(bar: np.ndarray, point: np.ndarray, radius: float) -> np.ndarray:
+    """Whether a disc of ``radius`` at ``point`` touches each bar ``(W, 4)``, within the tolerance."""
+    d = point - bar[:, :2]
+    along = np.clip((d * bar[:, 2:]).sum(-1), -BAR_LENGTH / 2, BAR_LENGTH / 2)
+    gap = np.linalg.norm(d - along[:, None] * bar[:, 2:], axis=-1)
+    return gap <= radius + BAR_RADIUS + CONTACT_TOLERANCE
+
+
+class CatcherEnv(TaskEnv):
+    """## Description
+
+    The paper's *catcher* (Mounsif et al., section IV-B). A planar arm of `n` revolute joints
+    stands on a fixed base at the origin; a bar of 0.3 m is fixed on its tip, perpendicular to
+    the last link. A ball of radius 0.05 m falls from 1.8-2.2 m with an initial velocity. The
+    arm must catch the ball on the bar and raise it as high as it can. Links are dynamic pymunk
+    bodies; each joint is driven by a velocity motor whose torque is limited, so commands are
+    tracked only approximately.
+
+    ## Action space
+
+    `Box(-1, 1, (n,), float32)`: joint velocity commands, scaled by the arm's
+    `max_joint_speed` (rad/s). Out-of-range actions are clipped; NaN or inf raises `ValueError`.
+
+    ## Observation space
+
+    `Dict(robot=Box(2n), task=Box(5))`, float32, in the task frame (m, rad, s):
+
+    | key   | index      | meaning                                             |
+    |-------|------------|-----------------------------------------------------|
+    | robot | 0 .. n-1   | joint angles q (joint 1 from the x axis, others relative) |
+    | robot | n .. 2n-1  | joint velocities                                    |
+    | task  | 0, 1       | ball position x, y                                  |
+    | task  | 2, 3       | ball velocity vx, vy                                |
+    | task  | 4          | contact flag (1 while ball and bar touch)           |
+
+    ## Rewards
+
+    `contact x h` per step, `h` the ball's height (m).
+
+    ## Starting state
+
+    A random arm configuration (link 1 between 0.35 and pi - 0.35 rad, other joints within
+    +-1.2 rad) and a ball at x in [-0.35, 0.35], y in [1.8, 2.2] with vx, vy in [-0.5, 0.5] m/s.
+    `reset(options={"preset": i})`, `0 <= i < 2000`, starts evaluation preset `i` instead.
+
+    ## Episode end
+
+    Terminates when the ball falls below 0.25 m (or the physics blows up:
+    `info["physics_error"]`); truncates after `max_episode_steps` (500) steps of 0.02 s.
+    `info` carries `contact`, `held` (steps in contact so far) and `success` (`held > 450`,
+    the paper's success criterion).
+
+    ## Arguments
+
+    `gym.make("unn/Catcher-v0", robot="arm5")`: `robot` is a preset name (`arm3`...`arm6`),
+    a path to a TOML arm file, or an `ArmSpec`. `max_episode_steps=500`,
+    `render_mode="rgb_array"`, `physics=PhysicsConfig(...)`.
+
+    ## Version history
+
+    * v0: first version (physics dt 5 ms, 4 substeps per 20 ms step; presets version 1).
+    """
+
+    def __init__(
+        self,
+        robot: str | Path | ArmSpec = "arm3",
+        max_episode_steps: int = 500,
+        render_mode: str | None = None,
+        physics: PhysicsConfig | None = None,
+    ) -> None:
+        super().__init__(CatcherTask(robot, 1, max_episode_steps, physics), render_mode)
+
+
+class CatcherVectorEnv(TaskVectorEnv):
+    """Many catcher episodes in one process, the native vector form of `CatcherEnv`.
+
+    `gym.make_vec("unn/Catcher-v0", num_envs=64, vectorization_mode="vector_entry_point",
+    robot="arm3")`. All sub-envs share one arm. A full `reset` rebuilds the pymunk space, so
+    each sub-env starts exactly as `CatcherEnv` would; an autoreset sub-env keeps the solver's
+    warm-starting impulses of its previous episode for one substep.
+    """
+
+    def __init__(
+        self,
+        num_envs: int = 1,
+        robot: str | Path | ArmSpec = "arm3",
+        max_episode_steps: int = 500,
+        autoreset_mode: str = "NextStep",
+        render_mode: str | None = None,
+        physics: PhysicsConfig | None = None,
+    ) -> None:
+        super().__init__(
+            CatcherTask(robot, num_envs, max_episode_steps, physics), autoreset_mode, render_mode
+        )

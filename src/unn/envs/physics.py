@@ -1,0 +1,243 @@
+"""Many independent copies of a scene (arms plus free objects) simulated in one pymunk space.
+
+The worlds sit far apart on the x axis, so the broadphase never pairs shapes of different
+worlds, and one ``space.step`` advances all of them. Their state is read in one call with
+``pymunk.batch``; the only per-world Python work in a step is writing motor rates.
+
+Chipmunk's solver visits constraints in the order they were added, and removing one reorders
+the others; so bodies and constraints are never removed. A full reset builds a new space (every
+world starts from a clean solver cache); resetting some worlds only writes their bodies' states,
+which leaves the solver's warm-starting impulses of the previous episode in place for the first
+substep (a perturbation of order 1e-6 m, documented in the envs).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import pymunk
+import pymunk.batch
+
+from unn.robots.kinematics import joint_positions
+from unn.robots.spec import ArmSpec
+
+WORLD_SPACING = 100.0
+"""Distance between neighbouring worlds (m): far beyond anything that moves in an episode."""
+
+LINK_RADIUS = 0.03
+BAR_LENGTH = 0.3
+BAR_RADIUS = 0.015
+BAR_MASS = 0.1
+
+_FIELDS = (
+    pymunk.batch.BodyFields.ANGLE
+    | pymunk.batch.BodyFields.POSITION
+    | pymunk.batch.BodyFields.VELOCITY
+    | pymunk.batch.BodyFields.ANGULAR_VELOCITY
+)
+# Columns of a body state row, in pymunk.batch's packing order.
+ANGLE, X, Y, VX, VY, OMEGA = range(6)
+
+
+@dataclass(frozen=True)
+class PhysicsConfig:
+    """Time stepping and solver settings shared by the tasks."""
+
+    dt: float = 0.02
+    """Control period (s): one env step. 500 steps are 10 s."""
+    substeps: int = 4
+    """Physics steps per env step. dt / substeps = 5 ms keeps a 6 m/s ball plus a bar at full
+    speed from crossing ball radius + bar radius in one physics step (no tunnelling)."""
+    iterations: int = 10
+    """Chipmunk solver iterations per physics step."""
+    collision_slop: float = 0.002
+    """Allowed penetration (m); pymunk's default 0.1 is meant for pixels."""
+    gravity: float = 9.81
+
+    @property
+    def physics_dt(self) -> float:
+        return self.dt / self.substeps
+
+
+AddObjects = Callable[[pymunk.Space, tuple[float, float]], list[pymunk.Body]]
+"""Adds a world's free objects (ball, beam) at a world offset and returns their bodies."""
+
+
+class BatchedWorlds:
+    """``n_worlds`` copies of a scene: the given arms, then the objects that ``add_objects`` makes.
+
+    Bodies of world ``w`` are, in order: every link of arm 0, every link of arm 1, ..., then the
+    objects. `read` returns their states in each world's own frame, shape
+    ``(n_worlds, bodies_per_world, 6)`` with columns `ANGLE, X, Y, VX, VY, OMEGA`.
+    """
+
+    def __init__(
+        self,
+        arms: Sequence[ArmSpec],
+        n_worlds: int,
+        add_objects: AddObjects,
+        config: PhysicsConfig,
+        arm_elasticity: float = 0.2,
+        arm_friction: float = 0.9,
+    ) -> None:
+        if n_worlds < 1:
+            raise ValueError(f"n_worlds must be at least 1, got {n_worlds}")
+        self.arms = tuple(arms)
+        self.n_worlds = n_worlds
+        self.add_objects = add_objects
+        self.config = config
+        self.arm_elasticity = arm_elasticity
+        self.arm_friction = arm_friction
+        self.offsets = np.stack([np.arange(n_worlds) * WORLD_SPACING, np.zeros(n_worlds)], axis=-1)
+        self.link_slices = []
+        start = 0
+        for arm in self.arms:
+            self.link_slices.append(slice(start, start + arm.n_joints))
+            start += arm.n_joints
+        self.n_links = start
+        self._buffer = pymunk.batch.Buffer()
+        self.build()
+
+    # ------------------------------------------------------------------ building
+    def build(self) -> None:
+        """Make a new space holding every world, arms at rest in their zero configuration."""
+        space = pymunk.Space()
+        space.gravity = (0.0, -self.config.gravity)
+        space.iterations = self.config.iterations
+        space.collision_slop = self.config.collision_slop
+        self.space = space
+        self.bodies: list[list[pymunk.Body]] = []
+        self.motors: list[pymunk.SimpleMotor] = []
+        self.bar_shapes: list[list[pymunk.Segment]] = []
+        for w in range(self.n_worlds):
+            offset = (float(self.offsets[w, 0]), float(self.offsets[w, 1]))
+            world_bodies, world_bars = [], []
+            for a, arm in enumerate(self.arms):
+                links, motors, bar = self._add_arm(arm, offset, group=1 + w * len(self.arms) + a)
+                world_bodies += links
+                world_bars.append(bar)
+                self.motors += motors
+            world_bodies += self.add_objects(space, offset)
+            self.bodies.append(world_bodies)
+            self.bar_shapes.append(world_bars)
+        self.bodies_per_world = len(self.bodies[0])
+        self._rates = [0.0] * len(self.motors)
+        # pymunk.batch also lists the space's static body once a joint holds on to it; find
+        # where our bodies sit in its output once, so that `read` is a slice.
+        self._buffer.clear()
+        pymunk.batch.get_space_bodies(space, pymunk.batch.BodyFields.BODY_ID, self._buffer)
+        row_of = {int(i): r for r, i in enumerate(np.frombuffer(self._buffer.int_buf(), dtype=np.uintp))}
+        rows = np.array([row_of[b.id] for world in self.bodies for b in world])
+        if not np.array_equal(rows, np.arange(rows[0], rows[0] + rows.size)):
+            raise RuntimeError("pymunk.batch lists the bodies in an unexpected order")
+        self._rows = slice(int(rows[0]), int(rows[0]) + rows.size)
+
+    def _add_arm(
+        self, arm: ArmSpec, offset: tuple[float, float], group: int
+    ) -> tuple[list[pymunk.Body], list[pymunk.SimpleMotor], pymunk.Segment]:
+        q = np.clip(np.zeros(arm.n_joints), arm.joint_lower, arm.joint_upper)
+        points = joint_positions(arm, q) + offset
+        phi = np.cumsum(q)
+        no_self_collision = pymunk.ShapeFilter(group=group)
+        previous = self.space.static_body
+        links, motors = [], []
+        for i, (length, mass) in enumerate(zip(arm.link_lengths, arm.link_masses, strict=True)):
+            body = pymunk.Body()
+            body.angle = float(phi[i])
+            body.position = (float(points[i, 0]), float(points[i, 1]))
+            link = pymunk.Segment(body, (0.0, 0.0), (length, 0.0), LINK_RADIUS)
+            link.mass = mass
+            shapes = [link]
+            if i == arm.n_joints - 1:
+                bar = pymunk.Segment(body, (length, -BAR_LENGTH / 2), (length, BAR_LENGTH / 2), BAR_RADIUS)
+                bar.mass = BAR_MASS
+                shapes.append(bar)
+            for shape in shapes:
+                shape.filter = no_self_collision
+                shape.elasticity = self.arm_elasticity
+                shape.friction = self.arm_friction
+            pivot = pymunk.PivotJoint(previous, body, (float(points[i, 0]), float(points[i, 1])))
+            limit = pymunk.RotaryLimitJoint(previous, body, arm.joint_lower[i], arm.joint_upper[i])
+            motor = pymunk.SimpleMotor(previous, body, 0.0)
+            motor.max_force = arm.max_torque
+            self.space.add(body, *shapes, pivot, limit, motor)
+            links.append(body)
+            motors.append(motor)
+            previous = body
+        return links, motors, bar
+
+    # ------------------------------------------------------------------ state
+    def read(self) -> np.ndarray:
+        """Every body's (angle, x, y, vx, vy, omega) in its world's frame: ``(W, B, 6)``."""
+        self._buffer.clear()
+        pymunk.batch.get_space_bodies(self.space, _FIELDS, self._buffer)
+        rows = np.frombuffer(self._buffer.float_buf(), dtype=np.float64).reshape(-1, 6)[self._rows]
+        state = rows.reshape(self.n_worlds, self.bodies_per_world, 6).copy()  # the buffer is reused
+        state[..., X] -= self.offsets[:, None, 0]
+        state[..., Y] -= self.offsets[:, None, 1]
+        return state
+
+    def set_arms(self, worlds: np.ndarray, arm_index: int, q: np.ndarray) -> None:
+        """Put arm ``arm_index`` of each of ``worlds`` at rest in configuration ``q[k]``: ``(k, n)``."""
+        arm = self.arms[arm_index]
+        points = (joint_positions(arm, q)[:, :-1] + self.offsets[worlds, None]).tolist()
+        phi = np.cumsum(q, axis=-1).tolist()
+        # Chipmunk clears forces after every step, so positions and velocities are the whole state.
+        for k, w in enumerate(worlds.tolist()):
+            for i, body in enumerate(self.bodies[w][self.link_slices[arm_index]]):
+                body.angle = phi[k][i]  # angle first: pymunk rotates a body about its centre of mass
+                body.position = points[k][i]
+                body.velocity = (0.0, 0.0)
+                body.angular_velocity = 0.0
+
+    def set_bodies(
+        self,
+        worlds: np.ndarray,
+        index: int,
+        position: np.ndarray,
+        velocity: np.ndarray,
+        angle: np.ndarray | None = None,
+        angular_velocity: np.ndarray | None = None,
+    ) -> None:
+        """Place body ``index`` (counted among a world's bodies) of each of ``worlds``, world frame."""
+        k = len(worlds)
+        angle = np.zeros(k) if angle is None else angle
+        angular_velocity = np.zeros(k) if angular_velocity is None else angular_velocity
+        position = (position + self.offsets[worlds]).tolist()
+        rows = zip(
+            worlds.tolist(),
+            position,
+            velocity.tolist(),
+            angle.tolist(),
+            angular_velocity.tolist(),
+            strict=True,
+        )
+        for w, p, v, a, omega in rows:
+            body = self.bodies[w][index]
+            body.angle = a
+            body.position = p
+            body.velocity = v
+            body.angular_velocity = omega
+
+    def step(self, joint_speeds: np.ndarray) -> None:
+        """Drive every joint motor at ``joint_speeds`` (rad/s, shape ``(W, n_links)``) for one env step."""
+        # SimpleMotor holds b.angular_velocity - a.angular_velocity at -rate, hence the sign.
+        rates = (-joint_speeds).ravel().tolist()
+        for motor, rate, old in zip(self.motors, rates, self._rates, strict=True):
+            if rate != old:
+                motor.rate = rate
+        self._rates = rates
+        h = self.config.physics_dt
+        for _ in range(self.config.substeps):
+            self.space.step(h)
+
+
+def arm_joint_state(state: np.ndarray, link_slice: slice) -> tuple[np.ndarray, np.ndarray]:
+    """Joint angles and velocities ``(W, n)`` of one arm from body states ``(W, B, 6)``."""
+    q = state[:, link_slice, ANGLE].copy()
+    q[:, 1:] -= state[:, link_slice, ANGLE][:, :-1]
+    qdot = state[:, link_slice, OMEGA].copy()
+    qdot[:, 1:] -= state[:, link_slice, OMEGA][:, :-1]
+    return q, qdot

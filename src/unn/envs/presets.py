@@ -1,0 +1,73 @@
+"""Versioned evaluation presets: fixed initial conditions shared by every agent and robot.
+
+Episode ``i`` of a task always starts from the same ball (catcher) or bar and target
+(double-catcher), whatever the robot; the robot's start configuration is drawn from ``i`` and
+the robot's fingerprint, so it is fixed too. Bump `PRESET_VERSION` whenever a distribution
+below changes: results computed on another version are not comparable.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from unn.robots.spec import ArmSpec
+
+PRESET_VERSION = 1
+CATCHER_PRESETS = 2000
+DOUBLE_CATCHER_PRESETS = 1500
+
+_CATCHER_KEY = 1
+_DOUBLE_CATCHER_KEY = 2
+_ARM_KEY = 3
+
+
+def preset_rng(*keys: int) -> np.random.Generator:
+    """A generator that depends only on the preset version and ``keys``."""
+    return np.random.default_rng([PRESET_VERSION, *keys])
+
+
+def check_preset(index: object, count: int) -> int:
+    """Validate a preset index, returning it as an int."""
+    if isinstance(index, bool) or not isinstance(index, (int, np.integer)):
+        raise ValueError(f"preset must be an integer in [0, {count}), got {index!r}")
+    if not 0 <= index < count:
+        raise ValueError(f"preset {index} is out of range: there are {count} presets, 0 to {count - 1}")
+    return int(index)
+
+
+BALL_LOW = np.array([-0.35, 1.8, -0.5, -0.5])
+BALL_HIGH = np.array([0.35, 2.2, 0.5, 0.5])
+"""Catcher ball starts: x, y (m), vx, vy (m/s) are uniform between these bounds."""
+
+
+def draw_ball(rng: np.random.Generator, count: int | None = None) -> np.ndarray:
+    """Catcher ball starts ``(x, y, vx, vy)`` in the task frame: ``(4,)`` or ``(count, 4)``."""
+    return rng.uniform(BALL_LOW, BALL_HIGH, None if count is None else (count, 4))
+
+
+def draw_arm_start(arm: ArmSpec, rng: np.random.Generator, count: int | None = None) -> np.ndarray:
+    """Random start configurations: link 1 well above the ground, the others bent up to 1.2 rad.
+
+    Shape ``(n,)``, or ``(count, n)`` when ``count`` is given.
+    """
+    n = arm.n_joints
+    low = np.array([0.35] + [-1.2] * (n - 1))
+    high = np.array([np.pi - 0.35] + [1.2] * (n - 1))
+    q = rng.uniform(low, high, None if count is None else (count, n))
+    # Shrink into the arm's own limits, keeping a margin of 5 % of each range.
+    margin = 0.05 * (np.asarray(arm.joint_upper) - np.asarray(arm.joint_lower))
+    return np.clip(q, np.asarray(arm.joint_lower) + margin, np.asarray(arm.joint_upper) - margin)
+
+
+def catcher_ball(index: int) -> np.ndarray:
+    """Ball start of catcher preset ``index``."""
+    return draw_ball(preset_rng(_CATCHER_KEY, check_preset(index, CATCHER_PRESETS)))
+
+
+def arm_start(arm: ArmSpec, task_key: int, index: int, slot: int = 0) -> np.ndarray:
+    """Start configuration of ``arm`` in preset ``index`` of a task, for robot ``slot``."""
+    return draw_arm_start(arm, preset_rng(_ARM_KEY, task_key, index, arm.fingerprint(), slot))
+
+
+def catcher_arm_start(arm: ArmSpec, index: int) -> np.ndarray:
+    return arm_start(arm, _CATCHER_KEY, check_preset(index, CATCHER_PRESETS))

@@ -1,0 +1,90 @@
+"""Batched planar kinematics of an `ArmSpec`, in numpy.
+
+Every function takes joint arrays of shape ``(..., n)`` and works over all leading dimensions at
+once, so one call serves a whole batch of environments. Conventions:
+
+* ``phi_i = q_1 + ... + q_i`` is the absolute angle of link ``i``;
+* the bar is centred on the tip of link ``n`` and perpendicular to it, so its pose is
+  ``(x, y, theta)`` with ``theta = phi_n - pi/2``: a level bar (theta = 0) sits on a link that
+  points straight up.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from unn.robots.spec import ArmSpec
+
+BAR_ANGLE_OFFSET = -np.pi / 2
+"""theta_bar = phi_n + BAR_ANGLE_OFFSET."""
+
+
+def joint_positions(arm: ArmSpec, q: np.ndarray) -> np.ndarray:
+    """Positions of the base, every joint and the tip: shape ``(..., n + 1, 2)``."""
+    q = np.asarray(q, dtype=np.float64)
+    phi = np.cumsum(q, axis=-1)
+    lengths = np.asarray(arm.link_lengths)
+    steps = np.stack([lengths * np.cos(phi), lengths * np.sin(phi)], axis=-1)
+    base = np.broadcast_to(np.asarray(arm.base), steps.shape[:-2] + (1, 2))
+    return np.concatenate([base, base + np.cumsum(steps, axis=-2)], axis=-2)
+
+
+def bar_pose(arm: ArmSpec, q: np.ndarray) -> np.ndarray:
+    """Bar pose ``(x, y, theta)`` with theta unwrapped (not reduced to [-pi, pi)): ``(..., 3)``."""
+    q = np.asarray(q, dtype=np.float64)
+    tip = joint_positions(arm, q)[..., -1, :]
+    theta = q.sum(axis=-1) + BAR_ANGLE_OFFSET
+    return np.concatenate([tip, theta[..., None]], axis=-1)
+
+
+def bar_jacobian(arm: ArmSpec, q: np.ndarray) -> np.ndarray:
+    """The 3 x n Jacobian of the bar pose with respect to the joint angles: ``(..., 3, n)``.
+
+    Column j is the bar twist produced by a unit speed of joint j: it moves every link from j on,
+    so dx/dq_j = -sum_{i>=j} l_i sin(phi_i), dy/dq_j = sum_{i>=j} l_i cos(phi_i), dtheta/dq_j = 1.
+    """
+    q = np.asarray(q, dtype=np.float64)
+    phi = np.cumsum(q, axis=-1)
+    lengths = np.asarray(arm.link_lengths)
+    # Suffix sums: sum over i >= j, by reversing, cumulating and reversing back.
+    dx = -np.flip(np.cumsum(np.flip(lengths * np.sin(phi), -1), -1), -1)
+    dy = np.flip(np.cumsum(np.flip(lengths * np.cos(phi), -1), -1), -1)
+    return np.stack([dx, dy, np.ones_like(dx)], axis=-2)
+
+
+def bar_twist(arm: ArmSpec, q: np.ndarray, qdot: np.ndarray) -> np.ndarray:
+    """Bar twist ``(vx, vy, omega) = J(q) qdot``: ``(..., 3)``."""
+    return np.einsum("...ij,...j->...i", bar_jacobian(arm, q), np.asarray(qdot, dtype=np.float64))
+
+
+def inverse_kinematics(
+    arm: ArmSpec,
+    q: np.ndarray,
+    twist: np.ndarray,
+    damping: float = 0.05,
+    limit_margin: float = 0.1,
+) -> np.ndarray:
+    """Joint velocities that produce the bar ``twist`` as closely as the arm allows: ``(..., n)``.
+
+    Damped least squares, ``qdot = J^T (J J^T + damping^2 I)^-1 twist``, stays bounded near
+    singularities. Joints closer than ``limit_margin`` rad to a limit are not driven further into
+    it, and the whole vector is scaled down (keeping its direction) so that no joint exceeds
+    ``arm.max_joint_speed``.
+    """
+    q = np.asarray(q, dtype=np.float64)
+    twist = np.asarray(twist, dtype=np.float64)
+    jac = bar_jacobian(arm, q)
+    lower, upper = np.asarray(arm.joint_lower), np.asarray(arm.joint_upper)
+    # A joint pinned at a limit is removed from the Jacobian so the others take over its share.
+    qdot = _dls(jac, twist, damping)
+    blocked = ((q < lower + limit_margin) & (qdot < 0)) | ((q > upper - limit_margin) & (qdot > 0))
+    if blocked.any():
+        qdot = np.where(blocked, 0.0, _dls(jac * ~blocked[..., None, :], twist, damping))
+    peak = np.abs(qdot).max(axis=-1, keepdims=True)
+    scale = np.minimum(1.0, arm.max_joint_speed / np.maximum(peak, 1e-12))
+    return qdot * scale
+
+
+def _dls(jac: np.ndarray, twist: np.ndarray, damping: float) -> np.ndarray:
+    gram = jac @ np.swapaxes(jac, -1, -2) + damping**2 * np.eye(3)
+    return np.einsum("...ji,...j->...i", jac, np.linalg.solve(gram, twist[..., None])[..., 0])
