@@ -155,9 +155,7 @@ class TaskVectorEnv(VectorEnv):
         else:
             mask = np.asarray(mask, dtype=bool)
             if mask.shape != (self.num_envs,):
-                raise ValueError(
-                    f"options['reset_mask'] must be {self.num_envs} booleans, got shape {mask.shape}"
-                )
+                raise ValueError(f"options['reset_mask'] must be {self.num_envs} booleans, got shape {mask.shape}")
             worlds = np.flatnonzero(mask)
         presets = _preset_list(options, self.num_envs, self.task.n_presets)
         self.task.reset_worlds(worlds, [presets[w] for w in worlds], self.np_random)

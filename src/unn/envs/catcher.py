@@ -138,9 +138,7 @@ class CatcherTask(BatchedTask):
         return {"robot": robot.astype(np.float32), "task": task.astype(np.float32)}
 
     def frame(self, world: int, size: int) -> np.ndarray:
-        scene = Scene(
-            arms=[(self.arm, self.q[world])], balls=[(self.state[world, self.ball, X : Y + 1], BALL_RADIUS)]
-        )
+        scene = Scene(arms=[(self.arm, self.q[world])], balls=[(self.state[world, self.ball, X : Y + 1], BALL_RADIUS)])
         return draw_scene(scene, size)
 
 
@@ -250,6 +248,4 @@ class CatcherVectorEnv(TaskVectorEnv):
         render_mode: str | None = None,
         physics: PhysicsConfig | None = None,
     ) -> None:
-        super().__init__(
-            CatcherTask(robot, num_envs, max_episode_steps, physics), autoreset_mode, render_mode
-        )
+        super().__init__(CatcherTask(robot, num_envs, max_episode_steps, physics), autoreset_mode, render_mode)

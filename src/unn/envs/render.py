@@ -100,9 +100,7 @@ def write_gif(frames: Sequence[np.ndarray], path: str | Path, fps: int = 25) -> 
     fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".gif.tmp")
     os.close(fd)
     try:
-        images[0].save(
-            tmp, format="GIF", save_all=True, append_images=images[1:], duration=round(1000 / fps), loop=0
-        )
+        images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], duration=round(1000 / fps), loop=0)
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):

@@ -51,8 +51,7 @@ class ArmSpec:
         for key in ("link_masses", "joint_lower", "joint_upper"):
             if len(getattr(self, key)) != n:
                 raise ValueError(
-                    f"ArmSpec.{key} has {len(getattr(self, key))} entries, "
-                    f"but link_lengths has {n}: give one per joint"
+                    f"ArmSpec.{key} has {len(getattr(self, key))} entries, but link_lengths has {n}: give one per joint"
                 )
         if len(self.base) != 2:
             raise ValueError(f"ArmSpec.base must be (x, y), got {self.base!r}")

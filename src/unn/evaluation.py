@@ -1,0 +1,130 @@
+"""Evaluating a policy on a task's fixed presets, episode by episode, in batches.
+
+A policy here is anything with ``act(obs) -> actions`` working on a batch (a dict of arrays with
+a leading batch dimension, as the vector envs return) and, optionally, ``reset(worlds)`` called
+with the indices of the sub-envs that start a new episode. Each batch of presets starts from a
+full reset of the vector env, so every preset's result is the same whatever batch size is used
+and whatever ran before it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import gymnasium as gym
+import numpy as np
+
+
+class Policy(Protocol):
+    def act(self, obs: dict[str, np.ndarray]) -> np.ndarray: ...
+
+
+@dataclass(frozen=True)
+class EvalResult:
+    """Per-preset outcomes of one policy on one task."""
+
+    presets: np.ndarray
+    """Preset indices, in order."""
+    returns: np.ndarray
+    """Cumulative (undiscounted) reward of each episode."""
+    held: np.ndarray
+    """Steps with both contacts held (catcher: ball on bar)."""
+    success: np.ndarray
+    """The task's success flag at the episode's end."""
+    steps: np.ndarray
+    """Episode lengths."""
+
+    @property
+    def success_rate(self) -> float:
+        return float(self.success.mean())
+
+    def summary(self) -> dict[str, float]:
+        return {
+            "episodes": int(self.presets.size),
+            "successes": int(self.success.sum()),
+            "success_rate": self.success_rate,
+            "mean_return": float(self.returns.mean()),
+            "max_return": float(self.returns.max()),
+        }
+
+
+def evaluate(
+    env_id: str,
+    policy: Policy,
+    presets: Sequence[int] | int | None = None,
+    num_envs: int = 64,
+    progress: Any = None,
+    **env_kwargs: Any,
+) -> EvalResult:
+    """Run ``policy`` once on each preset (all of them by default) and collect the outcomes.
+
+    ``progress`` is an optional callable receiving the number of episodes finished so far.
+    """
+    vec = gym.make_vec(
+        env_id, num_envs=num_envs, vectorization_mode="vector_entry_point", autoreset_mode="Disabled", **env_kwargs
+    )
+    task = vec.unwrapped.task
+    if presets is None:
+        presets = np.arange(task.n_presets)
+    elif np.ndim(presets) == 0:
+        presets = np.arange(int(presets))
+    presets = np.asarray(presets, dtype=np.int64)
+    if presets.size == 0:
+        raise ValueError("no presets to evaluate")
+    returns = np.zeros(presets.size)
+    held = np.zeros(presets.size, dtype=np.int64)
+    success = np.zeros(presets.size, dtype=bool)
+    steps = np.zeros(presets.size, dtype=np.int64)
+    for start in range(0, presets.size, num_envs):
+        chunk = presets[start : start + num_envs]
+        # Pad the last batch with copies of its first preset; their results are dropped.
+        batch = np.concatenate([chunk, np.full(num_envs - chunk.size, chunk[0])])
+        obs, _ = vec.reset(options={"preset": batch.tolist()})
+        if hasattr(policy, "reset"):
+            policy.reset(np.arange(num_envs))
+        live = np.ones(num_envs, dtype=bool)
+        total = np.zeros(num_envs)
+        length = np.zeros(num_envs, dtype=np.int64)
+        last_held = np.zeros(num_envs, dtype=np.int64)
+        last_success = np.zeros(num_envs, dtype=bool)
+        while live.any():
+            obs, reward, terminated, truncated, info = vec.step(policy.act(obs))
+            total += np.where(live, reward, 0.0)
+            length += live
+            last_held = np.where(live, info["held"], last_held)
+            last_success = np.where(live, info["success"], last_success)
+            live &= ~(terminated | truncated)
+        k = chunk.size
+        returns[start : start + k] = total[:k]
+        held[start : start + k] = last_held[:k]
+        success[start : start + k] = last_success[:k]
+        steps[start : start + k] = length[:k]
+        if progress is not None:
+            progress(start + k)
+    vec.close()
+    return EvalResult(presets, returns, held, success, steps)
+
+
+class ZeroPolicy:
+    """Commands zero joint velocity: the arm holds its start configuration."""
+
+    def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        batch = next(iter(obs.values())).shape[0]
+        return np.zeros((batch, self._n(obs)), dtype=np.float32)
+
+    @staticmethod
+    def _n(obs: dict[str, np.ndarray]) -> int:
+        return sum(v.shape[1] // 2 for k, v in obs.items() if k.startswith("robot"))
+
+
+class RandomPolicy(ZeroPolicy):
+    """Uniform random actions in [-1, 1], from its own seeded generator."""
+
+    def __init__(self, seed: int = 0) -> None:
+        self.rng = np.random.default_rng(seed)
+
+    def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        batch = next(iter(obs.values())).shape[0]
+        return self.rng.uniform(-1.0, 1.0, (batch, self._n(obs))).astype(np.float32)
