@@ -128,3 +128,35 @@ class RandomPolicy(ZeroPolicy):
     def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         batch = next(iter(obs.values())).shape[0]
         return self.rng.uniform(-1.0, 1.0, (batch, self._n(obs))).astype(np.float32)
+
+
+def record_episode(
+    env_id: str,
+    policy: Policy,
+    path: str,
+    preset: int = 0,
+    frame_every: int = 2,
+    size: int = 320,
+    **env_kwargs: Any,
+) -> dict[str, Any]:
+    """Play one preset episode with ``policy`` and write it as a GIF; returns the episode's outcome."""
+    from unn.envs.render import write_gif
+
+    env = gym.make(env_id, render_mode="rgb_array", **env_kwargs)
+    env.unwrapped.render_size = size
+    obs, info = env.reset(options={"preset": preset})
+    if hasattr(policy, "reset"):
+        policy.reset(np.arange(1))
+    frames, total, steps = [env.render()], 0.0, 0
+    done = False
+    while not done:
+        batch = {key: value[None] for key, value in obs.items()}
+        obs, reward, terminated, truncated, info = env.step(policy.act(batch)[0])
+        total += reward
+        steps += 1
+        done = terminated or truncated
+        if steps % frame_every == 0 or done:
+            frames.append(env.render())
+    env.close()
+    write_gif(frames, path, fps=round(env.metadata["render_fps"] / frame_every))
+    return {"path": str(path), "preset": preset, "return": total, "steps": steps, **info}
