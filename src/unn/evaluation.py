@@ -160,3 +160,15 @@ def record_episode(
     env.close()
     write_gif(frames, path, fps=round(env.metadata["render_fps"] / frame_every))
     return {"path": str(path), "preset": preset, "return": total, "steps": steps, **info}
+
+
+def compare(a: EvalResult, b: EvalResult) -> dict[str, int]:
+    """Episode-by-episode comparison in the paper's layout (Tables I-III)."""
+    if not np.array_equal(a.presets, b.presets):
+        raise ValueError("the two evaluations ran on different presets")
+    return {
+        "common_success": int((a.success & b.success).sum()),
+        "common_fail": int((~a.success & ~b.success).sum()),
+        "only_first": int((a.success & ~b.success).sum()),
+        "only_second": int((~a.success & b.success).sum()),
+    }

@@ -45,6 +45,10 @@ class CatcherTask(BatchedTask):
     """``n_worlds`` catcher episodes of one arm, stepped in one pymunk space."""
 
     n_presets = P.CATCHER_PRESETS
+    version = 0
+    """The env id's version: bump it with the dynamics, reward or observations."""
+    task_obs = ("ball_x", "ball_y", "ball_vx", "ball_vy", "contact")
+    """Names of the task observation's entries, in order."""
 
     def __init__(
         self,

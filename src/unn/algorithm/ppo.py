@@ -1,0 +1,262 @@
+"""Proximal Policy Optimization (Schulman et al. 2017) for any `unn.policy.agents.Agent`.
+
+One rollout of ``num_steps`` steps in a native vector env, GAE(lambda), then `ppo_update`: the
+clipped surrogate over shuffled minibatches, read top to bottom. The details that matter for
+continuous control (Huang et al., "The 37 implementation details of PPO") are here: orthogonal
+init (in the networks), Adam eps 1e-5, linear learning-rate annealing, per-minibatch advantage
+normalization, global gradient clipping, entropy bonus, running observation normalization owned
+by the modules, reward scaling by the running std of the discounted return, actions clipped for
+the env but stored unclipped, and bootstrapping from V(s_T) when an episode is truncated by the
+time limit, never when it terminates.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from gymnasium.vector import VectorEnv
+
+from unn.policy.agents import Agent
+from unn.policy.normalization import RunningReturnScale
+
+
+@dataclass
+class PPOConfig:
+    """PPO hyperparameters."""
+
+    num_steps: int = 64
+    """Rollout length per env; a batch is num_envs * num_steps transitions."""
+    learning_rate: float = 3e-4
+    anneal_lr: bool = True
+    """Decay the learning rate linearly to 0 over the training budget."""
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    num_minibatches: int = 4
+    update_epochs: int = 5
+    clip_coef: float = 0.2
+    ent_coef: float = 0.0
+    vf_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    scale_rewards: bool = True
+    """Divide rewards by the running std of the discounted return."""
+
+    def __post_init__(self) -> None:
+        for name in ("num_steps", "num_minibatches", "update_epochs"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"PPOConfig.{name} must be at least 1, got {getattr(self, name)}")
+        for name in ("gamma", "gae_lambda"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"PPOConfig.{name} must be in [0, 1], got {getattr(self, name)}")
+        for name in ("learning_rate", "clip_coef", "max_grad_norm"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"PPOConfig.{name} must be positive, got {getattr(self, name)}")
+
+
+def gae(
+    rewards: torch.Tensor, values: torch.Tensor, dones: torch.Tensor, last_value: torch.Tensor, gamma: float, lam: float
+) -> torch.Tensor:
+    """Generalized advantage estimates, ``(T, N)``.
+
+    ``dones[t]`` is 1 where the episode ended at step t (terminated or truncated): nothing flows
+    back across it. A truncated episode's bootstrap ``gamma * V(s_T)`` is already in its reward.
+    """
+    advantages = torch.zeros_like(rewards)
+    next_advantage = torch.zeros_like(last_value)
+    next_value = last_value
+    for t in reversed(range(rewards.shape[0])):
+        alive = 1.0 - dones[t]
+        delta = rewards[t] + gamma * next_value * alive - values[t]
+        next_advantage = delta + gamma * lam * alive * next_advantage
+        advantages[t] = next_advantage
+        next_value = values[t]
+    return advantages
+
+
+@dataclass
+class Batch:
+    """One rollout, flattened over (step, env)."""
+
+    actor_x: torch.Tensor
+    critic_x: torch.Tensor
+    actions: torch.Tensor
+    logprobs: torch.Tensor
+    advantages: torch.Tensor
+    returns: torch.Tensor
+
+
+def ppo_update(
+    agent: Agent, optimizer: torch.optim.Optimizer, b: Batch, config: PPOConfig, generator: torch.Generator
+) -> dict[str, float]:
+    """Several epochs of clipped-surrogate minibatch updates on one batch; returns diagnostics."""
+    size = b.actions.shape[0]
+    minibatch = max(1, size // config.num_minibatches)
+    params = [p for p in agent.parameters() if p.requires_grad]
+    stats: dict[str, list[float]] = {
+        "policy_loss": [],
+        "value_loss": [],
+        "entropy": [],
+        "approx_kl": [],
+        "clipfrac": [],
+    }
+    for _ in range(config.update_epochs):
+        order = torch.randperm(size, generator=generator)
+        for start in range(0, size, minibatch):
+            mb_inds = order[start : start + minibatch]
+            dist = agent.distribution(b.actor_x[mb_inds])
+            new_logprob = dist.log_prob(b.actions[mb_inds]).sum(-1)
+            entropy = dist.entropy().sum(-1).mean()
+            log_ratio = new_logprob - b.logprobs[mb_inds]
+            ratio = log_ratio.exp()
+
+            # Policy: the clipped surrogate, on advantages normalized within the minibatch.
+            mb_adv = b.advantages[mb_inds]
+            mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
+            surrogate = torch.max(-mb_adv * ratio, -mb_adv * ratio.clamp(1 - config.clip_coef, 1 + config.clip_coef))
+            policy_loss = surrogate.mean()
+
+            # Value: plain regression on the GAE returns.
+            value_loss = 0.5 * ((agent.critic(b.critic_x[mb_inds]) - b.returns[mb_inds]) ** 2).mean()
+
+            loss = policy_loss - config.ent_coef * entropy + config.vf_coef * value_loss
+            optimizer.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(params, config.max_grad_norm)
+            optimizer.step()
+
+            with torch.no_grad():
+                stats["policy_loss"].append(float(policy_loss))
+                stats["value_loss"].append(float(value_loss))
+                stats["entropy"].append(float(entropy))
+                stats["approx_kl"].append(float(((ratio - 1) - log_ratio).mean()))
+                stats["clipfrac"].append(float(((ratio - 1).abs() > config.clip_coef).float().mean()))
+    return {k: float(np.mean(v)) for k, v in stats.items()}
+
+
+@dataclass
+class EpisodeLog:
+    """Episodes finished during a rollout (raw, unscaled returns)."""
+
+    returns: list[float] = field(default_factory=list)
+    lengths: list[int] = field(default_factory=list)
+    successes: list[bool] = field(default_factory=list)
+
+
+class PPO:
+    """PPO on a native vector env (``autoreset_mode="SameStep"``): rollouts and updates.
+
+    The algorithm owns the optimizer and the reward scaler; the agent owns its networks and
+    observation statistics. `state_dict` / `load_state_dict` cover everything a checkpoint needs.
+    """
+
+    def __init__(self, agent: Agent, env: VectorEnv, config: PPOConfig, total_steps: int, seed: int) -> None:
+        if env.metadata.get("autoreset_mode").value != "SameStep":
+            raise ValueError("PPO needs a vector env with autoreset_mode='SameStep' (it reads info['final_obs'])")
+        self.agent, self.env, self.config = agent, env, config
+        self.num_envs = env.num_envs
+        self.batch_size = self.num_envs * config.num_steps
+        self.iterations = max(1, total_steps // self.batch_size)
+        self.optimizer = torch.optim.Adam(
+            [p for p in agent.parameters() if p.requires_grad], lr=config.learning_rate, eps=1e-5
+        )
+        self.reward_scale = RunningReturnScale(self.num_envs, config.gamma)
+        self.generator = torch.Generator().manual_seed(seed)
+        self.iteration = 0
+        self.global_step = 0
+        self.obs, _ = env.reset(seed=seed)
+        self._episode_return = np.zeros(self.num_envs)
+        self._episode_length = np.zeros(self.num_envs, dtype=np.int64)
+
+    def _critic_x(self, obs: dict[str, np.ndarray], update: bool = False) -> torch.Tensor:
+        x = self.agent.critic.inputs(obs)
+        if update:
+            self.agent.critic.norm.update(x)
+        return self.agent.critic.norm(x)
+
+    @torch.no_grad()
+    def collect(self) -> tuple[Batch, EpisodeLog]:
+        """One rollout: ``num_steps`` steps of every env, then GAE."""
+        cfg, agent = self.config, self.agent
+        actor_x, critic_x, actions, logprobs, rewards, dones, values = [], [], [], [], [], [], []
+        log = EpisodeLog()
+        for _ in range(cfg.num_steps):
+            x = agent.normalize(agent.actor_inputs(self.obs), update=True)
+            c = self._critic_x(self.obs, update=True)
+            dist = agent.distribution(x)
+            action = dist.sample()
+            logprobs.append(dist.log_prob(action).sum(-1))
+            values.append(agent.critic(c))
+            actor_x.append(x)
+            critic_x.append(c)
+            actions.append(action)
+
+            env_action = agent.env_actions(action.numpy(), self.obs)
+            self.obs, reward, terminated, truncated, info = self.env.step(env_action)
+            done = terminated | truncated
+            r = torch.as_tensor(reward, dtype=torch.float32)
+            if cfg.scale_rewards:
+                r = self.reward_scale(r, torch.as_tensor(done))
+            if truncated.any():  # the time limit is not part of the task: bootstrap from V(s_T)
+                final = {k: v[truncated] for k, v in info["final_obs"].items()}
+                r[torch.as_tensor(truncated)] += cfg.gamma * agent.critic(self._critic_x(final))
+            rewards.append(r)
+            dones.append(torch.as_tensor(done, dtype=torch.float32))
+
+            self._episode_return += reward
+            self._episode_length += 1
+            for k in np.flatnonzero(done):
+                log.returns.append(float(self._episode_return[k]))
+                log.lengths.append(int(self._episode_length[k]))
+                log.successes.append(bool(info["success"][k]))
+            self._episode_return[done] = 0.0
+            self._episode_length[done] = 0
+        self.global_step += self.batch_size
+
+        values_t = torch.stack(values)
+        last_value = agent.critic(self._critic_x(self.obs))
+        advantages = gae(torch.stack(rewards), values_t, torch.stack(dones), last_value, cfg.gamma, cfg.gae_lambda)
+        batch = Batch(
+            actor_x=torch.cat(actor_x),
+            critic_x=torch.cat(critic_x),
+            actions=torch.cat(actions),
+            logprobs=torch.cat(logprobs),
+            advantages=advantages.reshape(-1),
+            returns=(advantages + values_t).reshape(-1),
+        )
+        return batch, log
+
+    def iterate(self) -> tuple[dict[str, float], EpisodeLog]:
+        """One PPO iteration: anneal, collect, update."""
+        if self.config.anneal_lr:
+            frac = 1.0 - self.iteration / self.iterations
+            self.optimizer.param_groups[0]["lr"] = frac * self.config.learning_rate
+        batch, log = self.collect()
+        stats = ppo_update(self.agent, self.optimizer, batch, self.config, self.generator)
+        self.iteration += 1
+        stats["learning_rate"] = self.optimizer.param_groups[0]["lr"]
+        return stats, log
+
+    # ------------------------------------------------------------------ checkpoints
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "agent": self.agent.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "reward_returns": self.reward_scale.returns,
+            "reward_stats": self.reward_scale.stats.state_dict(),
+            "generator": self.generator.get_state(),
+            "torch_rng": torch.get_rng_state(),
+            "iteration": self.iteration,
+            "global_step": self.global_step,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.agent.load_state_dict(state["agent"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.reward_scale.returns = state["reward_returns"]
+        self.reward_scale.stats.load_state_dict(state["reward_stats"])
+        self.generator.set_state(state["generator"])
+        torch.set_rng_state(state["torch_rng"])
+        self.iteration = int(state["iteration"])
+        self.global_step = int(state["global_step"])

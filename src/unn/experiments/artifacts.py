@@ -1,0 +1,69 @@
+"""Turning run folders and notice files back into policies: evaluation and transfer."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+from unn.bases.files import load_bases, make_bases
+from unn.evaluation import Policy
+from unn.experiments.train import TASK_IDS, TrainConfig, signature_for
+from unn.policy.agents import BaselineAgent, ModularPolicy
+from unn.policy.notice import Notice, read_torch_file
+from unn.robots.spec import ArmSpec, resolve_arm
+
+
+def run_config(run_dir: str | Path) -> TrainConfig:
+    path = Path(run_dir) / "config.json"
+    if not path.is_file():
+        raise ValueError(f"{run_dir} is not a run folder (no config.json)")
+    return TrainConfig.from_dict(json.loads(path.read_text()))
+
+
+def load_policy(run_dir: str | Path) -> tuple[Policy, TrainConfig]:
+    """The deterministic policy a finished run produced, and its config."""
+    run_dir = Path(run_dir)
+    config = run_config(run_dir)
+    if config.agent == "baseline":
+        payload = read_torch_file(run_dir / "agent.pt", "baseline agent")
+        env = _env(config.env_id, config.env_kwargs())
+        n_obs = sum(int(np.prod(s.shape)) for s in env.single_observation_space.values())
+        agent = BaselineAgent(n_obs, int(np.prod(env.single_action_space.shape)))
+        agent.load_state_dict(payload["state"])
+        return agent, config
+    notice = Notice.load(run_dir / "notice.pt")
+    inputs, outputs = [], []
+    for k, robot in enumerate(config.robots):
+        _, i, o = load_bases(run_dir / f"bases_{k}.pt", resolve_arm(robot))
+        inputs.append(i)
+        outputs.append(o)
+    return ModularPolicy(notice, inputs, outputs), config
+
+
+def transfer_policy(
+    notice_path: str | Path, task: str, robots: list[ArmSpec], bases: list[str], seed: int = 0
+) -> ModularPolicy:
+    """A notice plugged zero-shot into other robots through new bases of type A or B (or saved bases files)."""
+    if task not in TASK_IDS:
+        raise ValueError(f"unknown task {task!r}; tasks are {sorted(TASK_IDS)}")
+    env_kwargs = {"robot": robots[0]} if task == "catcher" else {"robots": tuple(robots)}
+    expected = signature_for(_env(TASK_IDS[task], env_kwargs), TASK_IDS[task])
+    notice = Notice.load(notice_path, expected=expected)
+    inputs, outputs = [], []
+    for k, (arm, kind) in enumerate(zip(robots, bases, strict=True)):
+        if kind.endswith(".pt"):
+            _, i, o = load_bases(kind, arm)
+        elif kind in ("A", "B"):
+            i, o = make_bases(arm, kind, seed=seed + 17 * k)
+        else:
+            raise ValueError(f"zero-shot transfer uses bases of type A or B (or a bases .pt file), got {kind!r}")
+        inputs.append(i)
+        outputs.append(o)
+    return ModularPolicy(notice, inputs, outputs)
+
+
+def _env(env_id: str, kwargs: dict) -> gym.vector.VectorEnv:
+    return gym.make_vec(env_id, num_envs=1, vectorization_mode="vector_entry_point", **kwargs)

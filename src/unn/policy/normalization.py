@@ -1,0 +1,52 @@
+"""Running mean / variance normalization that lives inside the module it feeds.
+
+The statistics are buffers of the module, so they are saved and loaded with its weights and a
+frozen module keeps them frozen (`update` is then never called).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+class RunningNorm(nn.Module):
+    """Normalizes inputs by running statistics (Welford / Chan's parallel update), clipped."""
+
+    def __init__(self, size: int, clip: float = 10.0, eps: float = 1e-8) -> None:
+        super().__init__()
+        self.clip = clip
+        self.eps = eps
+        self.register_buffer("mean", torch.zeros(size, dtype=torch.float64))
+        self.register_buffer("var", torch.ones(size, dtype=torch.float64))
+        self.register_buffer("count", torch.tensor(1e-4, dtype=torch.float64))
+
+    @torch.no_grad()
+    def update(self, x: torch.Tensor) -> None:
+        x = x.reshape(-1, self.mean.shape[0]).to(torch.float64)
+        batch_mean, batch_var, n = x.mean(0), x.var(0, unbiased=False), x.shape[0]
+        delta = batch_mean - self.mean
+        total = self.count + n
+        self.mean += delta * n / total
+        self.var.copy_((self.var * self.count + batch_var * n + delta**2 * self.count * n / total) / total)
+        self.count.copy_(total)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        z = (x - self.mean.to(x.dtype)) / torch.sqrt(self.var.to(x.dtype) + self.eps)
+        return z.clamp(-self.clip, self.clip)
+
+
+class RunningReturnScale:
+    """Scales rewards by the running std of the discounted return (as SB3's VecNormalize does)."""
+
+    def __init__(self, num_envs: int, gamma: float, eps: float = 1e-8) -> None:
+        self.gamma = gamma
+        self.eps = eps
+        self.returns = torch.zeros(num_envs, dtype=torch.float64)
+        self.stats = RunningNorm(1)
+
+    def __call__(self, reward: torch.Tensor, done: torch.Tensor) -> torch.Tensor:
+        self.returns = self.returns * self.gamma + reward.to(torch.float64)
+        self.stats.update(self.returns[:, None])
+        self.returns = torch.where(done, 0.0, self.returns)
+        return (reward / torch.sqrt(self.stats.var[0] + self.eps)).to(reward.dtype)

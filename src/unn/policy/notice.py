@@ -1,0 +1,140 @@
+"""The notice (the paper's UNN): task knowledge, robot-independent, in one portable file.
+
+The notice maps ``s' = concat[s'_1, ..., s'_k, s_t]`` (every robot's features from its input base,
+then the task observation) to one instruction per robot. Its input statistics are part of it.
+Its interface signature says what those vectors mean; loading a notice where the interface
+differs fails with a message naming the difference.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import tempfile
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from unn.bases.interface import FEATURES, INSTRUCTION, INSTRUCTION_SCALE
+from unn.policy.networks import mlp
+from unn.policy.normalization import RunningNorm
+
+NOTICE_FORMAT = "unn-notice/1"
+
+
+@dataclass(frozen=True)
+class NoticeSignature:
+    """The interface a notice was trained on."""
+
+    task_id: str
+    task_version: int
+    n_robots: int
+    task_obs: tuple[str, ...]
+    features: tuple[str, ...] = FEATURES
+    instruction: tuple[str, ...] = INSTRUCTION
+    instruction_scale: tuple[float, ...] = INSTRUCTION_SCALE
+
+    @property
+    def n_inputs(self) -> int:
+        return self.n_robots * len(self.features) + len(self.task_obs)
+
+    @property
+    def n_outputs(self) -> int:
+        return self.n_robots * len(self.instruction)
+
+    def differences(self, other: NoticeSignature) -> list[str]:
+        """Human-readable differences from ``other`` (empty when they match)."""
+        return [
+            f"{f.name}: notice has {getattr(self, f.name)!r}, here it is {getattr(other, f.name)!r}"
+            for f in fields(self)
+            if getattr(self, f.name) != getattr(other, f.name)
+        ]
+
+    @classmethod
+    def from_dict(cls, data: dict) -> NoticeSignature:
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
+
+
+class Notice(nn.Module):
+    """``s'`` -> mean instruction (one per robot), with a state-independent log-std for training."""
+
+    def __init__(self, signature: NoticeSignature, hidden: tuple[int, ...] = (64, 64), log_std: float = -0.5) -> None:
+        super().__init__()
+        self.signature = signature
+        self.hidden = tuple(hidden)
+        self.norm = RunningNorm(signature.n_inputs)
+        self.net = mlp(signature.n_inputs, self.hidden, signature.n_outputs, out_gain=0.01)
+        self.log_std = nn.Parameter(torch.full((signature.n_outputs,), log_std))
+
+    def mean(self, x_normalized: torch.Tensor) -> torch.Tensor:
+        return self.net(x_normalized)
+
+    def forward(self, s_prime: torch.Tensor) -> torch.Tensor:
+        """The deterministic instruction for raw (unnormalized) ``s'``."""
+        return self.net(self.norm(s_prime))
+
+    # ------------------------------------------------------------------ files
+    def save(self, path: str | Path) -> Path:
+        """Write the notice (weights, statistics, signature) atomically."""
+        payload = {
+            "format": NOTICE_FORMAT,
+            "signature": asdict(self.signature),
+            "hidden": list(self.hidden),
+            "state": self.state_dict(),
+        }
+        return atomic_torch_save(payload, path)
+
+    @classmethod
+    def load(cls, path: str | Path, expected: NoticeSignature | None = None) -> Notice:
+        """Read a notice; with ``expected``, refuse one whose interface differs."""
+        payload = read_torch_file(path, "notice")
+        if payload.get("format") != NOTICE_FORMAT:
+            raise ValueError(
+                f"{path} is not a notice file (format {payload.get('format')!r}, expected {NOTICE_FORMAT})"
+            )
+        try:
+            signature = NoticeSignature.from_dict(payload["signature"])
+            notice = cls(signature, tuple(payload["hidden"]))
+            notice.load_state_dict(payload["state"])
+        except (KeyError, TypeError, RuntimeError) as e:
+            raise ValueError(f"{path} is a damaged notice file: {e}") from None
+        if expected is not None:
+            diff = signature.differences(expected)
+            if diff:
+                raise ValueError(f"notice {path} does not fit this task/robot: " + "; ".join(diff))
+        return notice
+
+
+def atomic_torch_save(payload: object, path: str | Path) -> Path:
+    """``torch.save`` to a temp file in the same folder, then rename: never a half-written file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    buffer = io.BytesIO()
+    torch.save(payload, buffer)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(buffer.getvalue())
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path
+
+
+def read_torch_file(path: str | Path, what: str) -> dict:
+    """Load a file written by `atomic_torch_save`, turning any corruption into a clear ValueError."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"{what} file {path} does not exist")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # torch raises many kinds for truncated or foreign files
+        raise ValueError(f"{path} is not a readable {what} file (truncated or corrupt?): {type(e).__name__}") from None
+    if not isinstance(payload, dict):
+        raise ValueError(f"{path} is not a {what} file")
+    return payload
