@@ -1,0 +1,127 @@
+"""The main job: a notice learned once on arm3, then carried to other arms.
+
+1. train a notice on arm3 through analytical (A) bases, and the plain-PPO baseline beside it;
+2. evaluate both and the scripted oracle on the presets, episode by episode;
+3. transfer the notice zero-shot to arm5 and arm6 through their own A bases;
+4. retrieve C bases for arm5 by RL under the frozen notice, briefly;
+5. print the tables, write ``summary.md`` and a GIF of the notice on arm6.
+
+Finished steps are skipped when the demo is run again in the same folder.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+from rich.console import Console
+from rich.table import Table
+
+from unn.algorithm.ppo import PPOConfig
+from unn.envs import CATCHER_ID
+from unn.evaluation import EvalResult, compare, evaluate, record_episode
+from unn.experiments.artifacts import load_policy, transfer_policy
+from unn.experiments.train import TrainConfig, train
+from unn.robots.spec import preset_arm
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    out: str = "runs/demo"
+    steps: int = 3_000_000
+    """Training budget of the notice and of the baseline; C bases get a sixth of it."""
+    presets: int = 2000
+    seed: int = 0
+
+
+def _train(config: TrainConfig, run_dir: Path, console: Console) -> None:
+    if (run_dir / "eval.json").exists():
+        console.print(f"  {run_dir} is done, skipped")
+        return
+    resume = run_dir.exists()
+    console.print(
+        f"  training {config.agent} {list(config.robots)} {list(config.bases)} ({config.total_steps} steps) -> {run_dir}"
+    )
+    result = train(config, run_dir, resume=resume)
+    console.print(f"    {result.global_step} steps in {result.seconds:.0f} s")
+
+
+def run_demo(demo: DemoConfig, console: Console) -> dict:
+    out = Path(demo.out)
+    ppo = PPOConfig()
+    common = {"total_steps": demo.steps, "seed": demo.seed, "eval_presets": 0, "ppo": ppo}
+    runs = {
+        "notice": (TrainConfig(robots=("arm3",), agent="notice", bases=("A",), **common), out / "notice_arm3_A"),
+        "baseline": (TrainConfig(robots=("arm3",), agent="baseline", **common), out / "baseline_arm3"),
+    }
+    console.rule("1. training on arm3")
+    for config, run_dir in runs.values():
+        _train(config, run_dir, console)
+    notice_file = runs["notice"][1] / "notice.pt"
+    c_config = TrainConfig(
+        robots=("arm5",),
+        agent="bases",
+        bases=("C",),
+        notice_path=str(notice_file),
+        total_steps=max(demo.steps // 6, 64 * ppo.num_steps),
+        seed=demo.seed,
+        eval_presets=0,
+        ppo=ppo,
+    )
+    console.rule("2. retrieving C bases for arm5 under the frozen notice")
+    _train(c_config, out / "bases_arm5_C", console)
+
+    console.rule(f"3. evaluation on {demo.presets} catcher presets")
+    from unn.control import CatcherOracle
+
+    results: dict[str, EvalResult] = {}
+
+    def run(name: str, policy, robot: str) -> None:
+        results[name] = evaluate(CATCHER_ID, policy, demo.presets, robot=preset_arm(robot))
+        s = results[name].summary()
+        console.print(
+            f"  {name:28s} {s['successes']:5d} successes ({s['success_rate']:.1%}), mean return {s['mean_return']:.1f}"
+        )
+
+    run("oracle arm3", CatcherOracle("arm3"), "arm3")
+    run("baseline R3", load_policy(runs["baseline"][1])[0], "arm3")
+    run("notice R3A", load_policy(runs["notice"][1])[0], "arm3")
+    for robot in ("arm5", "arm6"):
+        run(f"oracle {robot}", CatcherOracle(robot), robot)
+        run(f"notice R3A -> {robot} A", transfer_policy(notice_file, "catcher", [preset_arm(robot)], ["A"]), robot)
+    run("notice R3A -> arm5 C", load_policy(out / "bases_arm5_C")[0], "arm5")
+
+    table = Table(title=f"catcher, {demo.presets} presets: successes (ball held > 450 of 500 steps)")
+    for column in ("agent", "successes", "rate", "mean return", "vs oracle on same arm"):
+        table.add_column(column, justify="right")
+    summary = {}
+    for name, result in results.items():
+        s = result.summary()
+        oracle = results[f"oracle {name.split()[-2] if '->' in name else 'arm3'}"].success.sum()
+        table.add_row(
+            name,
+            str(s["successes"]),
+            f"{s['success_rate']:.1%}",
+            f"{s['mean_return']:.1f}",
+            f"{s['successes'] / max(oracle, 1):.0%}",
+        )
+        summary[name] = s
+    console.print(table)
+    c = compare(results["baseline R3"], results["notice R3A"])
+    layout = Table(title="arm3: baseline vs notice, episode by episode (paper's Table I layout)")
+    for column in ("common success", "common fail", "baseline only", "notice only"):
+        layout.add_column(column, justify="right")
+    layout.add_row(*(str(c[k]) for k in ("common_success", "common_fail", "only_first", "only_second")))
+    console.print(layout)
+    summary["table1_arm3"] = c
+
+    gif = record_episode(
+        CATCHER_ID,
+        transfer_policy(notice_file, "catcher", [preset_arm("arm6")], ["A"]),
+        out / "notice_arm3_on_arm6.gif",
+        robot=preset_arm("arm6"),
+    )
+    console.print(f"wrote {gif['path']} (notice trained on arm3, run on arm6, preset 0, held {gif['held']} steps)")
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary
