@@ -81,7 +81,8 @@ def comparison_table(title: str, first: str, second: str, rows: list[tuple[str, 
 
 def summary_line(name: str, result: EvalResult) -> str:
     s = result.summary()
-    return f"{name}: {s['successes']}/{s['episodes']} successes ({s['success_rate']:.1%}), mean return {s['mean_return']:.1f}"
+    rate, mean = s["success_rate"], s["mean_return"]
+    return f"{name}: {s['successes']}/{s['episodes']} successes ({rate:.1%}), mean return {mean:.1f}"
 
 
 # ---------------------------------------------------------------------- commands
@@ -109,12 +110,14 @@ def cmd_train(args: argparse.Namespace, console: Console) -> int:
         job = bar.add_task("training", total=config.total_steps)
         result = train(config, run_dir, resume=args.resume, progress=lambda s, t: bar.update(job, completed=s, total=t))
     console.print(
-        f"trained {result.global_step} steps in {result.seconds:.0f} s ({result.global_step / result.seconds:.0f} steps/s)"
+        f"trained {result.global_step} steps in {result.seconds:.0f} s "
+        f"({result.global_step / max(result.seconds, 1e-9):.0f} steps/s)"
     )
     if result.eval:
         e = result.eval
         console.print(
-            f"presets: {e['successes']}/{e['episodes']} successes ({e['success_rate']:.1%}), mean return {e['mean_return']:.1f}"
+            f"presets: {e['successes']}/{e['episodes']} successes ({e['success_rate']:.1%}), "
+            f"mean return {e['mean_return']:.1f}"
         )
     console.print(f"run folder: {run_dir}")
     return 0

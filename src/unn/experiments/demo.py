@@ -41,7 +41,8 @@ def _train(config: TrainConfig, run_dir: Path, console: Console) -> None:
         return
     resume = run_dir.exists()
     console.print(
-        f"  training {config.agent} {list(config.robots)} {list(config.bases)} ({config.total_steps} steps) -> {run_dir}"
+        f"  training {config.agent} {list(config.robots)} {list(config.bases)} "
+        f"({config.total_steps} steps) -> {run_dir}"
     )
     result = train(config, run_dir, resume=resume)
     console.print(f"    {result.global_step} steps in {result.seconds:.0f} s")
