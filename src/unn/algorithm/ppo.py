@@ -75,6 +75,11 @@ def gae(
     return advantages
 
 
+def clipped_surrogate(ratio: torch.Tensor, advantages: torch.Tensor, clip_coef: float) -> torch.Tensor:
+    """PPO's policy loss: the mean of ``max(-A r, -A clip(r, 1 - eps, 1 + eps))``."""
+    return torch.max(-advantages * ratio, -advantages * ratio.clamp(1 - clip_coef, 1 + clip_coef)).mean()
+
+
 @dataclass
 class Batch:
     """One rollout, flattened over (step, env)."""
@@ -85,6 +90,10 @@ class Batch:
     logprobs: torch.Tensor
     advantages: torch.Tensor
     returns: torch.Tensor
+    rewards: torch.Tensor
+    """(T, N) scaled rewards, truncation bootstraps included (kept for diagnostics and tests)."""
+    dones: torch.Tensor
+    """(T, N) 1 where an episode ended."""
 
 
 def ppo_update(
@@ -114,8 +123,7 @@ def ppo_update(
             # Policy: the clipped surrogate, on advantages normalized within the minibatch.
             mb_adv = b.advantages[mb_inds]
             mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
-            surrogate = torch.max(-mb_adv * ratio, -mb_adv * ratio.clamp(1 - config.clip_coef, 1 + config.clip_coef))
-            policy_loss = surrogate.mean()
+            policy_loss = clipped_surrogate(ratio, mb_adv, config.clip_coef)
 
             # Value: plain regression on the GAE returns.
             value_loss = 0.5 * ((agent.critic(b.critic_x[mb_inds]) - b.returns[mb_inds]) ** 2).mean()
@@ -224,6 +232,8 @@ class PPO:
             logprobs=torch.cat(logprobs),
             advantages=advantages.reshape(-1),
             returns=(advantages + values_t).reshape(-1),
+            rewards=torch.stack(rewards),
+            dones=torch.stack(dones),
         )
         return batch, log
 

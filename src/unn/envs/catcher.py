@@ -14,6 +14,7 @@ from unn.envs.physics import (
     ANGLE,
     BAR_LENGTH,
     BAR_RADIUS,
+    OBJECT_FILTER,
     OMEGA,
     VX,
     VY,
@@ -87,6 +88,7 @@ class CatcherTask(BatchedTask):
         circle.mass = BALL_MASS
         circle.elasticity = BALL_ELASTICITY
         circle.friction = BALL_FRICTION
+        circle.filter = OBJECT_FILTER
         body.position = (offset[0], offset[1] + 2.0)
         space.add(body, circle)
         return [body]
@@ -109,7 +111,7 @@ class CatcherTask(BatchedTask):
         self._update(self.worlds.read())
 
     def step(self, actions: np.ndarray):
-        self.worlds.step(actions * self.arm.max_joint_speed)
+        self.worlds.step(actions * self.arm.max_joint_speed, self.q)
         self._update(self.worlds.read())
         self.steps += 1
         self.held += self.contact

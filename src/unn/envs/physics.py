@@ -25,11 +25,24 @@ from unn.robots.spec import ArmSpec
 
 WORLD_SPACING = 100.0
 """Distance between neighbouring worlds (m): far beyond anything that moves in an episode."""
+_ORIGIN = 8192.0 + WORLD_SPACING
+_PER_ROW = 80
+MAX_WORLDS = _PER_ROW * _PER_ROW
+"""Worlds sit on a grid whose coordinates all lie in [8192, 16384): one binary exponent, so
+floats have the same spacing (1.8e-12 m) in every world and world w computes exactly what a
+lone world computes (a world at x = 0 would round differently from one at x = 100)."""
 
 LINK_RADIUS = 0.03
 BAR_LENGTH = 0.3
 BAR_RADIUS = 0.015
 BAR_MASS = 0.1
+
+LINK_CATEGORY, BAR_CATEGORY, OBJECT_CATEGORY = 0b001, 0b010, 0b100
+OBJECT_FILTER = pymunk.ShapeFilter(categories=OBJECT_CATEGORY, mask=BAR_CATEGORY | OBJECT_CATEGORY)
+"""Free objects (ball, beam) touch the arms' bars, not their links: the links sit behind the bars'
+plane, like an arm holding a paddle in front of it. This also keeps to one the contact pairs of
+a ball, which is what makes a world sharing a space compute exactly what a lone world computes:
+Chipmunk solves the contacts of a body in an order that depends on the whole space."""
 
 _FIELDS = (
     pymunk.batch.BodyFields.ANGLE
@@ -48,8 +61,10 @@ class PhysicsConfig:
     dt: float = 0.02
     """Control period (s): one env step. 500 steps are 10 s."""
     substeps: int = 4
-    """Physics steps per env step. dt / substeps = 5 ms keeps a 6 m/s ball plus a bar at full
-    speed from crossing ball radius + bar radius in one physics step (no tunnelling)."""
+    """Physics steps per env step. With dt / substeps = 5 ms, the fastest preset ball (6.2 m/s)
+    meeting a bar at full speed (up to 7.4 m/s at arm6's bar end) moves about 6.8 cm relative to
+    it per physics step, less than ball radius + bar radius (6.5 cm) plus the solver's push-back;
+    tests/test_catcher.py checks that it does not tunnel."""
     iterations: int = 10
     """Chipmunk solver iterations per physics step."""
     collision_slop: float = 0.002
@@ -90,13 +105,18 @@ class BatchedWorlds:
         self.config = config
         self.arm_elasticity = arm_elasticity
         self.arm_friction = arm_friction
-        self.offsets = np.stack([np.arange(n_worlds) * WORLD_SPACING, np.zeros(n_worlds)], axis=-1)
+        if n_worlds > MAX_WORLDS:
+            raise ValueError(f"n_worlds must be at most {MAX_WORLDS} per space, got {n_worlds}")
+        index = np.arange(n_worlds)
+        self.offsets = _ORIGIN + WORLD_SPACING * np.stack([index % _PER_ROW, index // _PER_ROW], axis=-1)
         self.link_slices = []
         start = 0
         for arm in self.arms:
             self.link_slices.append(slice(start, start + arm.n_joints))
             start += arm.n_joints
         self.n_links = start
+        self._lower = np.concatenate([arm.joint_lower for arm in self.arms])
+        self._upper = np.concatenate([arm.joint_upper for arm in self.arms])
         self._buffer = pymunk.batch.Buffer()
         self.build()
 
@@ -140,7 +160,6 @@ class BatchedWorlds:
         q = np.clip(np.zeros(arm.n_joints), arm.joint_lower, arm.joint_upper)
         points = joint_positions(arm, q) + offset
         phi = np.cumsum(q)
-        no_self_collision = pymunk.ShapeFilter(group=group)
         previous = self.space.static_body
         links, motors = [], []
         for i, (length, mass) in enumerate(zip(arm.link_lengths, arm.link_masses, strict=True)):
@@ -149,13 +168,14 @@ class BatchedWorlds:
             body.position = (float(points[i, 0]), float(points[i, 1]))
             link = pymunk.Segment(body, (0.0, 0.0), (length, 0.0), LINK_RADIUS)
             link.mass = mass
+            link.filter = pymunk.ShapeFilter(group=group, categories=LINK_CATEGORY)
             shapes = [link]
             if i == arm.n_joints - 1:
                 bar = pymunk.Segment(body, (length, -BAR_LENGTH / 2), (length, BAR_LENGTH / 2), BAR_RADIUS)
                 bar.mass = BAR_MASS
+                bar.filter = pymunk.ShapeFilter(group=group, categories=BAR_CATEGORY)
                 shapes.append(bar)
             for shape in shapes:
-                shape.filter = no_self_collision
                 shape.elasticity = self.arm_elasticity
                 shape.friction = self.arm_friction
             pivot = pymunk.PivotJoint(previous, body, (float(points[i, 0]), float(points[i, 1])))
@@ -221,8 +241,16 @@ class BatchedWorlds:
             body.velocity = v
             body.angular_velocity = omega
 
-    def step(self, joint_speeds: np.ndarray) -> None:
-        """Drive every joint motor at ``joint_speeds`` (rad/s, shape ``(W, n_links)``) for one env step."""
+    def step(self, joint_speeds: np.ndarray, q: np.ndarray | None = None) -> None:
+        """Drive every joint motor at ``joint_speeds`` (rad/s, ``(W, n_links)``) for one env step.
+
+        Given the current joint angles ``q``, a joint is not asked to cover more than half its
+        remaining distance to a limit within the step: a soft stop in front of the hard one
+        (pymunk's limit joints alone let a joint at full speed overshoot by up to 0.16 rad).
+        """
+        if q is not None:
+            horizon = 2 * self.config.dt
+            joint_speeds = np.clip(joint_speeds, (self._lower - q) / horizon, (self._upper - q) / horizon)
         # SimpleMotor holds b.angular_velocity - a.angular_velocity at -rate, hence the sign.
         rates = (-joint_speeds).ravel().tolist()
         for motor, rate, old in zip(self.motors, rates, self._rates, strict=True):

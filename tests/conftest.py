@@ -1,0 +1,21 @@
+"""Shared fixtures: importing `unn` registers the envs; every test gets its own seeded generator."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import unn  # noqa: F401  (registers unn/Catcher-v0 with Gymnasium)
+from unn.robots import PRESET_NAMES, ArmSpec, preset_arm
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+    """A generator with a fixed seed, so that every test is reproducible on its own."""
+    return np.random.default_rng(12345)
+
+
+@pytest.fixture(params=PRESET_NAMES)
+def preset(request: pytest.FixtureRequest) -> ArmSpec:
+    """Each shipped robot preset in turn (arm3 ... arm6)."""
+    return preset_arm(request.param)

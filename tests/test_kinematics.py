@@ -1,0 +1,216 @@
+"""Batched planar kinematics against hand-computed answers and finite differences."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from unn.robots import (
+    ArmSpec,
+    bar_jacobian,
+    bar_pose,
+    bar_twist,
+    inverse_kinematics,
+    joint_positions,
+)
+
+PI = math.pi
+
+
+@pytest.fixture
+def arm2() -> ArmSpec:
+    with pytest.warns(UserWarning):
+        return ArmSpec((1.0, 0.5), (1.0, 1.0), (-3.0, -3.0), (3.0, 3.0), name="two")
+
+
+@pytest.fixture
+def arm3() -> ArmSpec:
+    """Unequal links on an offset base, limits wide enough to stay out of the way."""
+    return ArmSpec((1.0, 0.5, 0.25), (1.0, 1.0, 1.0), (-3.0,) * 3, (3.0,) * 3, base=(0.5, -0.2), name="three")
+
+
+def random_q(arm: ArmSpec, rng: np.random.Generator, shape=()) -> np.ndarray:
+    return rng.uniform(arm.joint_lower, arm.joint_upper, (*shape, arm.n_joints))
+
+
+# ---------------------------------------------------------------------------- hand-computed poses
+@pytest.mark.parametrize(
+    ("q", "points", "pose"),
+    [
+        # stretched along x; the bar is perpendicular to the last link, so vertical
+        ((0.0, 0.0), [(0, 0), (1, 0), (1.5, 0)], (1.5, 0.0, -PI / 2)),
+        # link 1 straight up, link 2 back to horizontal
+        ((PI / 2, -PI / 2), [(0, 0), (0, 1), (0.5, 1)], (0.5, 1.0, -PI / 2)),
+        # link 1 horizontal, link 2 straight up: a level bar
+        ((0.0, PI / 2), [(0, 0), (1, 0), (1, 0.5)], (1.0, 0.5, 0.0)),
+    ],
+)
+def test_two_link_arm_by_hand(arm2, q, points, pose):
+    np.testing.assert_allclose(joint_positions(arm2, q), points, atol=1e-12)
+    np.testing.assert_allclose(bar_pose(arm2, q), pose, atol=1e-12)
+
+
+def test_three_link_arm_by_hand(arm3):
+    # phi = (pi/2, pi, 3pi/2): up 1, left 0.5, down 0.25, from the base (0.5, -0.2)
+    q = (PI / 2, PI / 2, PI / 2)
+    np.testing.assert_allclose(joint_positions(arm3, q), [(0.5, -0.2), (0.5, 0.8), (0.0, 0.8), (0.0, 0.55)], atol=1e-12)
+    np.testing.assert_allclose(bar_pose(arm3, q), (0.0, 0.55, PI), atol=1e-12)
+    # Column j = unit rotation about joint j of the tip: (-r_y, r_x, 1), r = tip - joint j
+    np.testing.assert_allclose(
+        bar_jacobian(arm3, q), [[-0.75, 0.25, 0.25], [-0.5, -0.5, 0.0], [1.0, 1.0, 1.0]], atol=1e-12
+    )
+    # q = (pi/4, -pi/4, 0): link 1 at 45 degrees, links 2 and 3 horizontal
+    s = math.sqrt(0.5)
+    q = (PI / 4, -PI / 4, 0.0)
+    np.testing.assert_allclose(
+        joint_positions(arm3, q),
+        [(0.5, -0.2), (0.5 + s, -0.2 + s), (1 + s, -0.2 + s), (1.25 + s, -0.2 + s)],
+        atol=1e-12,
+    )
+    np.testing.assert_allclose(bar_pose(arm3, q), (1.25 + s, -0.2 + s, -PI / 2), atol=1e-12)
+    np.testing.assert_allclose(bar_jacobian(arm3, q), [[-s, 0, 0], [s + 0.75, 0.75, 0.25], [1, 1, 1]], atol=1e-12)
+
+
+def test_bar_angle_is_not_wrapped(arm3):
+    q = (3.0, 3.0, 3.0)
+    assert bar_pose(arm3, q)[2] == pytest.approx(9.0 - PI / 2, abs=1e-12)
+
+
+# ------------------------------------------------------------------------------------ batching
+def test_batched_shapes_and_values_match_single_calls(preset, rng):
+    n = preset.n_joints
+    q = random_q(preset, rng, (5, 7))
+    qdot = rng.uniform(-3, 3, (5, 7, n))
+    twist = rng.uniform(-0.5, 0.5, (5, 7, 3))
+    out = {
+        "points": joint_positions(preset, q),
+        "pose": bar_pose(preset, q),
+        "jac": bar_jacobian(preset, q),
+        "twist": bar_twist(preset, q, qdot),
+        "ik": inverse_kinematics(preset, q, twist),
+    }
+    assert out["points"].shape == (5, 7, n + 1, 2)
+    assert out["pose"].shape == (5, 7, 3)
+    assert out["jac"].shape == (5, 7, 3, n)
+    assert out["twist"].shape == (5, 7, 3)
+    assert out["ik"].shape == (5, 7, n)
+    for i, j in [(0, 0), (2, 3), (4, 6)]:
+        np.testing.assert_array_equal(out["points"][i, j], joint_positions(preset, q[i, j]))
+        np.testing.assert_array_equal(out["pose"][i, j], bar_pose(preset, q[i, j]))
+        np.testing.assert_array_equal(out["jac"][i, j], bar_jacobian(preset, q[i, j]))
+        np.testing.assert_allclose(out["twist"][i, j], bar_twist(preset, q[i, j], qdot[i, j]), atol=1e-14)
+        np.testing.assert_allclose(out["ik"][i, j], inverse_kinematics(preset, q[i, j], twist[i, j]), atol=1e-12)
+
+
+def test_links_keep_their_lengths(preset, rng):
+    points = joint_positions(preset, random_q(preset, rng, (50,)))
+    np.testing.assert_allclose(
+        np.linalg.norm(np.diff(points, axis=-2), axis=-1), np.broadcast_to(preset.link_lengths, (50, preset.n_joints))
+    )
+    np.testing.assert_array_equal(points[:, 0], np.broadcast_to(preset.base, (50, 2)))
+
+
+# --------------------------------------------------------------------------- Jacobian and twist
+def test_jacobian_matches_central_differences(preset, rng):
+    q = random_q(preset, rng, (20,))
+    eps = 1e-6
+    numeric = np.empty((20, 3, preset.n_joints))
+    for j in range(preset.n_joints):
+        step = np.zeros(preset.n_joints)
+        step[j] = eps
+        numeric[..., j] = (bar_pose(preset, q + step) - bar_pose(preset, q - step)) / (2 * eps)
+    np.testing.assert_allclose(bar_jacobian(preset, q), numeric, atol=1e-8)
+
+
+def test_bar_twist_is_jacobian_times_qdot(preset, rng):
+    q = random_q(preset, rng, (20,))
+    qdot = rng.uniform(-3, 3, (20, preset.n_joints))
+    twist = bar_twist(preset, q, qdot)
+    jac = bar_jacobian(preset, q)
+    np.testing.assert_allclose(twist, np.stack([jac[k] @ qdot[k] for k in range(20)]), atol=1e-12)
+    # and the derivative of the pose along qdot
+    eps = 1e-6
+    numeric = (bar_pose(preset, q + eps * qdot) - bar_pose(preset, q - eps * qdot)) / (2 * eps)
+    np.testing.assert_allclose(twist, numeric, atol=1e-7)
+    np.testing.assert_allclose(twist[:, 2], qdot.sum(-1), atol=1e-12)
+
+
+# --------------------------------------------------------------------------- inverse kinematics
+def mid_q(arm: ArmSpec, rng: np.random.Generator, count: int) -> np.ndarray:
+    """Configurations well inside the limits and away from the stretched singularity."""
+    lower, upper = np.asarray(arm.joint_lower), np.asarray(arm.joint_upper)
+    q = rng.uniform(lower + 0.3 * (upper - lower), upper - 0.3 * (upper - lower), (count, arm.n_joints))
+    q[:, 1:] = np.where(np.abs(q[:, 1:]) < 0.4, 0.4 * np.sign(q[:, 1:] + 1e-9), q[:, 1:])
+    return q
+
+
+def test_ik_reproduces_a_small_reachable_twist(preset, rng):
+    q = mid_q(preset, rng, 30)
+    twist = rng.uniform(-0.05, 0.05, (30, 3))
+    jac = bar_jacobian(preset, q)
+    # Without damping it is the exact minimum-norm solution J^+ v.
+    exact = inverse_kinematics(preset, q, twist, damping=0.0)
+    np.testing.assert_allclose(np.einsum("kij,kj->ki", jac, exact), twist, atol=1e-10)
+    np.testing.assert_allclose(exact, np.einsum("kij,kj->ki", np.linalg.pinv(jac), twist), atol=1e-10)
+    # With damping the error along each singular direction is v_i * lambda^2 / (s_i^2 + lambda^2).
+    damping = 0.05
+    qdot = inverse_kinematics(preset, q, twist, damping=damping)
+    residual = np.einsum("kij,kj->ki", jac, qdot) - twist
+    s_min = np.linalg.svd(jac, compute_uv=False)[:, -1]
+    bound = np.linalg.norm(twist, axis=-1) * damping**2 / (s_min**2 + damping**2)
+    assert (np.linalg.norm(residual, axis=-1) <= bound + 1e-12).all()
+    assert np.abs(qdot).max() < preset.max_joint_speed  # small twist: no scaling happened
+
+
+def test_ik_never_exceeds_max_joint_speed_and_keeps_direction(preset, rng):
+    q = mid_q(preset, rng, 200)
+    twist = rng.uniform(-20, 20, (200, 3))
+    qdot = inverse_kinematics(preset, q, twist)
+    peak = np.abs(qdot).max(-1)
+    assert (peak <= preset.max_joint_speed * (1 + 1e-12)).all()
+    # Expected: the unlimited solution, scaled down as a whole when its fastest joint is too fast.
+    unlimited = inverse_kinematics(replace(preset, max_joint_speed=1e9), q, twist)
+    fastest = np.abs(unlimited).max(-1, keepdims=True)
+    np.testing.assert_allclose(qdot, unlimited * np.minimum(1.0, preset.max_joint_speed / fastest), atol=1e-12)
+    assert (fastest > preset.max_joint_speed).mean() > 0.5  # most of these twists were too fast
+
+
+@pytest.mark.parametrize("side", ["upper", "lower"])
+def test_ik_does_not_drive_into_a_joint_limit(preset, side):
+    n = preset.n_joints
+    j = n - 1
+    q = np.array([PI / 2] + [0.5] * (n - 1))
+    sign = 1.0 if side == "upper" else -1.0
+    q[j] = preset.joint_upper[j] - 0.05 if side == "upper" else preset.joint_lower[j] + 0.05
+    # The twist that joint j alone would produce, moving towards its limit.
+    twist = bar_jacobian(preset, q)[:, j] * sign * 0.5
+    free = inverse_kinematics(preset, q, twist, limit_margin=0.0)
+    assert sign * free[j] > 0.1  # without limit avoidance, joint j would go towards the limit
+    qdot = inverse_kinematics(preset, q, twist)
+    assert qdot[j] == 0.0
+    assert np.isfinite(qdot).all()
+    # The other joints take over: the twist is still followed in its direction.
+    achieved = bar_twist(preset, q, qdot)
+    assert achieved @ twist > 0.5 * twist @ twist
+    # Moving away from the limit is allowed.
+    away = inverse_kinematics(preset, q, -twist)
+    assert -sign * away[j] > 0.1
+
+
+def test_ik_stays_finite_at_the_stretched_singularity(preset):
+    n = preset.n_joints
+    q = np.array([PI / 2] + [0.0] * (n - 1))  # straight up: no joint can move the bar along y
+    jac = bar_jacobian(preset, q)
+    np.testing.assert_allclose(jac[1], 0.0, atol=1e-12)
+    # A twist along the arm (pure vy) is unreachable: damped least squares answers exactly zero.
+    np.testing.assert_allclose(inverse_kinematics(preset, q, [0.0, 1.0, 0.0]), 0.0, atol=1e-12)
+    for twist in ([0.3, 1.0, 0.0], [1.0, 1.0, 1.0], [0.0, 50.0, 0.0]):
+        qdot = inverse_kinematics(preset, q, twist)
+        assert np.isfinite(qdot).all()
+        assert np.abs(qdot).max() <= preset.max_joint_speed * (1 + 1e-12)
+    # Without damping the same request explodes (before the speed limit scales it back).
+    undamped = inverse_kinematics(replace(preset, max_joint_speed=1e300), q, [0.0, 1.0, 0.0], damping=0.0)
+    assert not (np.abs(undamped) < 1e6).all()

@@ -1,0 +1,122 @@
+"""PPO: numbers against hand-computed answers, truncation vs termination, and a small learning run."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import unn  # noqa: F401
+from unn.algorithm.ppo import PPO, PPOConfig, clipped_surrogate, gae
+from unn.bases.analytical import AnalyticalInputBase, AnalyticalOutputBase
+from unn.envs.physics import VX, VY, X, Y
+from unn.evaluation import RandomPolicy, evaluate
+from unn.policy.agents import NoticeAgent
+from unn.policy.notice import Notice, NoticeSignature
+from unn.robots import preset_arm
+
+
+def test_gae_matches_hand_computation():
+    rewards = torch.tensor([[1.0], [2.0], [3.0]])
+    values = torch.tensor([[0.5], [1.0], [1.5]])
+    last = torch.tensor([2.0])
+    # delta_2 = 3 + .9 * 2 - 1.5 = 3.3; delta_1 = 2 + .9 * 1.5 - 1 = 2.35; delta_0 = 1 + .9 * 1 - .5 = 1.4
+    # A_1 = 2.35 + .72 * 3.3 = 4.726; A_0 = 1.4 + .72 * 4.726 = 4.80272
+    adv = gae(rewards, values, torch.zeros(3, 1), last, gamma=0.9, lam=0.8)
+    assert torch.allclose(adv[:, 0], torch.tensor([4.80272, 4.726, 3.3]))
+    # An episode ending at step 1: nothing flows back across it, and step 1 is not bootstrapped.
+    adv = gae(rewards, values, torch.tensor([[0.0], [1.0], [0.0]]), last, gamma=0.9, lam=0.8)
+    assert torch.allclose(adv[:, 0], torch.tensor([1.4 + 0.72 * 1.0, 1.0, 3.3]))
+
+
+def test_clipped_surrogate_by_hand():
+    ratio = torch.tensor([0.5, 1.0, 1.5], requires_grad=True)
+    # advantages +1: max(-r, -clip(r)) = (-0.5, -1, -1.2) -> mean -0.9
+    loss = clipped_surrogate(ratio, torch.ones(3), 0.2)
+    assert loss.item() == pytest.approx(-0.9)
+    loss.backward()
+    # The sample whose ratio is beyond 1 + eps with a positive advantage gets no gradient.
+    assert ratio.grad.tolist() == pytest.approx([-1 / 3, -1 / 3, 0.0])
+    # advantages -1: max(r, clip(r)) = (0.8, 1, 1.5) -> mean 1.1
+    assert clipped_surrogate(ratio, -torch.ones(3), 0.2).item() == pytest.approx(1.1)
+
+
+def _constant_critic_agent(arm, value: float) -> NoticeAgent:
+    signature = NoticeSignature("unn/Catcher-v0", 0, 1, ("ball_x", "ball_y", "ball_vx", "ball_vy", "contact"))
+    agent = NoticeAgent(
+        Notice(signature), [AnalyticalInputBase(arm)], [AnalyticalOutputBase(arm)], 2 * arm.n_joints + 5
+    )
+    last = agent.critic.net[-1]
+    torch.nn.init.zeros_(last.weight)
+    torch.nn.init.constant_(last.bias, value)
+    return agent
+
+
+def test_truncation_bootstraps_and_termination_does_not():
+    arm = preset_arm("arm3")
+    env = gym.make_vec(
+        "unn/Catcher-v0",
+        num_envs=4,
+        vectorization_mode="vector_entry_point",
+        robot=arm,
+        autoreset_mode="SameStep",
+        max_episode_steps=5,
+    )
+    agent = _constant_critic_agent(arm, 7.0)
+    config = PPOConfig(num_steps=5, scale_rewards=False)
+    ppo = PPO(agent, env, config, total_steps=20, seed=0)
+    batch, _ = ppo.collect()
+    # The ball starts 1.8 m up: no contact (reward 0) and no fall within 5 steps; step 5 is the time limit.
+    assert batch.dones[:4].sum() == 0 and batch.dones[4].tolist() == [1.0] * 4
+    assert torch.allclose(batch.rewards[:4], torch.zeros(4, 4))
+    assert torch.allclose(batch.rewards[4], torch.full((4,), 0.99 * 7.0))
+
+    # Now drop every ball below the fall height: the first step terminates, with no bootstrap.
+    task = env.unwrapped.task
+    worlds = np.arange(4)
+    task.worlds.set_bodies(worlds, task.ball, np.tile([0.0, 0.1], (4, 1)), np.zeros((4, 2)))
+    task._update(task.worlds.read())
+    ppo.obs = task.observe()
+    batch, _ = ppo.collect()
+    assert batch.dones[0].tolist() == [1.0] * 4
+    assert torch.allclose(batch.rewards[0], torch.zeros(4))
+    assert (task.state[:, task.ball, Y] > 1.0).all()  # the autoreset restarted them
+    assert np.isfinite(task.state[:, task.ball, [X, VX, VY]]).all()
+
+
+def test_ppo_config_validation():
+    with pytest.raises(ValueError, match="gamma"):
+        PPOConfig(gamma=1.5)
+    with pytest.raises(ValueError, match="num_minibatches"):
+        PPOConfig(num_minibatches=0)
+
+
+def _train_notice(steps: int, seed: int) -> tuple[NoticeAgent, PPO]:
+    torch.manual_seed(seed)
+    arm = preset_arm("arm3")
+    env = gym.make_vec(
+        "unn/Catcher-v0", num_envs=32, vectorization_mode="vector_entry_point", robot=arm, autoreset_mode="SameStep"
+    )
+    signature = NoticeSignature("unn/Catcher-v0", 0, 1, env.unwrapped.task.task_obs)
+    agent = NoticeAgent(
+        Notice(signature), [AnalyticalInputBase(arm)], [AnalyticalOutputBase(arm)], 2 * arm.n_joints + 5
+    )
+    ppo = PPO(agent, env, PPOConfig(num_steps=32), steps, seed)
+    while ppo.iteration < 4 if steps < 0 else ppo.iteration < ppo.iterations:
+        ppo.iterate()
+    return agent, ppo
+
+
+def test_training_is_deterministic_for_a_seed():
+    a, _ = _train_notice(32 * 32 * 3, seed=3)
+    b, _ = _train_notice(32 * 32 * 3, seed=3)
+    for (name, x), (_, y) in zip(a.state_dict().items(), b.state_dict().items(), strict=True):
+        assert torch.equal(x, y), name
+
+
+@pytest.mark.slow
+def test_notice_learns_to_beat_random():
+    agent, _ = _train_notice(300_000, seed=0)
+    trained = evaluate("unn/Catcher-v0", agent, 128, robot="arm3")
+    random = evaluate("unn/Catcher-v0", RandomPolicy(0), 128, robot="arm3")
+    # Measured: trained mean return ~7-30 after 300k steps, random ~0.5.
+    assert trained.returns.mean() > 4 * random.returns.mean() + 2.0
