@@ -3,6 +3,7 @@
 from gymnasium.envs.registration import register, registry
 
 from unn.envs.catcher import CatcherEnv, CatcherTask, CatcherVectorEnv
+from unn.envs.double_catcher import DoubleCatcherEnv, DoubleCatcherTask, DoubleCatcherVectorEnv
 from unn.envs.physics import PhysicsConfig
 
 CATCHER_ID = "unn/Catcher-v0"
@@ -17,6 +18,12 @@ def register_envs() -> None:
             entry_point="unn.envs.catcher:CatcherEnv",
             vector_entry_point="unn.envs.catcher:CatcherVectorEnv",
         )
+    if DOUBLE_CATCHER_ID not in registry:
+        register(
+            DOUBLE_CATCHER_ID,
+            entry_point="unn.envs.double_catcher:DoubleCatcherEnv",
+            vector_entry_point="unn.envs.double_catcher:DoubleCatcherVectorEnv",
+        )
 
 
 __all__ = [
@@ -25,5 +32,8 @@ __all__ = [
     "CatcherEnv",
     "CatcherTask",
     "CatcherVectorEnv",
+    "DoubleCatcherEnv",
+    "DoubleCatcherTask",
+    "DoubleCatcherVectorEnv",
     "PhysicsConfig",
 ]

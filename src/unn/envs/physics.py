@@ -5,7 +5,8 @@ worlds, and one ``space.step`` advances all of them. Their state is read in one 
 ``pymunk.batch``; the only per-world Python work in a step is writing motor rates.
 
 Chipmunk's solver visits constraints in the order they were added, and removing one reorders
-the others; so bodies and constraints are never removed. A full reset builds a new space (every
+the others; so bodies and constraints are never removed. A scene whose bodies can touch several
+others at once uses one space per world instead (see `BatchedWorlds`). A full reset builds a new space (every
 world starts from a clean solver cache); resetting some worlds only writes their bodies' states,
 which leaves the solver's warm-starting impulses of the previous episode in place for the first
 substep (a perturbation of order 1e-6 m, documented in the envs).
@@ -38,11 +39,13 @@ BAR_RADIUS = 0.015
 BAR_MASS = 0.1
 
 LINK_CATEGORY, BAR_CATEGORY, OBJECT_CATEGORY = 0b001, 0b010, 0b100
+LINK_MASK, BAR_MASK = 0, OBJECT_CATEGORY
 OBJECT_FILTER = pymunk.ShapeFilter(categories=OBJECT_CATEGORY, mask=BAR_CATEGORY | OBJECT_CATEGORY)
-"""Free objects (ball, beam) touch the arms' bars, not their links: the links sit behind the bars'
-plane, like an arm holding a paddle in front of it. This also keeps to one the contact pairs of
-a ball, which is what makes a world sharing a space compute exactly what a lone world computes:
-Chipmunk solves the contacts of a body in an order that depends on the whole space."""
+"""What collides: free objects (ball, beam) touch the arms' bars, and nothing touches the links.
+The links sit behind the bars' plane, like an arm holding a paddle in front of it, so arms pass
+through each other and through the objects. This also keeps a ball to one contact pair, which is
+what makes a world sharing a space compute exactly what a lone world computes: Chipmunk solves
+the contacts of a body in an order that depends on the whole space."""
 
 _FIELDS = (
     pymunk.batch.BodyFields.ANGLE
@@ -62,9 +65,10 @@ class PhysicsConfig:
     """Control period (s): one env step. 500 steps are 10 s."""
     substeps: int = 4
     """Physics steps per env step. With dt / substeps = 5 ms, the fastest preset ball (6.2 m/s)
-    meeting a bar at full speed (up to 7.4 m/s at arm6's bar end) moves about 6.8 cm relative to
-    it per physics step, less than ball radius + bar radius (6.5 cm) plus the solver's push-back;
-    tests/test_catcher.py checks that it does not tunnel."""
+    meeting a bar at full speed (up to 7.4 m/s at arm6's bar end) moves at most 6.8 cm relative
+    to it per physics step, about ball radius + bar radius (6.5 cm): its centre never gets past
+    the bar's axis, so the solver pushes it back out on the side it came from.
+    tests/test_catcher.py drops that ball on bars at full speed and checks it does not tunnel."""
     iterations: int = 10
     """Chipmunk solver iterations per physics step."""
     collision_slop: float = 0.002
@@ -86,6 +90,11 @@ class BatchedWorlds:
     Bodies of world ``w`` are, in order: every link of arm 0, every link of arm 1, ..., then the
     objects. `read` returns their states in each world's own frame, shape
     ``(n_worlds, bodies_per_world, 6)`` with columns `ANGLE, X, Y, VX, VY, OMEGA`.
+
+    All worlds share one space (fastest) unless ``space_per_world``: a scene where one body
+    touches several others at once (the double-catcher's beam on two bars) needs its own space
+    to compute exactly what a lone world computes, since Chipmunk solves a body's contacts in
+    an order that depends on the whole space.
     """
 
     def __init__(
@@ -96,6 +105,7 @@ class BatchedWorlds:
         config: PhysicsConfig,
         arm_elasticity: float = 0.2,
         arm_friction: float = 0.9,
+        space_per_world: bool = False,
     ) -> None:
         if n_worlds < 1:
             raise ValueError(f"n_worlds must be at least 1, got {n_worlds}")
@@ -105,9 +115,10 @@ class BatchedWorlds:
         self.config = config
         self.arm_elasticity = arm_elasticity
         self.arm_friction = arm_friction
-        if n_worlds > MAX_WORLDS:
+        self.space_per_world = space_per_world
+        if n_worlds > MAX_WORLDS and not space_per_world:
             raise ValueError(f"n_worlds must be at most {MAX_WORLDS} per space, got {n_worlds}")
-        index = np.arange(n_worlds)
+        index = np.arange(n_worlds) * (not space_per_world)
         self.offsets = _ORIGIN + WORLD_SPACING * np.stack([index % _PER_ROW, index // _PER_ROW], axis=-1)
         self.link_slices = []
         start = 0
@@ -122,45 +133,49 @@ class BatchedWorlds:
 
     # ------------------------------------------------------------------ building
     def build(self) -> None:
-        """Make a new space holding every world, arms at rest in their zero configuration."""
+        """Make new space(s) holding every world, arms at rest in their zero configuration."""
+        self.spaces: list[pymunk.Space] = []
+        self.bodies: list[list[pymunk.Body]] = []
+        self.motors: list[pymunk.SimpleMotor] = []
+        for w in range(self.n_worlds):
+            if w == 0 or self.space_per_world:
+                self.spaces.append(self._new_space())
+            space = self.spaces[-1]
+            offset = (float(self.offsets[w, 0]), float(self.offsets[w, 1]))
+            world_bodies = []
+            for a, arm in enumerate(self.arms):
+                links, motors = self._add_arm(space, arm, offset, group=1 + w * len(self.arms) + a)
+                world_bodies += links
+                self.motors += motors
+            world_bodies += self.add_objects(space, offset)
+            self.bodies.append(world_bodies)
+        self.space = self.spaces[0]
+        self.bodies_per_world = len(self.bodies[0])
+        self._rates = [0.0] * len(self.motors)
+        # pymunk.batch also lists a space's static body once a joint holds on to it; find where
+        # our bodies sit in its output once, so that `read` is a slice (or one gather).
+        self._buffer.clear()
+        for space in self.spaces:
+            pymunk.batch.get_space_bodies(space, pymunk.batch.BodyFields.BODY_ID, self._buffer)
+        row_of = {int(i): r for r, i in enumerate(np.frombuffer(self._buffer.int_buf(), dtype=np.uintp))}
+        rows = np.array([row_of[b.id] for world in self.bodies for b in world])
+        contiguous = np.array_equal(rows, np.arange(rows[0], rows[0] + rows.size))
+        self._rows = slice(int(rows[0]), int(rows[0]) + rows.size) if contiguous else rows
+
+    def _new_space(self) -> pymunk.Space:
         space = pymunk.Space()
         space.gravity = (0.0, -self.config.gravity)
         space.iterations = self.config.iterations
         space.collision_slop = self.config.collision_slop
-        self.space = space
-        self.bodies: list[list[pymunk.Body]] = []
-        self.motors: list[pymunk.SimpleMotor] = []
-        self.bar_shapes: list[list[pymunk.Segment]] = []
-        for w in range(self.n_worlds):
-            offset = (float(self.offsets[w, 0]), float(self.offsets[w, 1]))
-            world_bodies, world_bars = [], []
-            for a, arm in enumerate(self.arms):
-                links, motors, bar = self._add_arm(arm, offset, group=1 + w * len(self.arms) + a)
-                world_bodies += links
-                world_bars.append(bar)
-                self.motors += motors
-            world_bodies += self.add_objects(space, offset)
-            self.bodies.append(world_bodies)
-            self.bar_shapes.append(world_bars)
-        self.bodies_per_world = len(self.bodies[0])
-        self._rates = [0.0] * len(self.motors)
-        # pymunk.batch also lists the space's static body once a joint holds on to it; find
-        # where our bodies sit in its output once, so that `read` is a slice.
-        self._buffer.clear()
-        pymunk.batch.get_space_bodies(space, pymunk.batch.BodyFields.BODY_ID, self._buffer)
-        row_of = {int(i): r for r, i in enumerate(np.frombuffer(self._buffer.int_buf(), dtype=np.uintp))}
-        rows = np.array([row_of[b.id] for world in self.bodies for b in world])
-        if not np.array_equal(rows, np.arange(rows[0], rows[0] + rows.size)):
-            raise RuntimeError("pymunk.batch lists the bodies in an unexpected order")
-        self._rows = slice(int(rows[0]), int(rows[0]) + rows.size)
+        return space
 
     def _add_arm(
-        self, arm: ArmSpec, offset: tuple[float, float], group: int
-    ) -> tuple[list[pymunk.Body], list[pymunk.SimpleMotor], pymunk.Segment]:
+        self, space: pymunk.Space, arm: ArmSpec, offset: tuple[float, float], group: int
+    ) -> tuple[list[pymunk.Body], list[pymunk.SimpleMotor]]:
         q = np.clip(np.zeros(arm.n_joints), arm.joint_lower, arm.joint_upper)
         points = joint_positions(arm, q) + offset
         phi = np.cumsum(q)
-        previous = self.space.static_body
+        previous = space.static_body
         links, motors = [], []
         for i, (length, mass) in enumerate(zip(arm.link_lengths, arm.link_masses, strict=True)):
             body = pymunk.Body()
@@ -168,12 +183,12 @@ class BatchedWorlds:
             body.position = (float(points[i, 0]), float(points[i, 1]))
             link = pymunk.Segment(body, (0.0, 0.0), (length, 0.0), LINK_RADIUS)
             link.mass = mass
-            link.filter = pymunk.ShapeFilter(group=group, categories=LINK_CATEGORY)
+            link.filter = pymunk.ShapeFilter(group=group, categories=LINK_CATEGORY, mask=LINK_MASK)
             shapes = [link]
             if i == arm.n_joints - 1:
                 bar = pymunk.Segment(body, (length, -BAR_LENGTH / 2), (length, BAR_LENGTH / 2), BAR_RADIUS)
                 bar.mass = BAR_MASS
-                bar.filter = pymunk.ShapeFilter(group=group, categories=BAR_CATEGORY)
+                bar.filter = pymunk.ShapeFilter(group=group, categories=BAR_CATEGORY, mask=BAR_MASK)
                 shapes.append(bar)
             for shape in shapes:
                 shape.elasticity = self.arm_elasticity
@@ -182,17 +197,18 @@ class BatchedWorlds:
             limit = pymunk.RotaryLimitJoint(previous, body, arm.joint_lower[i], arm.joint_upper[i])
             motor = pymunk.SimpleMotor(previous, body, 0.0)
             motor.max_force = arm.max_torque
-            self.space.add(body, *shapes, pivot, limit, motor)
+            space.add(body, *shapes, pivot, limit, motor)
             links.append(body)
             motors.append(motor)
             previous = body
-        return links, motors, bar
+        return links, motors
 
     # ------------------------------------------------------------------ state
     def read(self) -> np.ndarray:
         """Every body's (angle, x, y, vx, vy, omega) in its world's frame: ``(W, B, 6)``."""
         self._buffer.clear()
-        pymunk.batch.get_space_bodies(self.space, _FIELDS, self._buffer)
+        for space in self.spaces:
+            pymunk.batch.get_space_bodies(space, _FIELDS, self._buffer)
         rows = np.frombuffer(self._buffer.float_buf(), dtype=np.float64).reshape(-1, 6)[self._rows]
         state = rows.reshape(self.n_worlds, self.bodies_per_world, 6).copy()  # the buffer is reused
         state[..., X] -= self.offsets[:, None, 0]
@@ -259,7 +275,8 @@ class BatchedWorlds:
         self._rates = rates
         h = self.config.physics_dt
         for _ in range(self.config.substeps):
-            self.space.step(h)
+            for space in self.spaces:
+                space.step(h)
 
 
 def arm_joint_state(state: np.ndarray, link_slice: slice) -> tuple[np.ndarray, np.ndarray]:

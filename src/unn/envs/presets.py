@@ -71,3 +71,33 @@ def arm_start(arm: ArmSpec, task_key: int, index: int, slot: int = 0) -> np.ndar
 
 def catcher_arm_start(arm: ArmSpec, index: int) -> np.ndarray:
     return arm_start(arm, _CATCHER_KEY, check_preset(index, CATCHER_PRESETS))
+
+
+BEAM_LOW = np.array([-0.1, 2.4, -0.15, -0.3, -0.3, -0.3])
+BEAM_HIGH = np.array([0.1, 2.7, 0.15, 0.3, 0.3, 0.3])
+"""Double-catcher beam starts: x, y (m), theta (rad), vx, vy (m/s), omega (rad/s), uniform."""
+TARGET_LOW = np.array([-0.2, 0.6, -0.35])
+TARGET_HIGH = np.array([0.2, 1.0, 0.35])
+"""Double-catcher targets: beam centre x, y (m) and orientation theta (rad), uniform."""
+
+
+def draw_beam(rng: np.random.Generator, count: int | None = None) -> np.ndarray:
+    """Double-catcher beam starts ``(x, y, theta, vx, vy, omega)``: ``(6,)`` or ``(count, 6)``."""
+    return rng.uniform(BEAM_LOW, BEAM_HIGH, None if count is None else (count, 6))
+
+
+def draw_target(rng: np.random.Generator, count: int | None = None) -> np.ndarray:
+    """Double-catcher target poses ``(x, y, theta)``: ``(3,)`` or ``(count, 3)``."""
+    return rng.uniform(TARGET_LOW, TARGET_HIGH, None if count is None else (count, 3))
+
+
+def double_catcher_start(index: int) -> tuple[np.ndarray, np.ndarray]:
+    """Beam start and target of double-catcher preset ``index``, the same for every pair of robots."""
+    rng = preset_rng(_DOUBLE_CATCHER_KEY, check_preset(index, DOUBLE_CATCHER_PRESETS))
+    beam = draw_beam(rng)
+    return beam, draw_target(rng)
+
+
+def double_catcher_arm_start(arm: ArmSpec, index: int, slot: int) -> np.ndarray:
+    """Start configuration of the arm in ``slot`` (0 left, 1 right) of double-catcher preset ``index``."""
+    return arm_start(arm, _DOUBLE_CATCHER_KEY, check_preset(index, DOUBLE_CATCHER_PRESETS), slot)
