@@ -1,0 +1,56 @@
+"""The scripted catcher oracle: sane actions, clearly better than doing nothing, feasibility figures."""
+
+import numpy as np
+import pytest
+
+import unn  # noqa: F401  (registers the envs)
+from unn.control import CatcherOracle, oracle_table
+from unn.envs import CATCHER_ID
+from unn.evaluation import RandomPolicy, ZeroPolicy, evaluate
+
+
+def test_actions_in_range_and_finite() -> None:
+    oracle = CatcherOracle("arm4")
+    rng = np.random.default_rng(0)
+    batch = 32
+    oracle.reset(np.arange(batch))
+    obs = {
+        "robot": rng.uniform(-2.0, 2.0, (batch, 8)).astype(np.float32),
+        "task": np.concatenate(
+            [rng.uniform([-0.5, 0.3, -2, -6], [0.5, 2.2, 2, 1], (batch, 4)), rng.integers(0, 2, (batch, 1))], axis=1
+        ).astype(np.float32),
+    }
+    for _ in range(5):
+        action = oracle.act(obs)
+        assert action.shape == (batch, 4)
+        assert np.isfinite(action).all()
+        assert (np.abs(action) <= 1.0).all()
+
+
+def test_oracle_clearly_beats_zero_policy() -> None:
+    presets = np.arange(128)
+    oracle = evaluate(CATCHER_ID, CatcherOracle("arm3"), presets, robot="arm3")
+    zero = evaluate(CATCHER_ID, ZeroPolicy(), presets, robot="arm3")
+    assert oracle.success_rate >= 0.5
+    assert zero.success_rate < 0.05
+    assert oracle.returns.mean() > 5 * max(zero.returns.mean(), 1.0)
+
+
+def test_oracle_table_rows() -> None:
+    rows = oracle_table(robots=("arm3",), presets=16, num_envs=16)
+    assert len(rows) == 1
+    row = rows[0]
+    assert row["robot"] == "arm3" and row["episodes"] == 16
+    assert set(row) == {"robot", "episodes", "oracle", "zero", "random", "oracle_mean_return"}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("robot", ["arm3", "arm4", "arm5", "arm6"])
+def test_feasibility_figures(robot: str) -> None:
+    """On all 2000 presets the oracle mostly succeeds; doing nothing or acting at random almost never."""
+    oracle = evaluate(CATCHER_ID, CatcherOracle(robot), robot=robot)
+    zero = evaluate(CATCHER_ID, ZeroPolicy(), robot=robot)
+    random = evaluate(CATCHER_ID, RandomPolicy(seed=0), robot=robot)
+    assert oracle.success_rate >= 0.80, oracle.summary()
+    assert zero.success_rate < 0.05, zero.summary()
+    assert random.success_rate < 0.05, random.summary()
