@@ -25,6 +25,7 @@ from unn.bases.analytical import AnalyticalInputBase, AnalyticalOutputBase
 from unn.bases.interface import FEATURES, INSTRUCTION, INSTRUCTION_SCALE, split_robot_obs
 from unn.policy.networks import layer, mlp
 from unn.policy.normalization import RunningNorm
+from unn.robots.kinematics import inverse_kinematics
 from unn.robots.spec import ArmSpec
 
 
@@ -53,18 +54,33 @@ class _ArmNet(nn.Module):
 
 
 class LearnedInputBase(_ArmNet):
-    """Type B input base: ``[q, qdot]`` -> the features of `AnalyticalInputBase`, by a 30-30 tanh MLP."""
+    """Type B input base: a learned forward model, two layers of 30 tanh units (as in the paper).
+
+    The network maps the joint angles to the bar pose ``(x, y, cos theta, sin theta)``; the bar
+    twist is that network's own time derivative, ``J_net(q) qdot``, taken exactly by forward-mode
+    differentiation. So the features have the layout of `AnalyticalInputBase` while the robot's
+    kinematics are known only through the fitted network.
+    """
 
     kind = "B"
 
     def __init__(self, arm: ArmSpec, hidden: tuple[int, ...] = (30, 30)) -> None:
         super().__init__(arm)
-        self.net = mlp(2 * arm.n_joints, hidden, len(FEATURES))
-        scale = [arm.reach, arm.reach, 1.0, 1.0, *INSTRUCTION_SCALE]
+        self.net = mlp(arm.n_joints, hidden, 4)
+        scale = [arm.reach, arm.reach, 1.0, 1.0]
         self.register_buffer("out_scale", torch.as_tensor(scale, dtype=torch.float32))
 
+    def pose(self, q: torch.Tensor) -> torch.Tensor:
+        n = self.arm.n_joints
+        return self.net((q - self.obs_centre[:n]) / self.obs_half[:n]) * self.out_scale
+
     def forward(self, robot_obs: torch.Tensor) -> torch.Tensor:
-        return self.net(self.scaled(robot_obs)) * self.out_scale
+        n = self.arm.n_joints
+        q, qdot = robot_obs[..., :n], robot_obs[..., n:]
+        pose, rate = torch.func.jvp(self.pose, (q,), (qdot,))
+        cos, sin = pose[..., 2], pose[..., 3]
+        omega = (cos * rate[..., 3] - sin * rate[..., 2]) / (cos**2 + sin**2).clamp_min(1e-6)
+        return torch.cat([pose, rate[..., :2], omega[..., None]], dim=-1)
 
     @torch.no_grad()
     def features(self, robot_obs: np.ndarray) -> np.ndarray:
@@ -72,23 +88,36 @@ class LearnedInputBase(_ArmNet):
         return self.forward(torch.as_tensor(robot_obs, dtype=torch.float32)).numpy().astype(np.float64)
 
     def fit(self, samples: int = 200_000, steps: int = 4000, seed: int = 0) -> dict[str, float]:
-        """Fit to forward kinematics; returns (and keeps) the held-out RMSE of each feature."""
+        """Fit the pose to forward kinematics; returns (and keeps) the held-out RMSE of each feature."""
         teacher = AnalyticalInputBase(self.arm)
-        self.fit_error = _fit(self, teacher.features, lambda x: (x,), samples, steps, seed, FEATURES, self.arm)
+        n = self.arm.n_joints
+        _fit(self.pose, lambda x: teacher.features(x)[:, :4], lambda x: (x[:, :n],), samples, steps, seed, self)
+        self.fit_error = _held_out_error(self.forward, teacher.features, lambda x: (x,), seed, FEATURES, self.arm)
         return self.fit_error
 
 
 class LearnedOutputBase(_ArmNet):
-    """Type B output base: (instruction, ``[q, qdot]``) -> the joint actions of inverse kinematics."""
+    """Type B output base: a learned inverse model, (instruction, q) -> joint velocities.
+
+    The network (two layers of 64 tanh units) is fitted to the damped-least-squares solution of
+    `AnalyticalOutputBase` before its joint-speed limit; the same limit (scale the vector down so
+    that no joint exceeds its top speed) is then applied to the network's output, so the network
+    learns the smooth part of inverse kinematics.
+    """
 
     kind = "B"
 
     def __init__(self, arm: ArmSpec, hidden: tuple[int, ...] = (64, 64)) -> None:
         super().__init__(arm)
-        self.net = mlp(len(INSTRUCTION) + 2 * arm.n_joints, hidden, arm.n_joints)
+        self.net = mlp(len(INSTRUCTION) + arm.n_joints, hidden, arm.n_joints)
+
+    def raw(self, instruction: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+        n = self.arm.n_joints
+        return self.net(torch.cat([instruction, (q - self.obs_centre[:n]) / self.obs_half[:n]], dim=-1))
 
     def forward(self, instruction: torch.Tensor, robot_obs: torch.Tensor) -> torch.Tensor:
-        return self.net(torch.cat([instruction, self.scaled(robot_obs)], dim=-1))
+        out = self.raw(instruction, robot_obs[..., : self.arm.n_joints])
+        return out / out.abs().amax(-1, keepdim=True).clamp_min(1.0)
 
     @torch.no_grad()
     def joint_actions(self, instruction: np.ndarray, robot_obs: np.ndarray) -> np.ndarray:
@@ -97,22 +126,21 @@ class LearnedOutputBase(_ArmNet):
             torch.as_tensor(np.clip(instruction, -1, 1), dtype=torch.float32),
             torch.as_tensor(robot_obs, dtype=torch.float32),
         )
-        return np.clip(out.numpy().astype(np.float64), -1.0, 1.0)
+        return out.numpy().astype(np.float64)
 
     def fit(self, samples: int = 200_000, steps: int = 4000, seed: int = 0) -> dict[str, float]:
-        """Fit to damped-least-squares IK; returns (and keeps) the held-out RMSE per joint."""
-        teacher = AnalyticalOutputBase(self.arm)
-        names = tuple(f"qdot_{j}" for j in range(self.arm.n_joints))
-        self.fit_error = _fit(
-            self,
-            teacher.joint_actions,
-            _split_instruction,
-            samples,
-            steps,
-            seed,
-            names,
-            self.arm,
-            with_instruction=True,
+        """Fit to damped-least-squares IK; returns (and keeps) the held-out RMSE per joint action."""
+        arm, n = self.arm, self.arm.n_joints
+        scale = np.asarray(INSTRUCTION_SCALE)
+
+        def unlimited(u: np.ndarray, x: np.ndarray) -> np.ndarray:
+            return inverse_kinematics(arm, x[:, :n], u * scale, limit_speed=False) / arm.max_joint_speed
+
+        _fit(self.raw, unlimited, lambda z: (z[:, :3], z[:, 3 : 3 + n]), samples, steps, seed, self, True)
+        names = tuple(f"qdot_{j}" for j in range(n))
+        teacher = AnalyticalOutputBase(arm)
+        self.fit_error = _held_out_error(
+            self.forward, teacher.joint_actions, _split_instruction, seed, names, arm, True
         )
         return self.fit_error
 
@@ -121,43 +149,57 @@ def _split_instruction(z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return z[:, : len(INSTRUCTION)], z[:, len(INSTRUCTION) :]
 
 
+def _samples(arm: ArmSpec, rng: np.random.Generator, count: int, teacher: Callable, with_instruction: bool):
+    x = sample_robot_obs(arm, rng, count)
+    if with_instruction:
+        u = rng.uniform(-1.0, 1.0, (count, len(INSTRUCTION)))
+        return np.concatenate([u, x], axis=-1), teacher(u, x)
+    return x, teacher(x)
+
+
 def _fit(
-    model: nn.Module,
+    model: Callable,
     teacher: Callable,
     split: Callable,
     samples: int,
     steps: int,
     seed: int,
-    names: tuple[str, ...],
-    arm: ArmSpec,
+    owner: nn.Module,
     with_instruction: bool = False,
     batch: int = 1024,
-) -> dict[str, float]:
-    """Supervised regression of ``model`` on ``teacher`` over uniform samples; held-out RMSE per output."""
+) -> None:
+    """Supervised regression of ``model`` (whose parameters ``owner`` holds) on ``teacher``."""
     rng = np.random.default_rng(seed)
     torch.manual_seed(seed)
-    x = sample_robot_obs(arm, rng, samples + 10_000)
-    if with_instruction:
-        u = rng.uniform(-1.0, 1.0, (x.shape[0], len(INSTRUCTION)))
-        y = teacher(u, x)
-        x = np.concatenate([u, x], axis=-1)
-    else:
-        y = teacher(x)
+    x, y = _samples(owner.arm, rng, samples, teacher, with_instruction)
     x_t, y_t = torch.as_tensor(x, dtype=torch.float32), torch.as_tensor(y, dtype=torch.float32)
-    train_x, train_y, test_x, test_y = x_t[:samples], y_t[:samples], x_t[samples:], y_t[samples:]
-    scale = train_y.std(0) + 1e-6  # weigh every output equally, whatever its units
-    optimizer = torch.optim.Adam(model.parameters(), lr=3e-3)
+    scale = y_t.std(0) + 1e-6  # weigh every output equally, whatever its units
+    optimizer = torch.optim.Adam(owner.parameters(), lr=3e-3)
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, steps)
     generator = torch.Generator().manual_seed(seed)
     for _ in range(steps):
         idx = torch.randint(0, samples, (batch,), generator=generator)
-        loss = (((model.forward(*split(train_x[idx])) - train_y[idx]) / scale) ** 2).mean()
+        loss = (((model(*split(x_t[idx])) - y_t[idx]) / scale) ** 2).mean()
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
         schedule.step()
+
+
+def _held_out_error(
+    model: Callable,
+    teacher: Callable,
+    split: Callable,
+    seed: int,
+    names: tuple[str, ...],
+    arm: ArmSpec,
+    with_instruction=False,
+) -> dict[str, float]:
+    """RMSE of ``model`` against ``teacher`` on 10,000 fresh samples, per output."""
+    x, y = _samples(arm, np.random.default_rng(seed + 10_000), 10_000, teacher, with_instruction)
     with torch.no_grad():
-        rmse = ((model.forward(*split(test_x)) - test_y) ** 2).mean(0).sqrt()
+        out = model(*split(torch.as_tensor(x, dtype=torch.float32)))
+    rmse = ((out - torch.as_tensor(y, dtype=torch.float32)) ** 2).mean(0).sqrt()
     return {name: float(e) for name, e in zip(names, rmse, strict=True)}
 
 

@@ -23,12 +23,14 @@ class RunningNorm(nn.Module):
 
     @torch.no_grad()
     def update(self, x: torch.Tensor) -> None:
-        x = x.reshape(-1, self.mean.shape[0]).to(torch.float64)
-        batch_mean, batch_var, n = x.mean(0), x.var(0, unbiased=False), x.shape[0]
+        x = x.reshape(-1, self.mean.shape[0]).double()
+        batch_var, batch_mean = torch.var_mean(x, dim=0, correction=0)
+        n = x.shape[0]
         delta = batch_mean - self.mean
         total = self.count + n
-        self.mean += delta * n / total
-        self.var.copy_((self.var * self.count + batch_var * n + delta**2 * self.count * n / total) / total)
+        weight = n / total
+        self.mean.add_(delta * weight)
+        self.var.mul_(1 - weight).add_(batch_var * weight + delta.square() * (weight * (1 - weight)))
         self.count.copy_(total)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:

@@ -63,13 +63,14 @@ def inverse_kinematics(
     twist: np.ndarray,
     damping: float = 0.05,
     limit_margin: float = 0.1,
+    limit_speed: bool = True,
 ) -> np.ndarray:
     """Joint velocities that produce the bar ``twist`` as closely as the arm allows: ``(..., n)``.
 
     Damped least squares, ``qdot = J^T (J J^T + damping^2 I)^-1 twist``, stays bounded near
     singularities. Joints closer than ``limit_margin`` rad to a limit are not driven further into
-    it, and the whole vector is scaled down (keeping its direction) so that no joint exceeds
-    ``arm.max_joint_speed``.
+    it, and (with ``limit_speed``) the whole vector is scaled down, keeping its direction, so
+    that no joint exceeds ``arm.max_joint_speed``.
     """
     q = np.asarray(q, dtype=np.float64)
     twist = np.asarray(twist, dtype=np.float64)
@@ -80,9 +81,13 @@ def inverse_kinematics(
     blocked = ((q < lower + limit_margin) & (qdot < 0)) | ((q > upper - limit_margin) & (qdot > 0))
     if blocked.any():
         qdot = np.where(blocked, 0.0, _dls(jac * ~blocked[..., None, :], twist, damping))
+    return limit_joint_speed(qdot, arm.max_joint_speed) if limit_speed else qdot
+
+
+def limit_joint_speed(qdot: np.ndarray, max_speed: float) -> np.ndarray:
+    """Scale each joint-velocity vector down (keeping its direction) so no joint exceeds ``max_speed``."""
     peak = np.abs(qdot).max(axis=-1, keepdims=True)
-    scale = np.minimum(1.0, arm.max_joint_speed / np.maximum(peak, 1e-12))
-    return qdot * scale
+    return qdot * np.minimum(1.0, max_speed / np.maximum(peak, 1e-12))
 
 
 def _dls(jac: np.ndarray, twist: np.ndarray, damping: float) -> np.ndarray:
