@@ -219,6 +219,21 @@ def cmd_demo(args: argparse.Namespace, console: Console) -> int:
     return 0
 
 
+def cmd_reproduce(args: argparse.Namespace, console: Console) -> int:
+    from unn.experiments.reproduce import JobFailed, reproduce
+
+    command = " ".join(["unn", *sys.argv[1:]]) if sys.argv[1:2] == ["reproduce"] else None
+    def log(message: str) -> None:
+        console.print(message, markup=False, highlight=False)  # job labels and errors hold brackets
+
+    try:
+        reproduce(args.target, args.preset, args.out, args.workers, args.ray, command, args.experiments, log)
+    except JobFailed as e:
+        console.print("[red]error:[/red]", str(e), markup=True)
+        return 1
+    return 0
+
+
 # ---------------------------------------------------------------------- parser
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="unn", description="Universal Notice Network: transferable robot skills.")
@@ -282,6 +297,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", type=int, default=0)
     p.add_argument("--out", default="runs/episode.gif")
     p.set_defaults(func=cmd_render)
+
+    p = sub.add_parser("reproduce", help="the paper's tables and figures as resumable jobs (experiments/*.toml)")
+    p.add_argument("target", help="table1 .. table4, fig5, fig6, fig8, all, or a path to an experiment .toml file")
+    p.add_argument("--preset", choices=("quick", "full"), default="quick", help="budgets: quick (minutes) or full")
+    p.add_argument("--out", help="output folder (default results/<preset>); finished jobs there are skipped")
+    p.add_argument("--workers", type=_positive, default=2, help="local worker processes (1: run in this process)")
+    p.add_argument("--ray", metavar="ADDRESS", help="run the jobs as tasks on the Ray cluster at ADDRESS ('auto')")
+    p.add_argument("--experiments", help="folder of the target .toml files (default ./experiments)")
+    p.set_defaults(func=cmd_reproduce)
     return parser
 
 
@@ -305,6 +329,9 @@ def _presets(text: str) -> int:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    import torch
+
+    torch.set_num_threads(1)  # measured: single-threaded torch is fastest for these small networks
     console = Console()
     try:
         return args.func(args, console)

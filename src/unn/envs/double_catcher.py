@@ -192,7 +192,7 @@ class DoubleCatcherTask(BatchedTask):
         worlds = np.asarray(worlds, dtype=np.int64)
         if len(worlds) == self.n_worlds:
             self.worlds.build()  # a clean solver cache for every world
-            q = [P.draw_arm_start(arm, rng, len(worlds)) for arm in self.arms]
+        q = [P.draw_arm_start(arm, rng, len(worlds)) for arm in self.arms]
         beam = P.draw_beam(rng, len(worlds))
         target = P.draw_target(rng, len(worlds))
         for k, preset in enumerate(presets):

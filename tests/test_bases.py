@@ -1,0 +1,272 @@
+"""Bases: analytical against the kinematics, learned fits against measured bounds, files round trip."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from unn.bases.analytical import AnalyticalInputBase, AnalyticalOutputBase
+from unn.bases.files import BASE_TYPES, load_bases, make_bases, save_bases
+from unn.bases.interface import FEATURES, INSTRUCTION_SCALE
+from unn.bases.learned import (
+    LearnedInputBase,
+    LearnedOutputBase,
+    RLOutputBase,
+    forward_model_jacobian,
+    sample_robot_obs,
+)
+from unn.robots import PRESET_NAMES, ArmSpec, preset_arm
+from unn.robots.kinematics import bar_jacobian, bar_pose, bar_twist
+
+SCALE = np.asarray(INSTRUCTION_SCALE)
+
+
+@pytest.fixture(autouse=True)
+def one_torch_thread():
+    """Small networks fit much faster on one thread, above all on a loaded machine."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def rmse(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.sqrt(((a - b) ** 2).mean(axis=0))
+
+
+def cheap_bases(arm: ArmSpec, kind: str) -> tuple:
+    """Bases of type ``kind`` whose weights and statistics are not at their defaults, in well under a second."""
+    if kind == "A":
+        return AnalyticalInputBase(arm), AnalyticalOutputBase(arm)
+    if kind == "B":
+        forward, inverse = LearnedInputBase(arm), LearnedOutputBase(arm)
+        forward.fit(samples=1000, steps=5, seed=1)
+        inverse.fit(samples=1000, steps=5, seed=2)
+        return forward, inverse
+    forward, inverse = AnalyticalInputBase(arm), RLOutputBase(arm, kind)
+    if kind == "C":
+        inverse.initialize_from_forward_model(forward.features, samples=1000, steps=5, seed=3)
+    else:
+        inverse.norm.update(
+            2.0 * torch.randn(64, 3 + 2 * arm.n_joints, generator=torch.Generator().manual_seed(4)) + 1.0
+        )
+    return forward, inverse
+
+
+def away_from_limits_and_singularities(arm: ArmSpec, rng: np.random.Generator, count: int) -> np.ndarray:
+    """Joint angles 0.3 rad inside the limits where the bar Jacobian's smallest singular value is > 0.15."""
+    lo, hi = np.asarray(arm.joint_lower), np.asarray(arm.joint_upper)
+    q = rng.uniform(lo + 0.3, hi - 0.3, (20 * count, arm.n_joints))
+    sigma_min = np.linalg.svd(bar_jacobian(arm, q), compute_uv=False)[:, -1]
+    q = q[sigma_min > 0.15][:count]
+    assert len(q) == count
+    return q
+
+
+# ---------------------------------------------------------------------- type A
+def test_analytical_input_base_is_the_forward_kinematics(preset, rng):
+    obs = sample_robot_obs(preset, rng, 256)
+    n = preset.n_joints
+    q, qdot = obs[:, :n], obs[:, n:]
+    features = AnalyticalInputBase(preset).features(obs)
+    assert features.shape == (256, len(FEATURES))
+    pose, twist = bar_pose(preset, q), bar_twist(preset, q, qdot)
+    np.testing.assert_allclose(features[:, :2], pose[:, :2], atol=1e-12)
+    np.testing.assert_allclose(features[:, 2], np.cos(pose[:, 2]), atol=1e-12)
+    np.testing.assert_allclose(features[:, 3], np.sin(pose[:, 2]), atol=1e-12)
+    np.testing.assert_allclose(features[:, 4:], twist, atol=1e-12)
+
+
+def test_analytical_output_base_produces_the_instructed_twist(preset, rng):
+    q = away_from_limits_and_singularities(preset, rng, 64)
+    obs = np.concatenate([q, np.zeros_like(q)], axis=-1)
+    instruction = rng.uniform(-0.05, 0.05, (64, 3))  # at most 0.1 m/s, 0.2 rad/s: within every joint's speed
+    wanted = instruction * SCALE
+    # Nearly undamped, the inverse kinematics is exact.
+    action = AnalyticalOutputBase(preset, damping=1e-3).joint_actions(instruction, obs)
+    produced = np.einsum("bij,bj->bi", bar_jacobian(preset, q), action * preset.max_joint_speed)
+    np.testing.assert_allclose(produced, wanted, atol=1e-4)
+    # With the default damping (0.05) the error is at most damping^2 / sigma_min^2 = 11% of the twist.
+    action = AnalyticalOutputBase(preset).joint_actions(instruction, obs)
+    produced = np.einsum("bij,bj->bi", bar_jacobian(preset, q), action * preset.max_joint_speed)
+    error = np.linalg.norm(produced - wanted, axis=-1) / np.linalg.norm(wanted, axis=-1)
+    assert error.max() < 0.12
+
+
+def test_analytical_output_base_stays_within_the_action_range(preset, rng):
+    obs = sample_robot_obs(preset, rng, 1000)
+    actions = AnalyticalOutputBase(preset).joint_actions(rng.uniform(-5.0, 5.0, (1000, 3)), obs)
+    assert actions.shape == (1000, preset.n_joints)
+    assert np.isfinite(actions).all()
+    assert np.abs(actions).max() <= 1.0 + 1e-9
+    # Large instructions saturate: the fastest joint runs at full speed (unless joint limits block it).
+    assert np.median(np.abs(actions).max(axis=-1)) > 0.99
+
+
+def test_forward_model_jacobian_of_the_analytical_base_is_the_bar_jacobian(preset, rng):
+    obs = sample_robot_obs(preset, rng, 128)
+    jac = forward_model_jacobian(AnalyticalInputBase(preset).features, obs, preset.n_joints)
+    assert jac.shape == (128, 3, preset.n_joints)
+    np.testing.assert_allclose(jac, bar_jacobian(preset, obs[:, : preset.n_joints]), atol=1e-6)
+
+
+@pytest.mark.parametrize("kind", BASE_TYPES)
+def test_wrong_robot_observation_width_is_refused(kind):
+    arm = preset_arm("arm3")
+    forward, inverse = cheap_bases(arm, kind)
+    bad = np.zeros((2, 8))  # an arm4 observation given to arm3 bases
+    with pytest.raises(ValueError, match="has 8 entries, expected 6 for 3 joints"):
+        forward.features(bad)
+    with pytest.raises(ValueError, match="has 8 entries, expected 6 for 3 joints"):
+        inverse.joint_actions(np.zeros((2, 3)), bad)
+
+
+# ---------------------------------------------------------------------- type B
+# Measured on arm3 with 20000 samples and 1500 steps (seeds 0-2), held-out RMSE: bar_x, bar_y 0.06-0.08 m;
+# cos/sin 0.11-0.15; twist 0.24-0.35 (m/s, rad/s). Unfitted: bar_x 0.89 m, bar_y 0.82 m, twist 1.3-3.4.
+INPUT_BOUNDS = {"bar_x": 0.1, "bar_y": 0.1, "bar_cos": 0.2, "bar_sin": 0.2, "bar_vx": 0.45, "bar_vy": 0.45}
+INPUT_BOUNDS["bar_omega"] = 0.45
+
+
+def test_learned_input_base_fits_the_forward_kinematics():
+    arm = preset_arm("arm3")
+    held_out = sample_robot_obs(arm, np.random.default_rng(99), 5000)
+    truth = AnalyticalInputBase(arm).features(held_out)
+    base = LearnedInputBase(arm)
+    unfitted = rmse(base.features(held_out), truth)
+    fit_error = base.fit(samples=20_000, steps=1500, seed=0)
+    assert list(fit_error) == list(FEATURES)
+    assert base.fit_error == fit_error
+    fitted = rmse(base.features(held_out), truth)
+    for k, name in enumerate(FEATURES):
+        assert fitted[k] < INPUT_BOUNDS[name], name
+        assert fitted[k] < 0.4 * unfitted[k], name
+        # The reported error is a held-out error too: it agrees with ours.
+        assert fit_error[name] == pytest.approx(fitted[k], rel=0.25), name
+
+
+def test_learned_output_base_fits_the_inverse_kinematics():
+    arm = preset_arm("arm3")
+    rng = np.random.default_rng(98)
+    held_out = sample_robot_obs(arm, rng, 5000)
+    instruction = rng.uniform(-1.0, 1.0, (5000, 3))
+    truth = AnalyticalOutputBase(arm).joint_actions(instruction, held_out)
+    base = LearnedOutputBase(arm)
+    unfitted = rmse(base.joint_actions(instruction, held_out), truth)
+    fit_error = base.fit(samples=20_000, steps=1500, seed=0)
+    assert list(fit_error) == ["qdot_0", "qdot_1", "qdot_2"]
+    fitted = rmse(base.joint_actions(instruction, held_out), truth)
+    # Measured: 0.24-0.34 per joint (action units; the targets' std is 0.61-0.76), unfitted 0.76-0.87.
+    assert (fitted < 0.42).all()
+    assert (fitted < 0.6 * unfitted).all()
+    assert (fitted < 0.6 * truth.std(axis=0)).all()
+    actions = base.joint_actions(5 * instruction, held_out)
+    assert np.abs(actions).max() <= 1.0
+
+
+# ---------------------------------------------------------------------- types C and D
+def test_rl_output_base_kind_is_checked():
+    arm = preset_arm("arm3")
+    for kind in ("A", "B", "E", ""):
+        with pytest.raises(ValueError, match="type C or D"):
+            RLOutputBase(arm, kind)
+    with pytest.raises(ValueError, match="unknown base type 'E'"):
+        make_bases(arm, "E")
+
+
+def test_c_initialization_fits_a_jacobian_transpose_controller():
+    arm = preset_arm("arm3")
+    forward = AnalyticalInputBase(arm)
+    base = RLOutputBase(arm, "C")
+    fit = base.initialize_from_forward_model(forward.features, samples=20_000, steps=500, seed=0)
+    # Measured 0.12 (action units) with these settings.
+    assert fit < 0.16
+    rng = np.random.default_rng(7)
+    obs = sample_robot_obs(arm, rng, 4000)
+    instruction = rng.uniform(-1.0, 1.0, (4000, 3))
+    target = np.einsum("bij,bi->bj", bar_jacobian(arm, obs[:, :3]), instruction * SCALE) / arm.max_joint_speed
+    target = np.clip(target, -1.0, 1.0)
+    mean = base.joint_actions(instruction, obs)
+    for j in range(arm.n_joints):
+        assert np.corrcoef(mean[:, j], target[:, j])[0, 1] > 0.95  # measured 0.99
+    assert rmse(mean, target).max() < 0.16
+    # The input statistics were primed on the samples: instructions have mean ~0, variance ~1/3.
+    np.testing.assert_allclose(base.norm.mean[:3].numpy(), 0.0, atol=0.02)
+    np.testing.assert_allclose(base.norm.var[:3].numpy(), 1 / 3, atol=0.02)
+
+
+def test_d_starts_near_zero(preset, rng):
+    base = RLOutputBase(preset, "D")
+    obs = sample_robot_obs(preset, rng, 2000)
+    actions = base.joint_actions(rng.uniform(-1, 1, (2000, 3)), obs)
+    # Head gain 0.01 on tanh features of inputs normalized by the default statistics: measured < 0.03.
+    assert actions.shape == (2000, preset.n_joints)
+    assert np.abs(actions).max() < 0.1
+    torch.testing.assert_close(base.log_std.detach(), torch.full((preset.n_joints,), -0.5))
+
+
+# ---------------------------------------------------------------------- files
+@pytest.mark.parametrize("arm_name", PRESET_NAMES)
+@pytest.mark.parametrize("kind", BASE_TYPES)
+def test_bases_file_round_trip(tmp_path, kind, arm_name):
+    arm = preset_arm(arm_name)
+    forward, inverse = cheap_bases(arm, kind)
+    path = save_bases(tmp_path / "bases.pt", arm, forward, inverse)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bases.pt"]  # atomic: no temp file left
+    saved_arm, forward2, inverse2 = load_bases(path, arm)
+    assert saved_arm == arm
+    assert forward2.kind == ("A" if kind in "ACD" else "B")
+    assert inverse2.kind == kind
+    rng = np.random.default_rng(5)
+    obs = sample_robot_obs(arm, rng, 64)
+    instruction = rng.uniform(-1, 1, (64, 3))
+    np.testing.assert_array_equal(forward2.features(obs), forward.features(obs))
+    np.testing.assert_array_equal(inverse2.joint_actions(instruction, obs), inverse.joint_actions(instruction, obs))
+    for old, new in ((forward, forward2), (inverse, inverse2)):
+        if isinstance(old, torch.nn.Module):
+            for (name, x), (_, y) in zip(old.state_dict().items(), new.state_dict().items(), strict=True):
+                assert torch.equal(x, y), name
+            assert new.fit_error == getattr(old, "fit_error", {})
+    if kind == "B":
+        assert len(forward2.fit_error) == len(FEATURES) and len(inverse2.fit_error) == arm.n_joints
+
+
+def test_loading_bases_for_another_arm_is_refused(tmp_path):
+    arm3, arm4 = preset_arm("arm3"), preset_arm("arm4")
+    path = save_bases(tmp_path / "bases.pt", arm3, *cheap_bases(arm3, "A"))
+    with pytest.raises(ValueError, match="made for arm 'arm3', not 'arm4'"):
+        load_bases(path, arm4)
+    # Same name, other geometry: still refused.
+    longer = replace(arm3, link_lengths=(0.5, 0.4, 0.4))
+    with pytest.raises(ValueError, match="made for arm 'arm3'"):
+        load_bases(path, longer)
+
+
+def test_damaged_bases_files_give_a_clear_error(tmp_path):
+    arm = preset_arm("arm3")
+    path = save_bases(tmp_path / "bases.pt", arm, *cheap_bases(arm, "B"))
+    data = path.read_bytes()
+    truncated = tmp_path / "truncated.pt"
+    truncated.write_bytes(data[: len(data) // 2])
+    with pytest.raises(ValueError, match="not a readable bases file"):
+        load_bases(truncated, arm)
+    garbage = tmp_path / "garbage.pt"
+    garbage.write_bytes(np.random.default_rng(0).bytes(4096))
+    with pytest.raises(ValueError, match="not a readable bases file"):
+        load_bases(garbage, arm)
+    foreign = tmp_path / "foreign.pt"
+    torch.save({"format": "unn-notice/1"}, foreign)
+    with pytest.raises(ValueError, match="is not a bases file"):
+        load_bases(foreign, arm)
+    with pytest.raises(ValueError, match="does not exist"):
+        load_bases(tmp_path / "missing.pt", arm)
+    # The right format with a state of the wrong shape (another arm's network under this arm's name).
+    payload = torch.load(path, weights_only=True)
+    other = cheap_bases(preset_arm("arm4"), "B")
+    payload["output"]["state"] = other[1].state_dict()
+    torch.save(payload, tmp_path / "mixed.pt")
+    with pytest.raises(ValueError, match="damaged bases file"):
+        load_bases(tmp_path / "mixed.pt", arm)
