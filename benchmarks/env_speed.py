@@ -27,7 +27,9 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
 
-    env = gym.make_vec("unn/Catcher-v0", num_envs=args.num_envs, vectorization_mode="vector_entry_point", robot=args.robot)
+    env = gym.make_vec(
+        "unn/Catcher-v0", num_envs=args.num_envs, vectorization_mode="vector_entry_point", robot=args.robot
+    )
     env.reset(seed=0)
     rng = np.random.default_rng(0)
     actions = rng.uniform(-1, 1, (args.steps, *env.action_space.shape)).astype(np.float32)

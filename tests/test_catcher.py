@@ -458,7 +458,7 @@ def strike(robot: str, offset: float, gap: float, physics: PhysicsConfig, warm: 
 def test_fastest_ball_does_not_tunnel_through_a_bar_at_full_speed(robot):
     physics = PhysicsConfig()
     ball_speed = -fastest_ball_at_the_bar()[1]
-    assert ball_speed == pytest.approx(6.2056, abs=1e-4)  # sqrt(0.5^2 + 2 * 9.81 * 1.95)
+    assert ball_speed == pytest.approx(6.8086, abs=1e-4)  # sqrt(0.5^2 + 2 * 9.81 * (2.6 - 0.25))
     speeds = []
     for offset in (-0.1, -0.05, 0.0, 0.05, 0.1):
         for gap in (0.0, 0.018, 0.036, 0.054):  # phases of the first contact within a physics step

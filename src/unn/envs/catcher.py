@@ -176,7 +176,7 @@ class CatcherEnv(TaskEnv):
 
     The paper's *catcher* (Mounsif et al., section IV-B). A planar arm of `n` revolute joints
     stands on a fixed base at the origin; a bar of 0.3 m is fixed on its tip, perpendicular to
-    the last link. A ball of radius 0.05 m falls from 1.8-2.2 m with an initial velocity. The
+    the last link. A ball of radius 0.05 m falls from 2.2-2.6 m with an initial velocity. The
     arm must catch the ball on the bar and raise it as high as it can. Links are dynamic pymunk
     bodies; each joint is driven by a velocity motor whose torque is limited, so commands are
     tracked only approximately.
@@ -204,8 +204,8 @@ class CatcherEnv(TaskEnv):
 
     ## Starting state
 
-    A random arm configuration (link 1 between 0.35 and pi - 0.35 rad, other joints within
-    +-1.2 rad) and a ball at x in [-0.35, 0.35], y in [1.8, 2.2] with vx, vy in [-0.5, 0.5] m/s.
+    A random arm configuration (link 1 between 0.5 and pi - 0.5 rad, other joints within
+    +-1.0 rad) and a ball at x in [-0.35, 0.35], y in [2.2, 2.6] with vx, vy in [-0.5, 0.5] m/s.
     `reset(options={"preset": i})`, `0 <= i < 2000`, starts evaluation preset `i` instead.
 
     ## Episode end
@@ -223,7 +223,8 @@ class CatcherEnv(TaskEnv):
 
     ## Version history
 
-    * v0: first version (physics dt 5 ms, 4 substeps per 20 ms step; presets version 1).
+    * v0: first version (physics dt 5 ms, 4 substeps per 20 ms step; presets version 2: ball
+      from 2.2-2.6 m, narrower arm starts).
     """
 
     def __init__(

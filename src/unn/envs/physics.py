@@ -64,11 +64,12 @@ class PhysicsConfig:
     dt: float = 0.02
     """Control period (s): one env step. 500 steps are 10 s."""
     substeps: int = 4
-    """Physics steps per env step. With dt / substeps = 5 ms, the fastest preset ball (6.2 m/s)
-    meeting a bar at full speed (up to 7.4 m/s at arm6's bar end) moves at most 6.8 cm relative
-    to it per physics step, about ball radius + bar radius (6.5 cm): its centre never gets past
-    the bar's axis, so the solver pushes it back out on the side it came from.
-    tests/test_catcher.py drops that ball on bars at full speed and checks it does not tunnel."""
+    """Physics steps per env step. With dt / substeps = 5 ms, the fastest preset ball (6.8 m/s)
+    meeting a bar at full speed (up to 7.4 m/s at arm6's bar end) moves at most 7.1 cm relative
+    to it per physics step, about ball radius + bar radius (6.5 cm), so the solver still finds
+    the ball on the side it came from and pushes it back out. tests/test_catcher.py drops that
+    ball on bars moving at full speed and checks that it never tunnels; with one 20 ms physics
+    step per env step it does."""
     iterations: int = 10
     """Chipmunk solver iterations per physics step."""
     collision_slop: float = 0.002

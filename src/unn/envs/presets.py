@@ -12,7 +12,7 @@ import numpy as np
 
 from unn.robots.spec import ArmSpec
 
-PRESET_VERSION = 1
+PRESET_VERSION = 2
 CATCHER_PRESETS = 2000
 DOUBLE_CATCHER_PRESETS = 1500
 
@@ -35,8 +35,8 @@ def check_preset(index: object, count: int) -> int:
     return int(index)
 
 
-BALL_LOW = np.array([-0.35, 1.8, -0.5, -0.5])
-BALL_HIGH = np.array([0.35, 2.2, 0.5, 0.5])
+BALL_LOW = np.array([-0.35, 2.2, -0.5, -0.5])
+BALL_HIGH = np.array([0.35, 2.6, 0.5, 0.5])
 """Catcher ball starts: x, y (m), vx, vy (m/s) are uniform between these bounds."""
 
 
@@ -46,13 +46,13 @@ def draw_ball(rng: np.random.Generator, count: int | None = None) -> np.ndarray:
 
 
 def draw_arm_start(arm: ArmSpec, rng: np.random.Generator, count: int | None = None) -> np.ndarray:
-    """Random start configurations: link 1 well above the ground, the others bent up to 1.2 rad.
+    """Random start configurations: link 1 well above the ground, the others bent up to 1.0 rad.
 
     Shape ``(n,)``, or ``(count, n)`` when ``count`` is given.
     """
     n = arm.n_joints
-    low = np.array([0.35] + [-1.2] * (n - 1))
-    high = np.array([np.pi - 0.35] + [1.2] * (n - 1))
+    low = np.array([0.5] + [-1.0] * (n - 1))
+    high = np.array([np.pi - 0.5] + [1.0] * (n - 1))
     q = rng.uniform(low, high, None if count is None else (count, n))
     # Shrink into the arm's own limits, keeping a margin of 5 % of each range.
     margin = 0.05 * (np.asarray(arm.joint_upper) - np.asarray(arm.joint_lower))
