@@ -177,21 +177,23 @@ class PPO:
         self._episode_return = np.zeros(self.num_envs)
         self._episode_length = np.zeros(self.num_envs, dtype=np.int64)
 
-    def _critic_x(self, obs: dict[str, np.ndarray], update: bool = False) -> torch.Tensor:
-        x = self.agent.critic.inputs(obs)
-        if update:
-            self.agent.critic.norm.update(x)
-        return self.agent.critic.norm(x)
+    def _critic_x(self, obs: dict[str, np.ndarray]) -> torch.Tensor:
+        return self.agent.critic.norm(self.agent.critic.inputs(obs))
 
     @torch.no_grad()
     def collect(self) -> tuple[Batch, EpisodeLog]:
         """One rollout: ``num_steps`` steps of every env, then GAE."""
         cfg, agent = self.config, self.agent
         actor_x, critic_x, actions, logprobs, rewards, dones, values = [], [], [], [], [], [], []
+        raw_actor, raw_critic = [], []
         log = EpisodeLog()
+        # Observation statistics stay fixed during a rollout (so every stored input is normalized
+        # alike) and absorb the rollout's raw inputs at its end.
         for _ in range(cfg.num_steps):
-            x = agent.normalize(agent.actor_inputs(self.obs), update=True)
-            c = self._critic_x(self.obs, update=True)
+            raw_actor.append(agent.actor_inputs(self.obs))
+            raw_critic.append(agent.critic.inputs(self.obs))
+            x = agent.normalize(raw_actor[-1])
+            c = agent.critic.norm(raw_critic[-1])
             dist = agent.distribution(x)
             action = dist.sample()
             logprobs.append(dist.log_prob(action).sum(-1))
@@ -221,6 +223,8 @@ class PPO:
             self._episode_return[done] = 0.0
             self._episode_length[done] = 0
         self.global_step += self.batch_size
+        agent.normalize(torch.cat(raw_actor), update=True)
+        agent.critic.norm.update(torch.cat(raw_critic))
 
         values_t = torch.stack(values)
         last_value = agent.critic(self._critic_x(self.obs))

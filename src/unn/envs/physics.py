@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 import pymunk
 import pymunk.batch
+from pymunk._chipmunk import lib as _lib
 
 from unn.robots.kinematics import joint_positions
 from unn.robots.spec import ArmSpec
@@ -153,6 +154,9 @@ class BatchedWorlds:
         self.space = self.spaces[0]
         self.bodies_per_world = len(self.bodies[0])
         self._rates = [0.0] * len(self.motors)
+        # Setting SimpleMotor.rate through pymunk's property costs ~0.75 us; Chipmunk's own
+        # setter on the same constraint ~0.25 us, and this loop is the step's only per-joint work.
+        self._motor_handles = [motor._constraint for motor in self.motors]
         # pymunk.batch also lists a space's static body once a joint holds on to it; find where
         # our bodies sit in its output once, so that `read` is a slice (or one gather).
         self._buffer.clear()
@@ -270,9 +274,10 @@ class BatchedWorlds:
             joint_speeds = np.clip(joint_speeds, (self._lower - q) / horizon, (self._upper - q) / horizon)
         # SimpleMotor holds b.angular_velocity - a.angular_velocity at -rate, hence the sign.
         rates = (-joint_speeds).ravel().tolist()
-        for motor, rate, old in zip(self.motors, rates, self._rates, strict=True):
+        set_rate = _lib.cpSimpleMotorSetRate
+        for handle, rate, old in zip(self._motor_handles, rates, self._rates, strict=True):
             if rate != old:
-                motor.rate = rate
+                set_rate(handle, rate)
         self._rates = rates
         h = self.config.physics_dt
         for _ in range(self.config.substeps):
