@@ -1,0 +1,310 @@
+"""`unn reproduce`: job hashing, target definitions, and small end-to-end runs (local pool and Ray)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+from unn.cli import main
+from unn.experiments import reproduce as rp
+from unn.experiments.reproduce import (
+    TARGETS,
+    Job,
+    JobFailed,
+    Planner,
+    config_hash,
+    load_target,
+    plan_target,
+    reproduce,
+)
+
+TINY_BUDGET = """
+[presets.quick]
+seeds = [0, 1, 2]
+total_steps = 256
+num_envs = 8
+eval_presets = 12
+ppo = { num_steps = 16, update_epochs = 1 }
+"""
+TABLE = (
+    """
+target = "tiny-table1"
+kind = "versus"
+task = "catcher"
+bases = "A"
+title = "Table I on one arm"
+note = "test-only"
+"""
+    + TINY_BUDGET
+    + """
+[[rows]]
+name = "3 joints"
+robot = "arm3"
+"""
+)
+
+
+def write(tmp_path: Path, text: str, name: str = "target.toml") -> Path:
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+def read_csv(path: Path) -> list[dict[str, str]]:
+    with path.open() as f:
+        return list(csv.DictReader(f))
+
+
+# ---------------------------------------------------------------------- hashing
+def test_config_hash_is_stable_and_sensitive_to_every_value():
+    config = {"task": "catcher", "seed": 0, "ppo": {"learning_rate": 3e-4, "num_steps": 64}, "robots": ["arm3"]}
+    reordered = {"robots": ["arm3"], "ppo": {"num_steps": 64, "learning_rate": 3e-4}, "seed": 0, "task": "catcher"}
+    assert config_hash(config) == config_hash(reordered) == config_hash(json.loads(json.dumps(config)))
+    changes = [
+        {**config, "seed": 1},
+        {**config, "task": "double-catcher"},
+        {**config, "robots": ["arm4"]},
+        {**config, "ppo": {**config["ppo"], "learning_rate": 3.0001e-4}},
+        {**config, "extra": None},
+    ]
+    hashes = {config_hash(c) for c in changes}
+    assert len(hashes) == len(changes) and config_hash(config) not in hashes
+    job = Job("train", {"config": config})
+    assert job.hash == Job("train", {"config": reordered}).hash
+    assert job.hash != Job("evaluate", {"config": config}).hash  # the kind is part of the identity
+
+
+def test_a_dependent_job_hash_follows_its_dependency(tmp_path):
+    """A transfer's hash names its notice's hash: a new notice budget means a new transfer job."""
+    text = TINY_BUDGET + '[[rows]]\nname = "R4A -> R3A"\nsource = "arm4"\ntarget = "arm3"\nbases = "A"\n'
+    head = 'target = "t"\nkind = "transfer"\ntask = "catcher"\n'
+    hashes = []
+    for steps in (256, 512):
+        planner = Planner()
+        plan = plan_target(planner, load_target(write(tmp_path, head + text.replace("256", str(steps)))), "quick")
+        transfer = planner.jobs[plan.cells[("R4A -> R3A", 0, "second")]]
+        assert transfer.kind == "transfer" and transfer.deps == (transfer.spec["notice_job"],)
+        assert planner.jobs[transfer.deps[0]].spec["config"]["total_steps"] == steps
+        hashes.append(transfer.hash)
+    assert hashes[0] != hashes[1]
+
+
+# ---------------------------------------------------------------------- definitions
+@pytest.mark.parametrize("name", TARGETS)
+def test_shipped_targets_load_and_plan(name):
+    target = load_target(name)
+    assert target.name == name
+    assert set(target.presets) == {"quick", "full"}
+    for preset, budget in target.presets.items():
+        assert len(budget.seeds) >= 3, f"{name} {preset}: at least 3 seeds"
+        assert budget.estimated_runtime, f"{name} {preset}: state the estimated runtime"
+        planner = Planner()
+        plan = plan_target(planner, target, preset)
+        assert {row for row, _, _ in plan.cells} == {row.name for row in target.rows}
+    assert target.presets["quick"].total_steps < target.presets["full"].total_steps
+
+
+def test_all_targets_share_jobs_with_each_other():
+    planner, separate = Planner(), 0
+    for name in TARGETS:
+        plan_target(planner, load_target(name), "full")
+        own = Planner()
+        plan_target(own, load_target(name), "full")
+        separate += len(own.jobs)
+    assert len(planner.jobs) < separate  # e.g. fig5's runs are table1's
+
+
+def test_table3_and_table4_readings():
+    t3 = load_target("table3")
+    row = next(r for r in t3.rows if r.name == "R4A -> R3C")
+    assert row.policies["second"].role == "bases" and row.policies["second"].notice_robots == ("arm4",)
+    assert row.policies["first"].role == "notice" and row.policies["first"].robots == ("arm3",)
+    assert next(r for r in t3.rows if r.name == "R5A -> R5B").policies["second"].role == "transfer"
+    t4 = {r.name: r.policies["policy"] for r in load_target("table4").rows}
+    assert [t4[k].role for k in t4] == ["baseline", "notice", "transfer", "bases", "bases"]
+    assert t4["(4,4) A/C"].bases == ("A", "C") and t4["(4,4) A/C"].notice_robots == ("arm3", "arm3")
+
+
+def test_unknown_target_is_a_value_error_naming_it():
+    with pytest.raises(ValueError, match="unknown target 'table9'"):
+        load_target("table9")
+    with pytest.raises(ValueError, match="no experiment file"):
+        load_target("missing/file.toml")
+    assert main(["reproduce", "table9"]) == 2
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "message"),
+    [
+        ('kind = "versus"', 'kind = "versus"\ncolour = "red"', r"unknown field\(s\) \['colour'\]"),
+        ('robot = "arm3"', 'robot = "arm3"\njoints = 3', r"unknown field\(s\) \['joints'\]"),
+        ("num_envs = 8", "num_envs = 8\nepochs = 2", r"unknown field\(s\) \['epochs'\]"),
+        ("update_epochs = 1", "update_epoch = 1", r"unknown ppo field\(s\) \['update_epoch'\]"),
+        ('robot = "arm3"', 'robot = "arm9"', "robot"),
+        ('kind = "versus"', 'kind = "bar-chart"', "unknown kind 'bar-chart'"),
+        ('bases = "A"', 'bases = "E"', "unknown base type 'E'"),
+        ('bases = "A"', 'bases = "C"', "bases: the notice is trained through A or B"),
+        ("total_steps = 256", 'total_steps = "many"', "field 'total_steps' has the wrong type"),
+        ("seeds = [0, 1, 2]", "seeds = [0, 0]", "seeds must be distinct"),
+        ("eval_presets = 12", "eval_presets = 5000", "eval_presets 5000"),
+        ('task = "catcher"\n', "", "missing field 'task'"),
+    ],
+)
+def test_bad_definition_is_a_value_error_naming_the_field(tmp_path, old, new, message):
+    assert old in TABLE
+    path = write(tmp_path, TABLE.replace(old, new, 1))
+    with pytest.raises(ValueError, match=message):
+        plan_target(Planner(), load_target(path), "quick")
+
+
+def test_unknown_preset_is_a_value_error(tmp_path):
+    with pytest.raises(ValueError, match="no preset 'full'"):
+        plan_target(Planner(), load_target(write(tmp_path, TABLE)), "full")
+    with pytest.raises(ValueError, match="unknown preset 'huge'"):
+        reproduce(write(tmp_path, TABLE), "huge", tmp_path / "out")
+
+
+def test_a_failed_job_is_reported_and_its_dependents_not_run(tmp_path, monkeypatch):
+    real = rp.run_job
+
+    def flaky(kind, spec, job_hash, jobs_root):
+        if kind == "train" and spec["config"]["agent"] == "baseline":
+            raise RuntimeError("simulated crash")
+        return {"hash": job_hash} if kind != "train" else real(kind, spec, job_hash, jobs_root)
+
+    monkeypatch.setattr(rp, "run_job", flaky)
+    text = TABLE.replace("seeds = [0, 1, 2]", "seeds = [0]").replace("total_steps = 256", "total_steps = 128")
+    with pytest.raises(JobFailed, match=r"2 job\(s\) failed(.|\n)*simulated crash(.|\n)*a job it depends on failed"):
+        reproduce(write(tmp_path, text), out=tmp_path / "out", workers=1, log=lambda _: None)
+
+
+def test_ray_without_ray_installed_is_a_clear_error(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)  # makes `import ray` raise ImportError
+    with pytest.raises(ValueError, match=r"--ray needs the optional Ray dependency: pip install 'unn\[ray\]'"):
+        reproduce(write(tmp_path, TABLE), out=tmp_path / "out", ray_address="auto", log=lambda _: None)
+
+
+# ---------------------------------------------------------------------- end to end
+def check_comparison_table(out: Path, name: str, presets: int, seeds: int) -> list[dict[str, str]]:
+    rows = read_csv(out / f"{name}.csv")
+    per_seed = json.loads((out / f"{name}.json").read_text())["rows"]
+    assert rows and len(rows) == len(per_seed)
+    for row, raw in zip(rows, per_seed, strict=True):
+        means = [float(row[f"{k}_mean"]) for k in rp.COMPARISON_KEYS]
+        assert sum(means) == pytest.approx(presets), row
+        for s in range(seeds):
+            assert sum(raw[f"{k}_per_seed"][s] for k in rp.COMPARISON_KEYS) == presets
+        assert int(row["presets"]) == presets and int(row["seeds"]) == seeds
+    return rows
+
+
+@pytest.mark.slow
+def test_table_end_to_end_in_a_process_pool_then_resumed(tmp_path):
+    path, out = write(tmp_path, TABLE), tmp_path / "out"
+    first = reproduce(path, "quick", out, workers=2, log=lambda _: None)
+    # 3 seeds x (baseline, notice) x (train, evaluate) + the oracle
+    assert len(first.ran) == 13 and first.skipped == []
+    rows = check_comparison_table(out, "tiny-table1", presets=12, seeds=3)
+    assert 0 <= int(rows[0]["oracle_successes"]) <= 12
+    markdown = (out / "tiny-table1.md").read_text()
+    assert "| 3 joints |" in markdown and "success baseline only" in markdown and " ± " in markdown
+    provenance = json.loads((out / "provenance.json").read_text())["tiny-table1"]
+    assert provenance["command"].startswith("unn reproduce") and provenance["git_commit"]
+    assert len(provenance["jobs"]) == 13
+
+    second = reproduce(path, "quick", out, workers=2, log=lambda _: None)
+    assert second.ran == [] and sorted(second.skipped) == sorted(first.ran)
+    assert read_csv(out / "tiny-table1.csv") == rows  # same results, recomputed from the saved jobs
+
+    # A job lost mid-way (no result.json) is the only one run again.
+    evaluation = next(p for p in (out / "jobs").iterdir() if p.name.startswith("evaluate-"))
+    (evaluation / "result.json").unlink()
+    third = reproduce(path, "quick", out, workers=1, log=lambda _: None)
+    assert third.ran == [evaluation.name.split("-", 1)[1]] and len(third.skipped) == 12
+    # A training run that lost its result resumes from its checkpoint rather than refusing its folder.
+    run = next(p for p in (out / "jobs").iterdir() if p.name.startswith("train-"))
+    (run / "result.json").unlink()
+    fourth = reproduce(path, "quick", out, workers=1, log=lambda _: None)
+    assert fourth.ran == [run.name.split("-", 1)[1]]
+    assert json.loads((run / "result.json").read_text())["global_step"] == 256
+    assert read_csv(out / "tiny-table1.csv") == rows
+    assert main(["reproduce", str(path), "--out", str(out), "--workers", "1"]) == 0
+
+
+@pytest.mark.slow
+def test_transfer_and_rewards_tables(tmp_path):
+    one_seed = TINY_BUDGET.replace("seeds = [0, 1, 2]", "seeds = [0]")
+    transfer = write(
+        tmp_path,
+        'target = "tiny-table3"\nkind = "transfer"\ntask = "catcher"\n'
+        + one_seed
+        + "".join(
+            f'[[rows]]\nname = "{n}"\nsource = "{s}"\ntarget = "arm3"\nbases = "{b}"\n'
+            for n, s, b in (("R4A -> R3A", "arm4", "A"), ("R3A -> R3A", "arm3", "A"), ("R3A -> R3C", "arm3", "C"))
+        ),
+        "t3.toml",
+    )
+    out = tmp_path / "out"
+    report = reproduce(transfer, out=out, workers=1, log=lambda _: None)
+    # notices on arm4 and arm3, C bases under the arm3 notice; 3 evaluations (R3A -> R3A is the native one)
+    assert len(report.ran) == 6
+    rows = {r["row"]: r for r in check_comparison_table(out, "tiny-table3", presets=12, seeds=1)}
+    same = rows["R3A -> R3A"]  # the native agent against itself: identical outcomes
+    assert float(same["only_first_mean"]) == float(same["only_second_mean"]) == 0
+
+    rewards = write(
+        tmp_path,
+        'target = "tiny-table4"\nkind = "rewards"\ntask = "double-catcher"\n'
+        'notice_robots = ["arm3", "arm3"]\nnotice_bases = ["A", "A"]\n'
+        + one_seed
+        + '[[rows]]\nname = "(3,3) baseline"\nrobots = ["arm3", "arm3"]\nbases = "baseline"\n'
+        + '[[rows]]\nname = "(3,3) A/A"\nrobots = ["arm3", "arm3"]\nbases = ["A", "A"]\n',
+        "t4.toml",
+    )
+    reproduce(rewards, out=out, workers=1, log=lambda _: None)
+    table = read_csv(out / "tiny-table4.csv")
+    assert [r["row"] for r in table] == ["(3,3) baseline", "(3,3) A/A"]
+    for r in table:
+        assert float(r["max_reward_mean"]) >= float(r["mean_reward_mean"]) >= 0
+        assert 0 <= float(r["success_rate_mean"]) <= 1
+    assert "max reward" in (out / "tiny-table4.md").read_text()
+
+
+@pytest.mark.slow
+def test_figure_png_is_written(tmp_path):
+    text = (
+        'target = "tiny-fig5"\nkind = "curves"\ntask = "catcher"\ntitle = "learning curves"\n'
+        + TINY_BUDGET.replace("seeds = [0, 1, 2]", "seeds = [0, 1]").replace("256", "512")
+        + '[[rows]]\nname = "R3A"\nrobots = ["arm3"]\nbases = ["A"]\n'
+        + '[[rows]]\nname = "R3"\nrobots = ["arm3"]\nbases = "baseline"\n'
+    )
+    out = tmp_path / "out"
+    report = reproduce(write(tmp_path, text), out=out, workers=1, log=lambda _: None)
+    assert len(report.ran) == 4  # training runs only: a curve needs no evaluation
+    png = out / "tiny-fig5.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000
+    curves = read_csv(out / "tiny-fig5.csv")
+    assert {r["curve"] for r in curves} == {"R3A", "R3"}
+    for r in curves:
+        assert float(r["min"]) <= float(r["mean"]) <= float(r["max"]) and r["seeds"] == "2"
+
+
+@pytest.mark.slow
+def test_table_on_a_real_local_ray_instance(tmp_path):
+    ray = pytest.importorskip("ray")
+    context = ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        out = tmp_path / "out"
+        report = reproduce(write(tmp_path, TABLE), out=out, ray_address=context.address_info["address"])
+        assert len(report.ran) == 13
+        check_comparison_table(out, "tiny-table1", presets=12, seeds=3)
+        again = reproduce(write(tmp_path, TABLE), out=out, ray_address=context.address_info["address"])
+        assert again.ran == [] and len(again.skipped) == 13
+        path = str(tmp_path / "target.toml")
+        assert main(["reproduce", path, "--out", str(out), "--ray", context.address_info["address"]]) == 0
+    finally:
+        ray.shutdown()
