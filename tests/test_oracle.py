@@ -31,9 +31,41 @@ def test_oracle_clearly_beats_zero_policy() -> None:
     presets = np.arange(128)
     oracle = evaluate(CATCHER_ID, CatcherOracle("arm3"), presets, robot="arm3")
     zero = evaluate(CATCHER_ID, ZeroPolicy(), presets, robot="arm3")
-    assert oracle.success_rate >= 0.5
+    # Measured (presets version 2): 116 / 128 successes, mean return 398.
+    assert oracle.success_rate >= 0.8
     assert zero.success_rate < 0.05
     assert oracle.returns.mean() > 5 * max(zero.returns.mean(), 1.0)
+
+
+def test_oracle_catches_with_a_long_arm() -> None:
+    """The long chain (weakest tracking) on a few presets: measured 30 / 32 successes."""
+    oracle = evaluate(CATCHER_ID, CatcherOracle("arm6"), 32, num_envs=32, robot="arm6")
+    assert oracle.success_rate >= 0.8, oracle.summary()
+
+
+@pytest.mark.parametrize("robot", ["arm4", "arm6"])
+def test_null_space_motion_keeps_the_bar_still(robot: str) -> None:
+    """The holding posture pull moves the joints without moving the bar (to first order)."""
+    from unn.control.oracle import _null_project
+    from unn.robots.kinematics import bar_jacobian
+
+    oracle = CatcherOracle(robot)
+    rng = np.random.default_rng(1)
+    q = rng.uniform(-1.0, 1.0, (16, oracle.n)) + np.r_[np.pi / 2, np.zeros(oracle.n - 1)]
+    v = _null_project(bar_jacobian(oracle.arm, q), rng.normal(size=(16, oracle.n)))
+    assert np.abs(np.einsum("bij,bj->bi", bar_jacobian(oracle.arm, q), v)).max() < 1e-3
+    assert np.linalg.norm(v, axis=-1).min() > 1e-3  # a redundant arm has a null space
+
+
+def test_commands_are_ramped() -> None:
+    """From rest, no joint command jumps by more than the command ramp allows in one step."""
+    oracle = CatcherOracle("arm6")
+    obs = {
+        "robot": np.r_[np.pi / 2 + 0.8, -0.9, 0.5, -0.5, 0.5, 0.3, np.zeros(6)][None].astype(np.float32),
+        "task": np.array([[0.3, 2.4, 0.2, -0.3, 0.0]], np.float32),
+    }
+    step = oracle.act(obs) * oracle.arm.max_joint_speed
+    assert np.abs(step).max() <= oracle.joint_accel * 0.02 + 1e-6
 
 
 def test_oracle_table_rows() -> None:
@@ -47,7 +79,11 @@ def test_oracle_table_rows() -> None:
 @pytest.mark.slow
 @pytest.mark.parametrize("robot", ["arm3", "arm4", "arm5", "arm6"])
 def test_feasibility_figures(robot: str) -> None:
-    """On all 2000 presets the oracle mostly succeeds; doing nothing or acting at random almost never."""
+    """On all 2000 presets the oracle mostly succeeds; doing nothing or acting at random almost never.
+
+    Measured (presets version 2), oracle successes of 2000: arm3 1841, arm4 1812, arm5 1673,
+    arm6 1643; ZeroPolicy and RandomPolicy 0 on every arm.
+    """
     oracle = evaluate(CATCHER_ID, CatcherOracle(robot), robot=robot)
     zero = evaluate(CATCHER_ID, ZeroPolicy(), robot=robot)
     random = evaluate(CATCHER_ID, RandomPolicy(seed=0), robot=robot)

@@ -220,16 +220,22 @@ def cmd_demo(args: argparse.Namespace, console: Console) -> int:
 
 
 def cmd_reproduce(args: argparse.Namespace, console: Console) -> int:
+    import shlex
+
+    from rich.markup import escape
+
     from unn.experiments.reproduce import JobFailed, reproduce
 
-    command = " ".join(["unn", *sys.argv[1:]]) if sys.argv[1:2] == ["reproduce"] else None
+    # The exact command line for the provenance file (None when called as a function: rebuilt there).
+    command = shlex.join(["unn", *sys.argv[1:]]) if sys.argv[1:2] == ["reproduce"] else None
+
     def log(message: str) -> None:
-        console.print(message, markup=False, highlight=False)  # job labels and errors hold brackets
+        console.print(message, markup=False, highlight=False, soft_wrap=True)  # labels hold brackets
 
     try:
         reproduce(args.target, args.preset, args.out, args.workers, args.ray, command, args.experiments, log)
     except JobFailed as e:
-        console.print("[red]error:[/red]", str(e), markup=True)
+        console.print(f"[red]error:[/red] {escape(str(e))}")
         return 1
     return 0
 
@@ -303,7 +309,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", choices=("quick", "full"), default="quick", help="budgets: quick (minutes) or full")
     p.add_argument("--out", help="output folder (default results/<preset>); finished jobs there are skipped")
     p.add_argument("--workers", type=_positive, default=2, help="local worker processes (1: run in this process)")
-    p.add_argument("--ray", metavar="ADDRESS", help="run the jobs as tasks on the Ray cluster at ADDRESS ('auto')")
+    p.add_argument("--ray", metavar="ADDRESS", help="run the jobs as Ray tasks: cluster ADDRESS, 'auto', or 'local'")
     p.add_argument("--experiments", help="folder of the target .toml files (default ./experiments)")
     p.set_defaults(func=cmd_reproduce)
     return parser
