@@ -12,13 +12,13 @@ import sys
 from pathlib import Path
 
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
 from unn.envs import CATCHER_ID, DOUBLE_CATCHER_ID
 from unn.envs.presets import CATCHER_PRESETS
 from unn.evaluation import EvalResult, RandomPolicy, ZeroPolicy, compare, evaluate, record_episode
 from unn.robots.spec import PRESET_NAMES, resolve_arm
+from unn.ui import progress_bar
 
 TASKS = {"catcher": CATCHER_ID, "double-catcher": DOUBLE_CATCHER_ID}
 POLICIES = ("oracle", "zero", "random")
@@ -48,18 +48,6 @@ def env_kwargs(task: str, robots: list) -> dict:
     if len(robots) != 2:
         raise ValueError(f"the double-catcher takes two robots, got {robots}")
     return {"robots": tuple(resolve_arm(r) for r in robots)}
-
-
-def progress_bar(console: Console) -> Progress:
-    return Progress(
-        TextColumn("{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        TimeRemainingColumn(),
-        console=console,
-        transient=True,
-    )
 
 
 def run_evaluation(console: Console, label: str, env_id: str, policy, presets: int, **kwargs) -> EvalResult:

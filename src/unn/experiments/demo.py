@@ -24,6 +24,7 @@ from unn.evaluation import EvalResult, compare, evaluate, record_episode
 from unn.experiments.artifacts import load_policy, transfer_policy
 from unn.experiments.train import TrainConfig, train
 from unn.robots.spec import preset_arm
+from unn.ui import progress_bar
 
 
 @dataclass(frozen=True)
@@ -44,7 +45,9 @@ def _train(config: TrainConfig, run_dir: Path, console: Console) -> None:
         f"  training {config.agent} {list(config.robots)} {list(config.bases)} "
         f"({config.total_steps} steps) -> {run_dir}"
     )
-    result = train(config, run_dir, resume=resume)
+    with progress_bar(console) as bar:
+        job = bar.add_task("    training", total=config.total_steps)
+        result = train(config, run_dir, resume=resume, progress=lambda s, t: bar.update(job, completed=s, total=t))
     console.print(f"    {result.global_step} steps in {result.seconds:.0f} s")
 
 
@@ -79,7 +82,10 @@ def run_demo(demo: DemoConfig, console: Console) -> dict:
     results: dict[str, EvalResult] = {}
 
     def run(name: str, policy, robot: str) -> None:
-        results[name] = evaluate(CATCHER_ID, policy, demo.presets, robot=preset_arm(robot))
+        with progress_bar(console) as bar:
+            job = bar.add_task(f"  evaluating {name}", total=demo.presets)
+            progress = lambda done: bar.update(job, completed=done)  # noqa: E731
+            results[name] = evaluate(CATCHER_ID, policy, demo.presets, progress=progress, robot=preset_arm(robot))
         s = results[name].summary()
         console.print(
             f"  {name:28s} {s['successes']:5d} successes ({s['success_rate']:.1%}), mean return {s['mean_return']:.1f}"
