@@ -65,7 +65,7 @@ def test_truncation_bootstraps_and_termination_does_not():
     config = PPOConfig(num_steps=5, scale_rewards=False)
     ppo = PPO(agent, env, config, total_steps=20, seed=0)
     batch, _ = ppo.collect()
-    # The ball starts 1.8 m up: no contact (reward 0) and no fall within 5 steps; step 5 is the time limit.
+    # The ball starts 2.2 m up or higher: no contact (reward 0) and no fall within 5 steps; step 5 is the time limit.
     assert batch.dones[:4].sum() == 0 and batch.dones[4].tolist() == [1.0] * 4
     assert torch.allclose(batch.rewards[:4], torch.zeros(4, 4))
     assert torch.allclose(batch.rewards[4], torch.full((4,), 0.99 * 7.0))
