@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+import unn.bases.analytical as base_module
 from unn.bases.analytical import AnalyticalInputBase, AnalyticalOutputBase
 from unn.bases.files import BASE_TYPES, load_bases, make_bases, save_bases
 from unn.bases.interface import FEATURES, INSTRUCTION_SCALE
@@ -89,11 +90,17 @@ def test_analytical_output_base_produces_the_instructed_twist(preset, rng):
     action = AnalyticalOutputBase(preset, damping=1e-3).joint_actions(instruction, obs)
     produced = np.einsum("bij,bj->bi", bar_jacobian(preset, q), action * preset.max_joint_speed)
     np.testing.assert_allclose(produced, wanted, atol=1e-4)
-    # With the default damping (0.05) the error is at most damping^2 / sigma_min^2 = 11% of the twist.
-    action = AnalyticalOutputBase(preset).joint_actions(instruction, obs)
+    # With the default damping, the twist's component along the Jacobian's singular direction i is
+    # produced up to a factor sigma_i^2 / (sigma_i^2 + damping^2): the relative error is at most
+    # damping^2 / (sigma_min^2 + damping^2).
+    base = AnalyticalOutputBase(preset)
+    action = base.joint_actions(instruction, obs)
     produced = np.einsum("bij,bj->bi", bar_jacobian(preset, q), action * preset.max_joint_speed)
     error = np.linalg.norm(produced - wanted, axis=-1) / np.linalg.norm(wanted, axis=-1)
-    assert error.max() < 0.12
+    sigma_min = np.linalg.svd(bar_jacobian(preset, q), compute_uv=False)[:, -1]
+    bound = base.damping**2 / (sigma_min**2 + base.damping**2)
+    assert (error <= bound + 1e-9).all()
+    assert error.mean() > 0.01  # and the damping is really there
 
 
 def test_analytical_output_base_stays_within_the_action_range(preset, rng):
@@ -102,7 +109,13 @@ def test_analytical_output_base_stays_within_the_action_range(preset, rng):
     assert actions.shape == (1000, preset.n_joints)
     assert np.isfinite(actions).all()
     assert np.abs(actions).max() <= 1.0 + 1e-9
-    # Large instructions saturate: the fastest joint runs at full speed (unless joint limits block it).
+    # Every command stays within one control step of acceleration of the measured joint speeds.
+    n, step = preset.n_joints, base_module.MAX_JOINT_ACCELERATION * base_module.CONTROL_DT
+    assert np.abs(actions * preset.max_joint_speed - obs[:, n:]).max() <= step + 1e-9
+    # Without that limit (and nearly undamped), large instructions saturate: the speed limit
+    # scales the command so that the fastest joint runs at full speed (unless limits block it).
+    free = AnalyticalOutputBase(preset, damping=1e-3, max_acceleration=np.inf)
+    actions = free.joint_actions(rng.uniform(-5.0, 5.0, (1000, 3)), obs)
     assert np.median(np.abs(actions).max(axis=-1)) > 0.99
 
 

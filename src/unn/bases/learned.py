@@ -21,7 +21,13 @@ import numpy as np
 import torch
 from torch import nn
 
-from unn.bases.analytical import AnalyticalInputBase, AnalyticalOutputBase
+from unn.bases.analytical import (
+    IK_DAMPING,
+    MAX_JOINT_ACCELERATION,
+    AnalyticalInputBase,
+    AnalyticalOutputBase,
+    limit_acceleration,
+)
 from unn.bases.interface import FEATURES, INSTRUCTION, INSTRUCTION_SCALE, split_robot_obs
 from unn.policy.networks import layer, mlp
 from unn.policy.normalization import RunningNorm
@@ -121,12 +127,14 @@ class LearnedOutputBase(_ArmNet):
 
     @torch.no_grad()
     def joint_actions(self, instruction: np.ndarray, robot_obs: np.ndarray) -> np.ndarray:
-        split_robot_obs(robot_obs, self.arm.n_joints)
+        _, qdot_now = split_robot_obs(robot_obs, self.arm.n_joints)
         out = self.forward(
             torch.as_tensor(np.clip(instruction, -1, 1), dtype=torch.float32),
             torch.as_tensor(robot_obs, dtype=torch.float32),
         )
-        return out.numpy().astype(np.float64)
+        speed = self.arm.max_joint_speed
+        qdot = out.numpy().astype(np.float64) * speed
+        return limit_acceleration(self.arm, qdot, qdot_now, MAX_JOINT_ACCELERATION) / speed
 
     def fit(self, samples: int = 200_000, steps: int = 4000, seed: int = 0) -> dict[str, float]:
         """Fit to damped-least-squares IK; returns (and keeps) the held-out RMSE per joint action."""
@@ -134,11 +142,12 @@ class LearnedOutputBase(_ArmNet):
         scale = np.asarray(INSTRUCTION_SCALE)
 
         def unlimited(u: np.ndarray, x: np.ndarray) -> np.ndarray:
-            return inverse_kinematics(arm, x[:, :n], u * scale, limit_speed=False) / arm.max_joint_speed
+            return inverse_kinematics(arm, x[:, :n], u * scale, IK_DAMPING, limit_speed=False) / arm.max_joint_speed
 
         _fit(self.raw, unlimited, lambda z: (z[:, :3], z[:, 3 : 3 + n]), samples, steps, seed, self, True)
         names = tuple(f"qdot_{j}" for j in range(n))
-        teacher = AnalyticalOutputBase(arm)
+        # Measured against IK before the acceleration limit (which needs the current joint speeds).
+        teacher = AnalyticalOutputBase(arm, max_acceleration=np.inf)
         self.fit_error = _held_out_error(
             self.forward, teacher.joint_actions, _split_instruction, seed, names, arm, True
         )

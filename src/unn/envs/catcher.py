@@ -204,8 +204,9 @@ class CatcherEnv(TaskEnv):
 
     ## Starting state
 
-    A random arm configuration (link 1 between 0.5 and pi - 0.5 rad, other joints within
-    +-1.0 rad) and a ball at x in [-0.35, 0.35], y in [2.2, 2.6] with vx, vy in [-0.5, 0.5] m/s.
+    A random arm configuration (link 1 between 0.5 and pi - 0.5 rad, each of the n - 1 other
+    joints within +-2 / (n - 1) rad, so every arm bends by up to 2 rad in all) and a ball at
+    x in [-0.35, 0.35], y in [2.2, 2.6] with vx, vy in [-0.5, 0.5] m/s.
     `reset(options={"preset": i})`, `0 <= i < 2000`, starts evaluation preset `i` instead.
 
     ## Episode end
@@ -223,8 +224,8 @@ class CatcherEnv(TaskEnv):
 
     ## Version history
 
-    * v0: first version (physics dt 5 ms, 4 substeps per 20 ms step; presets version 2: ball
-      from 2.2-2.6 m, narrower arm starts).
+    * v0: first version (physics dt 5 ms, 4 substeps per 20 ms step; presets version 3: ball
+      from 2.2-2.6 m, arm starts sharing a 2 rad total bend).
     """
 
     def __init__(

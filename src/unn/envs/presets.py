@@ -12,7 +12,7 @@ import numpy as np
 
 from unn.robots.spec import ArmSpec
 
-PRESET_VERSION = 2
+PRESET_VERSION = 3
 CATCHER_PRESETS = 2000
 DOUBLE_CATCHER_PRESETS = 1500
 
@@ -46,13 +46,17 @@ def draw_ball(rng: np.random.Generator, count: int | None = None) -> np.ndarray:
 
 
 def draw_arm_start(arm: ArmSpec, rng: np.random.Generator, count: int | None = None) -> np.ndarray:
-    """Random start configurations: link 1 well above the ground, the others bent up to 1.0 rad.
+    """Random start configurations: link 1 well above the ground, the others bent so that the
+    whole arm bends by up to 2 rad: each of the n - 1 other joints within 2 / (n - 1) rad.
 
+    Sharing the total bend (rather than a per-joint range) gives every arm the same spread of
+    start bar orientations; a per-joint range would start a 6-joint arm's bar upside down.
     Shape ``(n,)``, or ``(count, n)`` when ``count`` is given.
     """
     n = arm.n_joints
-    low = np.array([0.5] + [-1.0] * (n - 1))
-    high = np.array([np.pi - 0.5] + [1.0] * (n - 1))
+    bend = 2.0 / max(n - 1, 1)
+    low = np.array([0.5] + [-bend] * (n - 1))
+    high = np.array([np.pi - 0.5] + [bend] * (n - 1))
     q = rng.uniform(low, high, None if count is None else (count, n))
     # Shrink into the arm's own limits, keeping a margin of 5 % of each range.
     margin = 0.05 * (np.asarray(arm.joint_upper) - np.asarray(arm.joint_lower))
