@@ -1,7 +1,7 @@
 """The main job: a notice learned once on arm3, then carried to other arms.
 
 1. train a notice on arm3 through analytical (A) bases, and the plain-PPO baseline beside it;
-2. evaluate both and the scripted oracle on the presets, episode by episode;
+2. evaluate both and the scripted oracle (the ceiling) on arm3's presets, episode by episode;
 3. transfer the notice zero-shot to arm5 and arm6 through their own A bases;
 4. retrieve C bases for arm5 by RL under the frozen notice, briefly;
 5. print the tables, write ``summary.md`` and a GIF of the notice on arm6.
@@ -95,24 +95,19 @@ def run_demo(demo: DemoConfig, console: Console) -> dict:
     run("baseline R3", load_policy(runs["baseline"][1])[0], "arm3")
     run("notice R3A", load_policy(runs["notice"][1])[0], "arm3")
     for robot in ("arm5", "arm6"):
-        run(f"oracle {robot}", CatcherOracle(robot), robot)
         run(f"notice R3A -> {robot} A", transfer_policy(notice_file, "catcher", [preset_arm(robot)], ["A"]), robot)
     run("notice R3A -> arm5 C", load_policy(out / "bases_arm5_C")[0], "arm5")
 
     table = Table(title=f"catcher, {demo.presets} presets: successes (ball held > 450 of 500 steps)")
-    for column in ("agent", "successes", "rate", "mean return", "vs oracle on same arm"):
+    for column in ("agent", "arm", "successes", "rate", "mean return", "vs notice on arm3"):
         table.add_column(column, justify="right")
     summary = {}
+    reference = results["notice R3A"].success.sum()
     for name, result in results.items():
         s = result.summary()
-        oracle = results[f"oracle {name.split()[-2] if '->' in name else 'arm3'}"].success.sum()
-        table.add_row(
-            name,
-            str(s["successes"]),
-            f"{s['success_rate']:.1%}",
-            f"{s['mean_return']:.1f}",
-            f"{s['successes'] / max(oracle, 1):.0%}",
-        )
+        arm = name.split()[-2] if "->" in name else "arm3"
+        ratio = f"{s['successes'] / max(reference, 1):.0%}"
+        table.add_row(name, arm, str(s["successes"]), f"{s['success_rate']:.1%}", f"{s['mean_return']:.1f}", ratio)
         summary[name] = s
     console.print(table)
     c = compare(results["baseline R3"], results["notice R3A"])
