@@ -168,9 +168,21 @@ def test_oracle_beats_zero_policy():
     robots = ("arm3", "arm4")
     oracle = evaluate(ENV_ID, DoubleCatcherOracle(robots), presets=64, num_envs=64, robots=robots)
     zero = evaluate(ENV_ID, ZeroPolicy(), presets=64, num_envs=64, robots=robots)
+    # Measured on these 64 presets: oracle 60/64 (0.94, mean return 8259), zero 0/64 (mean
+    # return 62); on all 1500, oracle 0.884 and zero 0.
     assert zero.success_rate <= 0.05
-    assert oracle.success_rate >= 0.35
-    assert oracle.returns.mean() > 20 * max(zero.returns.mean(), 1.0)
+    assert oracle.success_rate >= 0.8
+    assert oracle.returns.mean() > 50 * max(zero.returns.mean(), 1.0)
+
+
+def test_oracle_is_batch_independent():
+    """The oracle's choices do not depend on the other sub-envs of its batch."""
+    robots = ("arm3", "arm3")
+    presets = [3, 11, 7]
+    batched = evaluate(ENV_ID, DoubleCatcherOracle(robots), presets=presets, num_envs=3, robots=robots)
+    single = evaluate(ENV_ID, DoubleCatcherOracle(robots), presets=presets, num_envs=1, robots=robots)
+    np.testing.assert_array_equal(batched.success, single.success)
+    np.testing.assert_allclose(batched.returns, single.returns)
 
 
 @pytest.mark.slow
@@ -178,4 +190,5 @@ def test_oracle_succeeds_on_most_presets():
     robots = ("arm3", "arm3")
     result = evaluate(ENV_ID, DoubleCatcherOracle(robots), robots=robots)
     assert result.presets.size == P.DOUBLE_CATCHER_PRESETS
-    assert result.success_rate > 0.5
+    # Measured: 1207 / 1500 = 0.805 (and 0.884 for arm3 + arm4); a small margin below it.
+    assert result.success_rate > 0.78
