@@ -21,7 +21,8 @@ from unn.cli import main
 from unn.evaluation import evaluate
 from unn.experiments.artifacts import load_policy, transfer_policy
 from unn.experiments.train import TrainConfig, train
-from unn.policy.notice import Notice, read_torch_file
+from unn.files import read_torch_file
+from unn.policy.notice import Notice
 from unn.robots import preset_arm
 
 TINY = ["--num-envs", "16", "--rollout", "32"]

@@ -8,7 +8,7 @@ from pathlib import Path
 from unn.bases.analytical import AnalyticalInputBase, AnalyticalOutputBase
 from unn.bases.interface import InputBase, OutputBase
 from unn.bases.learned import LearnedInputBase, LearnedOutputBase, RLOutputBase
-from unn.policy.notice import atomic_torch_save, read_torch_file
+from unn.files import atomic_torch_save, read_torch_file
 from unn.robots.spec import ArmSpec, arm_from_dict
 
 BASE_FORMAT = "unn-bases/1"

@@ -2,8 +2,7 @@
 
 from __future__ import annotations
 
-import os
-import tempfile
+import io
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -12,6 +11,7 @@ import numpy as np
 from PIL import Image, ImageDraw
 
 from unn.envs.physics import BAR_LENGTH, BAR_RADIUS, LINK_RADIUS
+from unn.files import atomic_write
 from unn.robots.kinematics import BAR_ANGLE_OFFSET, joint_positions
 from unn.robots.spec import ArmSpec
 
@@ -97,12 +97,7 @@ def write_gif(frames: Sequence[np.ndarray], path: str | Path, fps: int = 25) -> 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     images = [Image.fromarray(f) for f in frames]
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".gif.tmp")
-    os.close(fd)
-    try:
-        images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], duration=round(1000 / fps), loop=0)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    buffer = io.BytesIO()
+    images[0].save(buffer, format="GIF", save_all=True, append_images=images[1:], duration=round(1000 / fps), loop=0)
+    atomic_write(path, buffer.getvalue())
     return path

@@ -11,8 +11,9 @@ import numpy as np
 from unn.bases.files import load_bases, make_bases
 from unn.evaluation import Policy
 from unn.experiments.train import TASK_IDS, TrainConfig, signature_for
+from unn.files import read_torch_file
 from unn.policy.agents import BaselineAgent, ModularPolicy
-from unn.policy.notice import Notice, read_torch_file
+from unn.policy.notice import Notice
 from unn.robots.spec import ArmSpec, resolve_arm
 
 

@@ -56,7 +56,7 @@ def write_figure(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from unn.experiments.reproduce import atomic_write
+    from unn.files import atomic_write
 
     target, budget = plan.target, plan.budget
     out.mkdir(parents=True, exist_ok=True)

@@ -93,6 +93,7 @@ from unn.algorithm.ppo import PPOConfig
 from unn.bases.files import check_base_type
 from unn.evaluation import EvalResult, compare
 from unn.experiments.train import TASK_IDS, TrainConfig
+from unn.files import atomic_write
 from unn.robots.spec import resolve_arm
 
 TARGETS = ("table1", "table2", "table3", "table4", "fig5", "fig6", "fig8")
@@ -640,15 +641,6 @@ def _run_evaluation(kind: str, spec: dict[str, Any], folder: Path, root: Path) -
 def load_eval(jobs_root: Path, job: Job) -> EvalResult:
     with np.load(jobs_root / job.folder / "eval.npz") as data:
         return EvalResult(data["presets"], data["returns"], data["held"], data["success"], data["steps"])
-
-
-def atomic_write(path: Path, content: str | bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    if isinstance(content, bytes):
-        tmp.write_bytes(content)
-    else:
-        tmp.write_text(content)
-    tmp.replace(path)
 
 
 # ---------------------------------------------------------------------- running the graph

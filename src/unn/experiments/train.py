@@ -30,8 +30,9 @@ from unn.algorithm.ppo import PPO, PPOConfig
 from unn.bases.files import check_base_type, load_bases, make_bases, save_bases
 from unn.envs import CATCHER_ID, DOUBLE_CATCHER_ID
 from unn.evaluation import evaluate
+from unn.files import atomic_torch_save, atomic_write, read_torch_file
 from unn.policy.agents import Agent, BaseAgent, BaselineAgent, NoticeAgent
-from unn.policy.notice import Notice, NoticeSignature, atomic_torch_save, read_torch_file
+from unn.policy.notice import Notice, NoticeSignature
 from unn.robots.spec import resolve_arm
 
 TASK_IDS = {"catcher": CATCHER_ID, "double-catcher": DOUBLE_CATCHER_ID}
@@ -165,7 +166,7 @@ def train(config: TrainConfig, run_dir: str | Path, resume: bool = False, progre
             if saved != json.loads(json.dumps(config.to_dict())):
                 raise ValueError(f"{run_dir} holds a run with another config; resume with the same arguments")
     run_dir.mkdir(parents=True, exist_ok=True)
-    _atomic_write_text(config_path, json.dumps(config.to_dict(), indent=2))
+    atomic_write(config_path, json.dumps(config.to_dict(), indent=2))
 
     torch.set_num_threads(1)
     torch.manual_seed(config.seed)
@@ -211,7 +212,7 @@ def train(config: TrainConfig, run_dir: str | Path, resume: bool = False, progre
         result = evaluate(config.env_id, agent, config.eval_presets, num_envs=config.num_envs, **config.env_kwargs())
         summary = {**result.summary(), "train_seconds": seconds, "train_steps": ppo.global_step}
         np.savez(run_dir / "eval_presets.npz", presets=result.presets, returns=result.returns, success=result.success)
-        _atomic_write_text(run_dir / "eval.json", json.dumps(summary, indent=2))
+        atomic_write(run_dir / "eval.json", json.dumps(summary, indent=2))
     return TrainResult(run_dir, ppo.global_step, seconds, summary, metrics.rows)
 
 
@@ -254,14 +255,8 @@ class MetricsLog:
                 if key != "step":
                     self.writer.add_scalar(key, value, int(row["step"]))
         lines = [",".join(row.keys())] + [",".join(repr(float(r.get(k, float("nan")))) for k in row) for r in self.rows]
-        _atomic_write_text(self.path, "\n".join(lines) + "\n")
+        atomic_write(self.path, "\n".join(lines) + "\n")
 
     def close(self) -> None:
         if self.writer is not None:
             self.writer.close()
-
-
-def _atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    tmp.replace(path)

@@ -8,9 +8,6 @@ differs fails with a message naming the difference.
 
 from __future__ import annotations
 
-import io
-import os
-import tempfile
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
@@ -18,6 +15,7 @@ import torch
 from torch import nn
 
 from unn.bases.interface import FEATURES, INSTRUCTION, INSTRUCTION_SCALE
+from unn.files import atomic_torch_save, read_torch_file
 from unn.policy.networks import mlp
 from unn.policy.normalization import RunningNorm
 
@@ -105,36 +103,3 @@ class Notice(nn.Module):
             if diff:
                 raise ValueError(f"notice {path} does not fit this task/robot: " + "; ".join(diff))
         return notice
-
-
-def atomic_torch_save(payload: object, path: str | Path) -> Path:
-    """``torch.save`` to a temp file in the same folder, then rename: never a half-written file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    buffer = io.BytesIO()
-    torch.save(payload, buffer)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(buffer.getvalue())
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
-
-
-def read_torch_file(path: str | Path, what: str) -> dict:
-    """Load a file written by `atomic_torch_save`, turning any corruption into a clear ValueError."""
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"{what} file {path} does not exist")
-    try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # torch raises many kinds for truncated or foreign files
-        raise ValueError(f"{path} is not a readable {what} file (truncated or corrupt?): {type(e).__name__}") from None
-    if not isinstance(payload, dict):
-        raise ValueError(f"{path} is not a {what} file")
-    return payload
