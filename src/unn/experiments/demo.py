@@ -4,7 +4,7 @@
 2. evaluate both and the scripted oracle (the ceiling) on arm3's presets, episode by episode;
 3. transfer the notice zero-shot to arm5 and arm6 through their own A bases;
 4. retrieve C bases for arm5 by RL under the frozen notice, briefly;
-5. print the tables, write ``summary.md`` and a GIF of the notice on arm6.
+5. print the tables, write ``summary.json`` and a GIF of the notice on arm5 through its C bases.
 
 Finished steps are skipped when the demo is run again in the same folder.
 """
@@ -118,12 +118,10 @@ def run_demo(demo: DemoConfig, console: Console) -> dict:
     console.print(layout)
     summary["table1_arm3"] = c
 
-    gif = record_episode(
-        CATCHER_ID,
-        transfer_policy(notice_file, "catcher", [preset_arm("arm6")], ["A"]),
-        out / "notice_arm3_on_arm6.gif",
-        robot=preset_arm("arm6"),
+    c_policy = load_policy(out / "bases_arm5_C")[0]
+    gif = record_episode(CATCHER_ID, c_policy, out / "notice_arm3_on_arm5_C.gif", preset=3, robot=preset_arm("arm5"))
+    console.print(
+        f"wrote {gif['path']} (notice trained on arm3, on arm5 through C bases, preset 3, held {gif['held']} steps)"
     )
-    console.print(f"wrote {gif['path']} (notice trained on arm3, run on arm6, preset 0, held {gif['held']} steps)")
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
