@@ -25,11 +25,9 @@ from unn.robots import preset_arm
 
 def trained(out: Path, name: str, config: TrainConfig) -> tuple[Path, float]:
     run_dir = out / name
-    timing = run_dir / "train_seconds.json"
-    if not timing.exists():
-        result = train(config, run_dir, resume=run_dir.exists())
-        timing.write_text(json.dumps({"seconds": result.seconds, "steps": result.global_step}))
-    return run_dir, json.loads(timing.read_text())["seconds"]
+    if not (run_dir / "train.json").exists():  # written when a run completes
+        train(config, run_dir, resume=run_dir.exists())
+    return run_dir, json.loads((run_dir / "train.json").read_text())["seconds"]
 
 
 def main() -> None:

@@ -281,3 +281,20 @@ def test_console_script_help_and_usage_error():
     done = subprocess.run([unn, "train", "--steps"], capture_output=True, text=True, timeout=60)
     assert done.returncode == 2
     assert "expected one argument" in done.stderr and "Traceback" not in done.stderr
+
+
+def test_demo_end_to_end_on_a_tiny_budget(tmp_path):
+    out = tmp_path / "demo"
+    code, text = run_cli(["demo", "--out", out, "--steps", 8192, "--presets", 16])
+    assert code == 0
+    summary = json.loads((out / "summary.json").read_text())
+    names = {"oracle arm3", "baseline R3", "notice R3A", "notice R3A -> arm5 A", "notice R3A -> arm6 A"}
+    assert names | {"notice R3A -> arm5 C", "table1_arm3"} == set(summary)
+    assert all(summary[name]["episodes"] == 16 for name in names)
+    assert sum(summary["table1_arm3"].values()) == 16
+    assert summary["oracle arm3"]["successes"] >= 12  # the oracle does not need training
+    frames = Image.open(out / "notice_arm3_on_arm5_C.gif").n_frames
+    assert frames > 1
+    # A second run in the same folder skips the finished trainings.
+    code, text = run_cli(["demo", "--out", out, "--steps", 8192, "--presets", 16])
+    assert code == 0 and text.count("is done, skipped") == 3

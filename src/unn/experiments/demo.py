@@ -37,7 +37,7 @@ class DemoConfig:
 
 
 def _train(config: TrainConfig, run_dir: Path, console: Console) -> None:
-    if (run_dir / "eval.json").exists():
+    if (run_dir / "train.json").exists():
         console.print(f"  {run_dir} is done, skipped")
         return
     resume = run_dir.exists()

@@ -1,10 +1,10 @@
 """``train(config) -> TrainResult``: one training job and its run folder.
 
-A run folder holds ``config.json`` (the resolved config), ``metrics.csv`` (and TensorBoard
-events when tensorboard is installed), ``checkpoint.pt`` (written atomically every few
-iterations) and the final artifacts: ``notice.pt`` and ``bases_<k>.pt`` per robot, or
-``agent.pt`` for the baseline, plus ``eval.json``. A run killed at any moment continues from its
-last checkpoint with ``resume=True``.
+A run folder holds ``config.json`` (the resolved config), ``metrics.csv`` and TensorBoard
+events, ``checkpoint.pt`` (written atomically every few iterations) and the final artifacts:
+``notice.pt`` and ``bases_<k>.pt`` per robot, or ``agent.pt`` for the baseline, plus
+``eval.json`` and, written last, ``train.json`` (steps and wall time). A run killed at any
+moment continues from its last checkpoint with ``resume=True``.
 
 Three kinds of job (``agent``):
 
@@ -16,6 +16,7 @@ Three kinds of job (``agent``):
 from __future__ import annotations
 
 import csv
+import io
 import json
 import time
 from dataclasses import asdict, dataclass, field, fields
@@ -180,8 +181,11 @@ def train(config: TrainConfig, run_dir: str | Path, resume: bool = False, progre
     agent = build_agent(config, env, run_dir)
     ppo = PPO(agent, env, config.ppo, config.total_steps, config.seed)
     metrics = MetricsLog(run_dir)
+    seconds_before = 0.0
     if resume and checkpoint_path.exists():
-        ppo.load_state_dict(read_torch_file(checkpoint_path, "checkpoint")["ppo"])
+        checkpoint = read_torch_file(checkpoint_path, "checkpoint")
+        ppo.load_state_dict(checkpoint["ppo"])
+        seconds_before = float(checkpoint.get("seconds", 0.0))
         # The episodes that were in flight are lost; the env restarts from a seed tied to the step.
         ppo.obs, _ = env.reset(seed=config.seed + ppo.iteration)
         metrics.truncate(ppo.global_step)
@@ -199,10 +203,11 @@ def train(config: TrainConfig, run_dir: str | Path, resume: bool = False, progre
         }
         metrics.write(row)
         if ppo.iteration % config.checkpoint_every == 0 or ppo.iteration == ppo.iterations:
-            atomic_torch_save({"ppo": ppo.state_dict()}, checkpoint_path)
+            elapsed = seconds_before + time.perf_counter() - start
+            atomic_torch_save({"ppo": ppo.state_dict(), "seconds": elapsed}, checkpoint_path)
         if progress is not None:
             progress(ppo.global_step, ppo.iterations * ppo.batch_size)
-    seconds = time.perf_counter() - start
+    seconds = seconds_before + time.perf_counter() - start
     env.close()
     metrics.close()
 
@@ -211,8 +216,12 @@ def train(config: TrainConfig, run_dir: str | Path, resume: bool = False, progre
     if config.eval_presets:
         result = evaluate(config.env_id, agent, config.eval_presets, num_envs=config.num_envs, **config.env_kwargs())
         summary = {**result.summary(), "train_seconds": seconds, "train_steps": ppo.global_step}
-        np.savez(run_dir / "eval_presets.npz", presets=result.presets, returns=result.returns, success=result.success)
+        buffer = io.BytesIO()
+        np.savez(buffer, presets=result.presets, returns=result.returns, success=result.success)
+        atomic_write(run_dir / "eval_presets.npz", buffer.getvalue())
         atomic_write(run_dir / "eval.json", json.dumps(summary, indent=2))
+    # Written last: its presence says the run is complete.
+    atomic_write(run_dir / "train.json", json.dumps({"steps": ppo.global_step, "seconds": seconds}, indent=2))
     return TrainResult(run_dir, ppo.global_step, seconds, summary, metrics.rows)
 
 
