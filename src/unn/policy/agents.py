@@ -11,6 +11,8 @@ happens decides where the Gaussian sits:
 
 The critic sees the whole observation, has its own statistics and is never part of the notice.
 Every agent's `act` is its deterministic policy (the Gaussian's mean), as used in evaluation.
+The Gaussians skip torch's argument validation (``validate_args=False``): their parameters are
+finite by construction, and the checks cost about 6 % of a rollout.
 """
 
 from __future__ import annotations
@@ -102,7 +104,7 @@ class NoticeAgent(Agent):
 
     def distribution(self, x_normalized: torch.Tensor) -> Normal:
         mean = self.notice.mean(x_normalized)
-        return Normal(mean, self.notice.log_std.exp().expand_as(mean))
+        return Normal(mean, self.notice.log_std.exp().expand_as(mean), validate_args=False)
 
     def env_actions(self, sample: np.ndarray, obs: dict[str, np.ndarray]) -> np.ndarray:
         return joint_actions(self.outputs, instructions(sample, len(self.outputs)), obs)
@@ -151,7 +153,7 @@ class BaseAgent(Agent):
         segments = torch.split(x_normalized, widths, dim=-1)
         mean = torch.cat([b.mean(s) for b, s in zip(self.trained, segments, strict=True)], dim=-1)
         std = torch.cat([b.log_std for b in self.trained]).exp().expand_as(mean)
-        return Normal(mean, std)
+        return Normal(mean, std, validate_args=False)
 
     def env_actions(self, sample: np.ndarray, obs: dict[str, np.ndarray]) -> np.ndarray:
         keys = robot_keys(obs)
@@ -186,7 +188,7 @@ class BaselineAgent(Agent):
 
     def distribution(self, x_normalized: torch.Tensor) -> Normal:
         mean = self.net(x_normalized)
-        return Normal(mean, self.log_std.exp().expand_as(mean))
+        return Normal(mean, self.log_std.exp().expand_as(mean), validate_args=False)
 
     def env_actions(self, sample: np.ndarray, obs: dict[str, np.ndarray]) -> np.ndarray:
         return np.clip(sample, -1.0, 1.0).astype(np.float32)
