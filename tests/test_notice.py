@@ -179,4 +179,4 @@ def test_running_return_scale_by_hand():
     out = scale(torch.tensor([1.0, 1.0]), torch.tensor([False, False]))
     np.testing.assert_allclose(out.numpy(), expected([1.0, 1.0], [1.0, 3.43]), rtol=1e-3)
     assert out[0].item() == pytest.approx(1.0298, rel=1e-3)
-    torch.testing.assert_close(scale.returns, torch.tensor([1.0, 3.43], dtype=torch.float64))
+    np.testing.assert_allclose(scale.returns, [1.0, 3.43], rtol=0, atol=1e-12)

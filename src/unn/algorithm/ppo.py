@@ -257,8 +257,7 @@ class PPO:
         return {
             "agent": self.agent.state_dict(),
             "optimizer": self.optimizer.state_dict(),
-            "reward_returns": self.reward_scale.returns,
-            "reward_stats": self.reward_scale.stats.state_dict(),
+            "reward_scale": self.reward_scale.state_dict(),
             "generator": self.generator.get_state(),
             "torch_rng": torch.get_rng_state(),
             "iteration": self.iteration,
@@ -268,8 +267,7 @@ class PPO:
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.agent.load_state_dict(state["agent"])
         self.optimizer.load_state_dict(state["optimizer"])
-        self.reward_scale.returns = state["reward_returns"]
-        self.reward_scale.stats.load_state_dict(state["reward_stats"])
+        self.reward_scale.load_state_dict(state["reward_scale"])
         self.generator.set_state(state["generator"])
         torch.set_rng_state(state["torch_rng"])
         self.iteration = int(state["iteration"])

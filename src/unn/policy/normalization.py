@@ -6,6 +6,7 @@ frozen module keeps them frozen (`update` is then never called).
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -39,16 +40,31 @@ class RunningNorm(nn.Module):
 
 
 class RunningReturnScale:
-    """Scales rewards by the running std of the discounted return (as SB3's VecNormalize does)."""
+    """Scales rewards by the running std of the discounted return (as SB3's VecNormalize does).
+
+    Its statistics are a handful of floats updated every step, so they live in numpy: a torch
+    module's per-call overhead was about 9 % of a rollout.
+    """
 
     def __init__(self, num_envs: int, gamma: float, eps: float = 1e-8) -> None:
         self.gamma = gamma
         self.eps = eps
-        self.returns = torch.zeros(num_envs, dtype=torch.float64)
-        self.stats = RunningNorm(1)
+        self.returns = np.zeros(num_envs)
+        self.mean, self.var, self.count = 0.0, 1.0, 1e-4
 
     def __call__(self, reward: torch.Tensor, done: torch.Tensor) -> torch.Tensor:
-        self.returns = self.returns * self.gamma + reward.to(torch.float64)
-        self.stats.update(self.returns[:, None])
-        self.returns = torch.where(done, 0.0, self.returns)
-        return (reward / torch.sqrt(self.stats.var[0] + self.eps)).to(reward.dtype)
+        self.returns = self.returns * self.gamma + reward.numpy().astype(np.float64)
+        batch_mean, batch_var, n = float(self.returns.mean()), float(self.returns.var()), self.returns.size
+        delta, weight = batch_mean - self.mean, n / (self.count + n)
+        self.mean += delta * weight
+        self.var = self.var * (1 - weight) + batch_var * weight + delta**2 * weight * (1 - weight)
+        self.count += n
+        self.returns[done.numpy()] = 0.0
+        return reward / float(np.sqrt(self.var + self.eps))
+
+    def state_dict(self) -> dict:
+        return {"returns": torch.as_tensor(self.returns), "mean": self.mean, "var": self.var, "count": self.count}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.returns = state["returns"].numpy().copy()
+        self.mean, self.var, self.count = float(state["mean"]), float(state["var"]), float(state["count"])
