@@ -85,10 +85,7 @@ class NoticeAgent(Agent):
 
     def __init__(self, notice: Notice, inputs: list[InputBase], outputs: list[OutputBase], n_obs: int) -> None:
         super().__init__()
-        if not (len(inputs) == len(outputs) == notice.signature.n_robots):
-            raise ValueError(
-                f"the notice drives {notice.signature.n_robots} robot(s): give one input and output base each"
-            )
+        check_bases(notice, inputs, outputs)
         self.notice = notice
         self.inputs = inputs
         self.outputs = outputs
@@ -115,6 +112,7 @@ class BaseAgent(Agent):
 
     def __init__(self, notice: Notice, inputs: list[InputBase], outputs: list[OutputBase], n_obs: int) -> None:
         super().__init__()
+        check_bases(notice, inputs, outputs)
         self.notice = notice.requires_grad_(False)
         self.inputs = inputs
         self.outputs = outputs
@@ -194,6 +192,15 @@ class BaselineAgent(Agent):
         return np.clip(sample, -1.0, 1.0).astype(np.float32)
 
 
+def check_bases(notice: Notice, inputs: list[InputBase], outputs: list[OutputBase]) -> None:
+    """A notice drives ``n_robots`` robots: it needs one input and one output base for each."""
+    if not (len(inputs) == len(outputs) == notice.signature.n_robots):
+        raise ValueError(
+            f"the notice drives {notice.signature.n_robots} robot(s): give one input and output base each "
+            f"(got {len(inputs)} input and {len(outputs)} output bases)"
+        )
+
+
 def notice_inputs(inputs: list[InputBase], obs: dict[str, np.ndarray]) -> np.ndarray:
     """``s' = concat[B_in(s_i) for every robot, s_t]``."""
     features = [base.features(obs[key]) for base, key in zip(inputs, robot_keys(obs), strict=True)]
@@ -219,10 +226,7 @@ class ModularPolicy:
     """
 
     def __init__(self, notice: Notice, inputs: list[InputBase], outputs: list[OutputBase]) -> None:
-        if not (len(inputs) == len(outputs) == notice.signature.n_robots):
-            raise ValueError(
-                f"the notice drives {notice.signature.n_robots} robot(s): give one input and output base each"
-            )
+        check_bases(notice, inputs, outputs)
         self.notice = notice
         self.inputs = inputs
         self.outputs = outputs
