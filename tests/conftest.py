@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 
 import unn  # noqa: F401  (registers unn/Catcher-v0 with Gymnasium)
 from unn.robots import PRESET_NAMES, ArmSpec, preset_arm
@@ -19,3 +20,12 @@ def rng() -> np.random.Generator:
 def preset(request: pytest.FixtureRequest) -> ArmSpec:
     """Each shipped robot preset in turn (arm3 ... arm6)."""
     return preset_arm(request.param)
+
+
+@pytest.fixture(autouse=True)
+def one_torch_thread():
+    """Small networks train much faster on one thread (as the CLI and train() run them)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)

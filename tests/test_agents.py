@@ -22,14 +22,6 @@ from unn.robots import ArmSpec, preset_arm
 TASKS = {"catcher": (CATCHER_ID, ("arm3",)), "double-catcher": (DOUBLE_CATCHER_ID, ("arm3", "arm4"))}
 
 
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 def make_env(task: str, num_envs: int = 6) -> gym.vector.VectorEnv:
     env_id, robots = TASKS[task]
     kwargs = {"robot": robots[0]} if task == "catcher" else {"robots": robots}

@@ -25,15 +25,6 @@ from unn.robots.kinematics import bar_jacobian, bar_pose, bar_twist
 SCALE = np.asarray(INSTRUCTION_SCALE)
 
 
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    """Small networks fit much faster on one thread, above all on a loaded machine."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 def rmse(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.sqrt(((a - b) ** 2).mean(axis=0))
 

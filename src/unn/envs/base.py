@@ -28,6 +28,7 @@ class BatchedTask(ABC):
     action_space: gym.spaces.Box
     n_presets: int
     n_worlds: int
+    max_episode_steps: int
 
     @abstractmethod
     def reset_worlds(self, worlds: np.ndarray, presets: list[int | None], rng: np.random.Generator) -> None:
@@ -48,6 +49,31 @@ class BatchedTask(ABC):
     @abstractmethod
     def frame(self, world: int, size: int) -> np.ndarray:
         """An RGB picture of one world, ``(size, size, 3)`` uint8."""
+
+    # ------------------------------------------------------------------ shared bookkeeping
+    def init_episodes(self) -> None:
+        """Per-world episode counters: steps taken, steps held, physics blow-ups."""
+        self.steps = np.zeros(self.n_worlds, dtype=np.int64)
+        self.held = np.zeros(self.n_worlds, dtype=np.int64)
+        self.physics_error = np.zeros(self.n_worlds, dtype=bool)
+
+    def start_episodes(self, worlds: np.ndarray) -> None:
+        self.steps[worlds] = 0
+        self.held[worlds] = 0
+        self.physics_error[worlds] = False
+
+    def end_step(
+        self, reward: np.ndarray, held: np.ndarray, fallen: np.ndarray, blown_up: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Count the step; a blown-up world earns nothing and terminates, as does a fallen object;
+        the time limit truncates the rest. Returns ``(reward, terminated, truncated)``."""
+        self.steps += 1
+        self.held += held
+        self.physics_error |= blown_up
+        reward = np.where(self.physics_error, 0.0, reward)
+        terminated = fallen | self.physics_error
+        truncated = (self.steps >= self.max_episode_steps) & ~terminated
+        return reward, terminated, truncated
 
     def check_actions(self, actions: Any) -> np.ndarray:
         """Validate a batch of actions and clip it into the action space."""

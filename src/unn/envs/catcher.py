@@ -77,9 +77,7 @@ class CatcherTask(BatchedTask):
         self.action_space = gym.spaces.Box(-1.0, 1.0, (n,), np.float32)
         self.worlds = BatchedWorlds([self.arm], n_worlds, self._add_ball, self.physics)
         self.ball = n  # index of the ball among a world's bodies
-        self.steps = np.zeros(n_worlds, dtype=np.int64)
-        self.held = np.zeros(n_worlds, dtype=np.int64)
-        self.physics_error = np.zeros(n_worlds, dtype=bool)
+        self.init_episodes()
         self._update(self.worlds.read())
 
     def _add_ball(self, space: pymunk.Space, offset: tuple[float, float]) -> list[pymunk.Body]:
@@ -105,21 +103,16 @@ class CatcherTask(BatchedTask):
                 q[k], ball[k] = P.catcher_arm_start(self.arm, preset), P.catcher_ball(preset)
         self.worlds.set_arms(worlds, 0, q)
         self.worlds.set_bodies(worlds, self.ball, ball[:, :2], ball[:, 2:])
-        self.steps[worlds] = 0
-        self.held[worlds] = 0
-        self.physics_error[worlds] = False
+        self.start_episodes(worlds)
         self._update(self.worlds.read())
 
     def step(self, actions: np.ndarray):
         self.worlds.step(actions * self.arm.max_joint_speed, self.q)
         self._update(self.worlds.read())
-        self.steps += 1
-        self.held += self.contact
-        reward = self.contact * self.state[:, self.ball, Y]
-        self.physics_error |= blown_up(self.state)
-        reward = np.where(self.physics_error, 0.0, reward)
-        terminated = (self.state[:, self.ball, Y] < FALL_HEIGHT) | self.physics_error
-        truncated = (self.steps >= self.max_episode_steps) & ~terminated
+        height = self.state[:, self.ball, Y]
+        reward, terminated, truncated = self.end_step(
+            self.contact * height, self.contact, height < FALL_HEIGHT, blown_up(self.state)
+        )
         return reward, terminated, truncated, self.last_info()
 
     def last_info(self) -> dict[str, np.ndarray]:

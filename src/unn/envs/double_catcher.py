@@ -171,9 +171,7 @@ class DoubleCatcherTask(BatchedTask):
         self.worlds = BatchedWorlds(self.arms, n_worlds, self._add_beam, self.physics, space_per_world=True)
         self.beam = n0 + n1  # index of the beam among a world's bodies
         self.target = np.zeros((n_worlds, 3))
-        self.steps = np.zeros(n_worlds, dtype=np.int64)
-        self.held = np.zeros(n_worlds, dtype=np.int64)
-        self.physics_error = np.zeros(n_worlds, dtype=bool)
+        self.init_episodes()
         self._update(self.worlds.read())
 
     def _add_beam(self, space: pymunk.Space, offset: tuple[float, float]) -> list[pymunk.Body]:
@@ -204,23 +202,18 @@ class DoubleCatcherTask(BatchedTask):
             self.worlds.set_arms(worlds, slot, q[slot])
         self.worlds.set_bodies(worlds, self.beam, beam[:, :2], beam[:, 3:5], beam[:, 2], beam[:, 5])
         self.target[worlds] = target
-        self.steps[worlds] = 0
-        self.held[worlds] = 0
-        self.physics_error[worlds] = False
+        self.start_episodes(worlds)
         self._update(self.worlds.read())
 
     def step(self, actions: np.ndarray):
         q = np.concatenate([q for q, _ in self.joints], axis=-1)
         self.worlds.step(actions * self.joint_speed, q)
         self._update(self.worlds.read())
-        self.steps += 1
-        both = self.contact[0] & self.contact[1]
-        self.held += both
         reward = double_catcher_reward(self.contact[0], self.contact[1], self.beam_pose, self.target)
-        self.physics_error |= blown_up(self.state)
-        reward = np.where(self.physics_error, 0.0, reward)
-        terminated = (self.state[:, self.beam, Y] < FALL_HEIGHT) | self.physics_error
-        truncated = (self.steps >= self.max_episode_steps) & ~terminated
+        fallen = self.state[:, self.beam, Y] < FALL_HEIGHT
+        reward, terminated, truncated = self.end_step(
+            reward, self.contact[0] & self.contact[1], fallen, blown_up(self.state)
+        )
         return reward, terminated, truncated, self.last_info()
 
     def last_info(self) -> dict[str, np.ndarray]:
