@@ -28,7 +28,7 @@ def main() -> None:
     args = parser.parse_args()
 
     env = gym.make_vec(
-        "unn/Catcher-v0", num_envs=args.num_envs, vectorization_mode="vector_entry_point", robot=args.robot
+        "unn/Catcher-v1", num_envs=args.num_envs, vectorization_mode="vector_entry_point", robot=args.robot
     )
     env.reset(seed=0)
     rng = np.random.default_rng(0)

@@ -5,7 +5,7 @@
 
 What is measured, for each batch size (``num_envs``) and each policy, in one run:
 
-* wall seconds of ``evaluate("unn/Catcher-v0", policy, presets, num_envs=...)`` (env creation,
+* wall seconds of ``evaluate("unn/Catcher-v1", policy, presets, num_envs=...)`` (env creation,
   one full reset per batch of presets, stepping until the batch's last episode ends);
 * ``episode steps``: the sum of the episodes' lengths; ``stepped``: env-steps actually simulated,
   ``num_envs`` per loop step, since a batch steps all its envs (finished ones and the padding of

@@ -10,12 +10,12 @@ env-steps/s = rollout size / seconds per iteration. One process, ``torch.set_num
 device cpu, for every learner.
 
 * ours: `unn.algorithm.ppo.PPO` on the native vector env
-  (``gym.make_vec("unn/Catcher-v0", robot="arm3", vectorization_mode="vector_entry_point",
+  (``gym.make_vec("unn/Catcher-v1", robot="arm3", vectorization_mode="vector_entry_point",
   autoreset_mode="SameStep")``), with a `BaselineAgent` (64-64 tanh actor and critic: the same
   networks as SB3's MlpPolicy below), and, on a second line, a `NoticeAgent` through type A
   bases (forward kinematics in, damped-least-squares IK out, both batched in numpy).
 * SB3: ``PPO("MlpPolicy", net_arch=dict(pi=[64, 64], vf=[64, 64]), activation_fn=Tanh)`` on
-  ``make_vec_env("unn/Catcher-v0", robot="arm3", wrapper_class=FlattenObservation)`` (a
+  ``make_vec_env("unn/Catcher-v1", robot="arm3", wrapper_class=FlattenObservation)`` (a
   DummyVecEnv of single `gym.make` envs, each in a Monitor, the way an SB3 user vectorizes),
   wrapped in ``VecNormalize`` because our PPO also normalizes observations and scales rewards.
   Same rollout (num_envs x n_steps), minibatch size, epochs, gamma, lambda, clip, lr schedule.

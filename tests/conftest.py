@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-import unn  # noqa: F401  (registers unn/Catcher-v0 with Gymnasium)
+import unn  # noqa: F401  (registers unn/Catcher-v1 with Gymnasium)
 from unn.robots import PRESET_NAMES, ArmSpec, preset_arm
 
 

@@ -13,7 +13,7 @@ from gymnasium.utils.env_checker import check_env
 from unn.envs import CATCHER_ID, CatcherEnv, PhysicsConfig
 from unn.envs import presets as P
 from unn.envs.catcher import BALL_RADIUS, FALL_HEIGHT, CatcherTask
-from unn.envs.physics import BAR_LENGTH, BAR_RADIUS, X, Y
+from unn.envs.physics import BAR_LENGTH, BAR_RADIUS, X, Y, chain_scaled
 from unn.envs.render import BALL, BAR
 from unn.robots import PRESET_NAMES, bar_jacobian, bar_pose, joint_positions, preset_arm
 
@@ -381,13 +381,52 @@ def test_render_draws_arm_and_ball():
 
 # ------------------------------------------------------------------------------------- physics
 def test_physics_config_as_documented():
-    config = PhysicsConfig()
-    assert (config.dt, config.substeps, config.physics_dt) == (0.02, 4, 0.005)
+    config = PhysicsConfig().for_arms([preset_arm("arm3")])
+    assert (config.dt, config.substeps, config.physics_dt, config.iterations) == (0.02, 4, 0.005, 10)
     assert config.collision_slop == 0.002  # a few millimetres, not pymunk's pixel-sized 0.1
     space = make("arm3").task.worlds.space
     assert space.collision_slop == 0.002
     assert space.iterations == 10
     assert tuple(space.gravity) == (0.0, -9.81)
+    with pytest.raises(ValueError, match="for_arms"):
+        _ = PhysicsConfig().physics_dt
+
+
+def test_substeps_and_iterations_grow_with_the_arm_length():
+    # value * n / 3, rounded up, never below the arm3 value: hand-computed.
+    assert [chain_scaled(4, n) for n in (1, 2, 3, 4, 5, 6, 9)] == [4, 4, 4, 6, 7, 8, 12]
+    assert [chain_scaled(10, n) for n in (1, 2, 3, 4, 5, 6, 9)] == [10, 10, 10, 14, 17, 20, 30]
+    configs = [make(r).task.worlds.config for r in PRESET_NAMES]
+    assert [(c.substeps, c.iterations) for c in configs] == [(4, 10), (6, 14), (7, 17), (8, 20)]
+    assert [make(r).task.worlds.space.iterations for r in PRESET_NAMES] == [10, 14, 17, 20]
+    custom = make("arm6", physics=PhysicsConfig(iterations=12, substeps=5)).task.worlds
+    assert (custom.config.substeps, custom.space.iterations) == (5, 12)
+
+
+def joint_speed_error(robot: str, physics: PhysicsConfig | None = None) -> float:
+    """Mean |measured - commanded| joint speed (rad/s) over 6 random speed jumps of up to 2.4
+    rad/s, each held for 5 steps, over joints away from their limits (the soft stop brakes there)."""
+    arm = preset_arm(robot)
+    n, lower, upper = arm.n_joints, np.asarray(arm.joint_lower), np.asarray(arm.joint_upper)
+    env = make_vec(robot, num_envs=32, autoreset_mode=gym.vector.AutoresetMode.DISABLED, physics=physics)
+    obs, _ = env.reset(options={"preset": list(range(32))})
+    rng, errors = np.random.default_rng(0), []
+    for _ in range(6):
+        action = rng.uniform(-0.4, 0.4, (32, n)).astype(np.float32)
+        for _ in range(5):
+            obs, *_ = env.step(action)
+            q, qdot = obs["robot"][:, :n], obs["robot"][:, n:]
+            free = (q > lower + 0.3) & (q < upper - 0.3)
+            errors.append(np.abs(qdot - action * arm.max_joint_speed)[free].mean())
+    return float(np.mean(errors))
+
+
+def test_long_arms_track_joint_speed_commands_about_as_well_as_arm3():
+    arm3, arm6 = joint_speed_error("arm3"), joint_speed_error("arm6")
+    arm6_as_arm3 = joint_speed_error("arm6", PhysicsConfig(iterations=10, substeps=4))
+    # Measured: arm3 0.086, arm6 0.097 (defaults), arm6 with arm3's 10 iterations x 4 substeps 0.269.
+    assert arm6 < 1.5 * arm3
+    assert arm6 < 0.5 * arm6_as_arm3
 
 
 def fastest_ball_at_the_bar() -> np.ndarray:
@@ -459,7 +498,7 @@ def strike(robot: str, offset: float, gap: float, physics: PhysicsConfig, warm: 
 
 @pytest.mark.parametrize("robot", ["arm3", "arm6"])
 def test_fastest_ball_does_not_tunnel_through_a_bar_at_full_speed(robot):
-    physics = PhysicsConfig()
+    physics = PhysicsConfig().for_arms([preset_arm(robot)])
     ball_speed = -fastest_ball_at_the_bar()[1]
     assert ball_speed == pytest.approx(6.8086, abs=1e-4)  # sqrt(0.5^2 + 2 * 9.81 * (2.6 - 0.25))
     speeds = []
@@ -468,14 +507,16 @@ def test_fastest_ball_does_not_tunnel_through_a_bar_at_full_speed(robot):
             bar_speed, crossed, touched = strike(robot, offset, gap, physics)
             speeds.append(bar_speed)
             assert touched and not crossed, (offset, gap)
-    # The bar really was fast: the relative speed uses most of the budget of one physics step.
+    # The bar really was fast: the relative speed uses most of the budget of one physics step
+    # (measured: 84 % for arm3 at 4 substeps, 56 % for arm6 at 8 substeps).
     assert min(speeds) > 2.0
-    assert (ball_speed + max(speeds)) * physics.physics_dt > 0.7 * (BALL_RADIUS + BAR_RADIUS)
+    used = (ball_speed + max(speeds)) * physics.physics_dt / (BALL_RADIUS + BAR_RADIUS)
+    assert used > {"arm3": 0.75, "arm6": 0.5}[robot]
 
 
 def test_tunnelling_check_detects_a_too_long_physics_step():
     # The same strikes with one 20 ms physics step per env step do pass through the bar, so the
     # test above would notice if the substeps were lost.
-    physics = PhysicsConfig(substeps=1)
+    physics = PhysicsConfig(substeps=1, iterations=10)
     crossings = [strike("arm3", offset, 0.0, physics)[1] for offset in (0.0, 0.05, 0.1)]
     assert any(crossings)

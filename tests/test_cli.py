@@ -97,7 +97,7 @@ def test_train_notice_writes_a_complete_run_folder(notice_run):
     assert int(per_preset["success"].sum()) == summary["successes"]
     assert per_preset["returns"].mean() == pytest.approx(mean)
     notice = Notice.load(run / "notice.pt")
-    assert notice.signature.task_id == "unn/Catcher-v0" and notice.signature.n_robots == 1
+    assert notice.signature.task_id == "unn/Catcher-v1" and notice.signature.n_robots == 1
     assert float(notice.norm.count) > 8192  # the statistics of every training input travel with the notice
     arm, forward, inverse = load_bases(run / "bases_0.pt", preset_arm("arm3"))
     assert forward.kind == inverse.kind == "A"
@@ -142,7 +142,7 @@ def test_transfer_to_arm5(notice_run, capsys):
     out = capsys.readouterr().out
     policy = transfer_policy(notice, "catcher", [preset_arm("arm5")], ["A"])
     assert [b.arm.name for b in policy.outputs] == ["arm5"]
-    s = evaluate("unn/Catcher-v0", policy, 32, robot="arm5").summary()
+    s = evaluate("unn/Catcher-v1", policy, 32, robot="arm5").summary()
     expected = f"(A bases, zero-shot): {s['successes']}/32 successes ({s['success_rate']:.1%}), "
     assert expected + f"mean return {s['mean_return']:.1f}" in out
 
@@ -185,7 +185,7 @@ def test_double_catcher_notice(runs):
     for k, name in enumerate(("arm3", "arm4")):
         assert load_bases(run / f"bases_{k}.pt", preset_arm(name))[0].name == name
     notice = Notice.load(run / "notice.pt")
-    assert notice.signature.task_id == "unn/DoubleCatcher-v0"
+    assert notice.signature.task_id == "unn/DoubleCatcher-v1"
     assert notice.signature.n_robots == 2 and notice.signature.n_outputs == 6
     assert json.loads((run / "eval.json").read_text())["episodes"] == 16
 
@@ -220,7 +220,7 @@ def test_interrupted_run_resumes_to_the_budget(tmp_path, capsys):
     steps = csv_steps(run)
     assert steps == [128.0 * k for k in range(1, 13)]  # the budget, each step once
     assert read_torch_file(run / "checkpoint.pt", "checkpoint")["ppo"]["global_step"] == 1536
-    assert Notice.load(run / "notice.pt").signature.task_id == "unn/Catcher-v0"
+    assert Notice.load(run / "notice.pt").signature.task_id == "unn/Catcher-v1"
 
 
 # ---------------------------------------------------------------------- errors

@@ -22,7 +22,7 @@ from unn.envs.double_catcher import (
 )
 from unn.evaluation import ZeroPolicy, evaluate
 
-ENV_ID = "unn/DoubleCatcher-v0"
+ENV_ID = "unn/DoubleCatcher-v1"
 
 
 @pytest.mark.parametrize("robots", [("arm3", "arm3"), ("arm3", "arm4"), ("arm5", "arm6")])

@@ -12,7 +12,7 @@ from unn.policy.normalization import RunningNorm, RunningReturnScale
 from unn.policy.notice import Notice, NoticeSignature
 
 CATCHER_OBS = ("ball_x", "ball_y", "ball_vx", "ball_vy", "contact")
-SIGNATURE = NoticeSignature("unn/Catcher-v0", 0, 1, CATCHER_OBS)
+SIGNATURE = NoticeSignature("unn/Catcher-v1", 0, 1, CATCHER_OBS)
 
 
 def trained_looking_notice(signature: NoticeSignature = SIGNATURE, seed: int = 0) -> Notice:
@@ -29,7 +29,7 @@ def trained_looking_notice(signature: NoticeSignature = SIGNATURE, seed: int = 0
 # ---------------------------------------------------------------------- signature
 def test_signature_sizes_and_differences():
     assert SIGNATURE.n_inputs == 7 + 5 and SIGNATURE.n_outputs == 3
-    double = NoticeSignature("unn/DoubleCatcher-v0", 0, 2, tuple(f"t{k}" for k in range(13)))
+    double = NoticeSignature("unn/DoubleCatcher-v1", 0, 2, tuple(f"t{k}" for k in range(13)))
     assert double.n_inputs == 2 * 7 + 13 and double.n_outputs == 6
     assert SIGNATURE.differences(SIGNATURE) == []
     diff = SIGNATURE.differences(replace(SIGNATURE, task_version=1))
@@ -71,7 +71,7 @@ def test_notice_with_other_hidden_sizes_round_trips(tmp_path):
 @pytest.mark.parametrize(
     ("change", "field"),
     [
-        ({"task_id": "unn/DoubleCatcher-v0"}, "task_id"),
+        ({"task_id": "unn/DoubleCatcher-v1"}, "task_id"),
         ({"task_version": 3}, "task_version"),
         ({"n_robots": 2}, "n_robots"),
         ({"task_obs": ("ball_x", "ball_y", "ball_vx", "ball_vy")}, "task_obs"),

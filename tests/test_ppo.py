@@ -41,7 +41,7 @@ def test_clipped_surrogate_by_hand():
 
 
 def _constant_critic_agent(arm, value: float) -> NoticeAgent:
-    signature = NoticeSignature("unn/Catcher-v0", 0, 1, ("ball_x", "ball_y", "ball_vx", "ball_vy", "contact"))
+    signature = NoticeSignature("unn/Catcher-v1", 0, 1, ("ball_x", "ball_y", "ball_vx", "ball_vy", "contact"))
     agent = NoticeAgent(
         Notice(signature), [AnalyticalInputBase(arm)], [AnalyticalOutputBase(arm)], 2 * arm.n_joints + 5
     )
@@ -54,7 +54,7 @@ def _constant_critic_agent(arm, value: float) -> NoticeAgent:
 def test_truncation_bootstraps_and_termination_does_not():
     arm = preset_arm("arm3")
     env = gym.make_vec(
-        "unn/Catcher-v0",
+        "unn/Catcher-v1",
         num_envs=4,
         vectorization_mode="vector_entry_point",
         robot=arm,
@@ -94,9 +94,9 @@ def _train_notice(steps: int, seed: int) -> tuple[NoticeAgent, PPO]:
     torch.manual_seed(seed)
     arm = preset_arm("arm3")
     env = gym.make_vec(
-        "unn/Catcher-v0", num_envs=32, vectorization_mode="vector_entry_point", robot=arm, autoreset_mode="SameStep"
+        "unn/Catcher-v1", num_envs=32, vectorization_mode="vector_entry_point", robot=arm, autoreset_mode="SameStep"
     )
-    signature = NoticeSignature("unn/Catcher-v0", 0, 1, env.unwrapped.task.task_obs)
+    signature = NoticeSignature("unn/Catcher-v1", 0, 1, env.unwrapped.task.task_obs)
     agent = NoticeAgent(
         Notice(signature), [AnalyticalInputBase(arm)], [AnalyticalOutputBase(arm)], 2 * arm.n_joints + 5
     )
@@ -116,7 +116,7 @@ def test_training_is_deterministic_for_a_seed():
 @pytest.mark.slow
 def test_notice_learns_to_beat_random():
     agent, _ = _train_notice(300_000, seed=0)
-    trained = evaluate("unn/Catcher-v0", agent, 128, robot="arm3")
-    random = evaluate("unn/Catcher-v0", RandomPolicy(0), 128, robot="arm3")
+    trained = evaluate("unn/Catcher-v1", agent, 128, robot="arm3")
+    random = evaluate("unn/Catcher-v1", RandomPolicy(0), 128, robot="arm3")
     # Measured: trained mean return ~7-30 after 300k steps, random ~0.5.
     assert trained.returns.mean() > 4 * random.returns.mean() + 2.0

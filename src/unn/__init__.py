@@ -1,6 +1,6 @@
 """unn: Universal Notice Network — transferable robot skills between planar arms.
 
-Importing the package registers ``unn/Catcher-v0`` and ``unn/DoubleCatcher-v0`` with Gymnasium.
+Importing the package registers ``unn/Catcher-v1`` and ``unn/DoubleCatcher-v1`` with Gymnasium.
 """
 
 from unn.envs import register_envs

@@ -6,8 +6,8 @@ from unn.envs.catcher import CatcherEnv, CatcherTask, CatcherVectorEnv
 from unn.envs.double_catcher import DoubleCatcherEnv, DoubleCatcherTask, DoubleCatcherVectorEnv
 from unn.envs.physics import PhysicsConfig
 
-CATCHER_ID = "unn/Catcher-v0"
-DOUBLE_CATCHER_ID = "unn/DoubleCatcher-v0"
+CATCHER_ID = "unn/Catcher-v1"
+DOUBLE_CATCHER_ID = "unn/DoubleCatcher-v1"
 
 
 def register_envs() -> None:

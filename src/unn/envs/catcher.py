@@ -46,7 +46,7 @@ class CatcherTask(BatchedTask):
     """``n_worlds`` catcher episodes of one arm, stepped in one pymunk space."""
 
     n_presets = P.CATCHER_PRESETS
-    version = 0
+    version = 1
     """The env id's version: bump it with the dynamics, reward or observations."""
     task_obs = ("ball_x", "ball_y", "ball_vx", "ball_vy", "contact")
     """Names of the task observation's entries, in order."""
@@ -63,7 +63,7 @@ class CatcherTask(BatchedTask):
         self.arm = resolve_arm(robot)
         self.n_worlds = n_worlds
         self.max_episode_steps = max_episode_steps
-        self.physics = physics or PhysicsConfig()
+        self.physics = (physics or PhysicsConfig()).for_arms([self.arm])
         n = self.arm.n_joints
         self.observation_space = gym.spaces.Dict(
             {
@@ -211,7 +211,7 @@ class CatcherEnv(TaskEnv):
 
     ## Arguments
 
-    `gym.make("unn/Catcher-v0", robot="arm5")`: `robot` is a preset name (`arm3`...`arm6`),
+    `gym.make("unn/Catcher-v1", robot="arm5")`: `robot` is a preset name (`arm3`...`arm6`),
     a path to a TOML arm file, or an `ArmSpec`. `max_episode_steps=500`,
     `render_mode="rgb_array"`, `physics=PhysicsConfig(...)`.
 
@@ -219,6 +219,9 @@ class CatcherEnv(TaskEnv):
 
     * v0: first version (physics dt 5 ms, 4 substeps per 20 ms step; presets version 3: ball
       from 2.2-2.6 m, arm starts sharing a 2 rad total bend).
+    * v1: physics substeps and solver iterations grow with the longest arm's number of joints
+      (4 x 10 for arm3, 8 x 20 for arm6; `PhysicsConfig`) so that long arms follow their
+      joint-speed commands and stay free of tunnelling; arm3's dynamics are unchanged.
     """
 
     def __init__(
@@ -234,7 +237,7 @@ class CatcherEnv(TaskEnv):
 class CatcherVectorEnv(TaskVectorEnv):
     """Many catcher episodes in one process, the native vector form of `CatcherEnv`.
 
-    `gym.make_vec("unn/Catcher-v0", num_envs=64, vectorization_mode="vector_entry_point",
+    `gym.make_vec("unn/Catcher-v1", num_envs=64, vectorization_mode="vector_entry_point",
     robot="arm3")`. All sub-envs share one arm. A full `reset` rebuilds the pymunk space, so
     each sub-env starts exactly as `CatcherEnv` would; an autoreset sub-env keeps the solver's
     warm-starting impulses of its previous episode for one substep.

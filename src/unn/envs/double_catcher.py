@@ -131,7 +131,7 @@ class DoubleCatcherTask(BatchedTask):
     """``n_worlds`` double-catcher episodes of one pair of arms, stepped in one pymunk space."""
 
     n_presets = P.DOUBLE_CATCHER_PRESETS
-    version = 0
+    version = 1
     """The env id's version: bump it with the dynamics, reward or observations."""
     task_obs = (
         "beam_x", "beam_y", "beam_cos", "beam_sin", "beam_vx", "beam_vy", "beam_omega",
@@ -151,7 +151,7 @@ class DoubleCatcherTask(BatchedTask):
         self.arms = place_arms(robots)
         self.n_worlds = n_worlds
         self.max_episode_steps = max_episode_steps
-        self.physics = physics or PhysicsConfig()
+        self.physics = (physics or PhysicsConfig()).for_arms(self.arms)
         n0, n1 = (arm.n_joints for arm in self.arms)
         self.observation_space = gym.spaces.Dict(
             {
@@ -336,7 +336,7 @@ class DoubleCatcherEnv(TaskEnv):
 
     ## Arguments
 
-    `gym.make("unn/DoubleCatcher-v0", robots=("arm3", "arm4"))`: `robots` is a pair of preset
+    `gym.make("unn/DoubleCatcher-v1", robots=("arm3", "arm4"))`: `robots` is a pair of preset
     names (`arm3`...`arm6`), TOML arm files or `ArmSpec`s (left, right; each arm's own `base` is
     replaced by its slot's). `max_episode_steps=500`, `render_mode="rgb_array"`,
     `physics=PhysicsConfig(...)`.
@@ -344,6 +344,9 @@ class DoubleCatcherEnv(TaskEnv):
     ## Version history
 
     * v0: first version (physics dt 5 ms, 4 substeps per 20 ms step; presets version 1).
+    * v1: physics substeps and solver iterations grow with the longest arm's number of joints
+      (4 x 10 for arm3, 8 x 20 for arm6; `PhysicsConfig`) so that long arms follow their
+      joint-speed commands and stay free of tunnelling; arm3's dynamics are unchanged.
     """
 
     def __init__(
@@ -359,7 +362,7 @@ class DoubleCatcherEnv(TaskEnv):
 class DoubleCatcherVectorEnv(TaskVectorEnv):
     """Many double-catcher episodes in one process, the native vector form of `DoubleCatcherEnv`.
 
-    `gym.make_vec("unn/DoubleCatcher-v0", num_envs=64, vectorization_mode="vector_entry_point",
+    `gym.make_vec("unn/DoubleCatcher-v1", num_envs=64, vectorization_mode="vector_entry_point",
     robots=("arm3", "arm4"))`. All sub-envs share one pair of arms. A full `reset` rebuilds the
     pymunk space, so each sub-env starts exactly as `DoubleCatcherEnv` would; an autoreset
     sub-env keeps the solver's warm-starting impulses of its previous episode for one substep.

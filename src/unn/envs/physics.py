@@ -14,6 +14,8 @@ substep (a perturbation of order 1e-6 m, documented in the envs).
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -64,22 +66,44 @@ class PhysicsConfig:
 
     dt: float = 0.02
     """Control period (s): one env step. 500 steps are 10 s."""
-    substeps: int = 4
-    """Physics steps per env step. With dt / substeps = 5 ms, the fastest preset ball (6.8 m/s)
-    meeting a bar at full speed (up to 7.4 m/s at arm6's bar end) moves at most 7.1 cm relative
-    to it per physics step, about ball radius + bar radius (6.5 cm), so the solver still finds
-    the ball on the side it came from and pushes it back out. tests/test_catcher.py drops that
-    ball on bars moving at full speed and checks that it never tunnels; with one 20 ms physics
-    step per env step it does."""
-    iterations: int = 10
-    """Chipmunk solver iterations per physics step."""
+    substeps: int | None = None
+    """Physics steps per env step; None: `chain_scaled(4, n)` for the space's longest arm of n
+    joints (4 for arm3, 8 for arm6). With dt / 4 = 5 ms, the fastest preset ball (6.8 m/s)
+    meeting arm3's bar at full speed (up to 7.1 m/s) moves at most 7 cm relative to it per
+    physics step, about ball radius + bar radius (6.5 cm), so the solver still finds the ball on
+    the side it came from and pushes it back out. A longer arm's bar goes faster (its joint
+    speeds add up), hence more substeps. tests/test_catcher.py drops that ball on bars moving at
+    full speed and checks that it never tunnels; with one 20 ms physics step per env step it does."""
+    iterations: int | None = None
+    """Chipmunk solver iterations per physics step; None: `chain_scaled(10, n)` (10 for arm3,
+    20 for arm6). Chipmunk's iterative solver moves a correction along a chain of joints step by
+    step: a chain of n velocity motors needs about n^2 iterations per env step to follow its
+    commands, which the growing substeps and iterations give together. With 10 iterations of 4
+    substeps for every arm, arm6's joints missed their commanded speeds by 0.27 rad/s on average
+    after changes of up to 1.2 rad/s (arm3: 0.09), and a notice trained on arm3 caught and then
+    lost nearly every ball on arm6 (0 of 256 presets; with these defaults 211, on arm3 itself
+    205). tests/test_catcher.py checks the tracking."""
     collision_slop: float = 0.002
     """Allowed penetration (m); pymunk's default 0.1 is meant for pixels."""
     gravity: float = 9.81
 
+    def for_arms(self, arms: Sequence[ArmSpec]) -> PhysicsConfig:
+        """This config with the defaults (None) of substeps and iterations resolved for ``arms``."""
+        n = max(arm.n_joints for arm in arms)
+        substeps = self.substeps if self.substeps is not None else chain_scaled(4, n)
+        iterations = self.iterations if self.iterations is not None else chain_scaled(10, n)
+        return dataclasses.replace(self, substeps=substeps, iterations=iterations)
+
     @property
     def physics_dt(self) -> float:
+        if self.substeps is None:
+            raise ValueError("substeps is not resolved yet: use PhysicsConfig.for_arms(arms)")
         return self.dt / self.substeps
+
+
+def chain_scaled(value_for_arm3: int, n_joints: int) -> int:
+    """``value_for_arm3`` scaled in proportion to the number of joints (rounded up), never below it."""
+    return max(value_for_arm3, math.ceil(value_for_arm3 * n_joints / 3))
 
 
 AddObjects = Callable[[pymunk.Space, tuple[float, float]], list[pymunk.Body]]
@@ -114,7 +138,7 @@ class BatchedWorlds:
         self.arms = tuple(arms)
         self.n_worlds = n_worlds
         self.add_objects = add_objects
-        self.config = config
+        self.config = config.for_arms(self.arms)
         self.arm_elasticity = arm_elasticity
         self.arm_friction = arm_friction
         self.space_per_world = space_per_world
