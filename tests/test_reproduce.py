@@ -152,6 +152,8 @@ def test_unknown_target_is_a_value_error_naming_it():
         ("seeds = [0, 1, 2]", "seeds = [0, 0]", "seeds must be distinct"),
         ("eval_presets = 12", "eval_presets = 5000", "eval_presets 5000"),
         ('task = "catcher"\n', "", "missing field 'task'"),
+        ('robot = "arm3"', 'robot = "arm3"\npaper = [1, 2, 3]', "expected 4 numbers"),
+        ('robot = "arm3"', 'robot = "arm3"\npaper = [1, 2, 3, "4"]', "expected 4 numbers"),
     ],
 )
 def test_bad_definition_is_a_value_error_naming_the_field(tmp_path, old, new, message):
@@ -159,6 +161,30 @@ def test_bad_definition_is_a_value_error_naming_the_field(tmp_path, old, new, me
     path = write(tmp_path, TABLE.replace(old, new, 1))
     with pytest.raises(ValueError, match=message):
         plan_target(Planner(), load_target(path), "quick")
+
+
+def test_the_papers_numbers_are_printed_beside_ours_and_change_no_job(tmp_path):
+    with_paper = TABLE.replace('robot = "arm3"', 'robot = "arm3"\npaper = [521, 441, 362, 676]')
+    plain = plan_target(planner := Planner(), load_target(write(tmp_path, TABLE)), "quick")
+    annotated = plan_target(Planner(), load_target(write(tmp_path, with_paper, "paper.toml")), "quick")
+    assert annotated.target.rows[0].paper == (521, 441, 362, 676) and plain.target.rows[0].paper == ()
+    assert annotated.cells == plain.cells  # same job hashes: the paper's numbers are not a config
+    lines = rp.write_table(annotated, [fake_row(paper="521 / 441 / 362 / 676")], tmp_path, FAKE_PROVENANCE)
+    markdown = lines[0].read_text()
+    assert "paper (common success, common fail, success baseline only, success notice only)" in markdown
+    assert markdown.splitlines()[-3].endswith("| 521 / 441 / 362 / 676 |")
+    assert read_csv(tmp_path / "tiny-table1.csv")[0]["paper"] == "521 / 441 / 362 / 676"
+    assert len(planner.jobs) == 13
+
+
+FAKE_PROVENANCE = {"command": "unn reproduce test", "git_commit": "0" * 40, "finished": "now"}
+
+
+def fake_row(**extra) -> dict:
+    """A table row as `table_rows` makes it: every column's mean and std."""
+    keys = [*rp.COMPARISON_KEYS, "first_successes", "second_successes"]
+    values = {f"{k}_{s}": 1.0 for k in keys for s in ("mean", "std")}
+    return {"row": "3 joints", "seeds": 3, "presets": 12, **values, **extra}
 
 
 def test_unknown_preset_is_a_value_error(tmp_path):

@@ -54,6 +54,8 @@ file and the field)::
     name = "3 joints"            # transfer: name, source, target, bases (source notice with A bases)
     robot = "arm3"               # rewards, curves: name, robots, bases ("baseline" or a list),
                                  #   optional notice_robots, notice_bases
+    paper = [521, 441, 362, 676] # optional: the paper's row (4 counts, or max and mean reward),
+                                 #   printed beside ours; no job depends on it
 
 A policy ``(robots, bases)`` under a notice ``(notice_robots, notice_bases)`` is the notice's
 own run when both match, a zero-shot transfer (``transfer`` job) when its bases are all A/B, and
@@ -165,6 +167,8 @@ class Row:
     """Named policies of the row: first/second of a comparison, or one policy/curve."""
     oracle: tuple[str, ...] | None = None
     """Robots to evaluate the scripted oracle on beside the row (catcher comparisons)."""
+    paper: tuple[float, ...] = ()
+    """The paper's numbers for this row (one run), printed beside ours; not part of any job."""
 
 
 @dataclass(frozen=True)
@@ -198,9 +202,9 @@ _TOP_FIELDS = {
     "rows": list,
 }
 _ROW_FIELDS = {
-    "versus": {"name": str, "robot": str},
-    "transfer": {"name": str, "source": str, "target": str, "bases": str},
-    "rewards": {"name": str, "robots": list, "bases": (str, list)},
+    "versus": {"name": str, "robot": str, "paper": list},
+    "transfer": {"name": str, "source": str, "target": str, "bases": str, "paper": list},
+    "rewards": {"name": str, "robots": list, "bases": (str, list), "paper": list},
     "curves": {"name": str, "robots": list, "bases": (str, list), "notice_robots": list, "notice_bases": list},
 }
 _REQUIRED_ROW = {
@@ -361,6 +365,7 @@ def _parse_row(kind: str, task: str, top: dict[str, Any], data: Any, notice: tup
             raise ValueError(f"{where}: missing field {key!r}")
     n = 1 if task == "catcher" else 2
     name = data["name"]
+    paper = _paper(data.get("paper", []), kind, f"{where} paper")
     if kind == "versus":
         if "bases" not in top:
             raise ValueError(f"{top.get('target')}: a versus target needs the notice's base type: bases = 'A' or 'B'")
@@ -372,6 +377,7 @@ def _parse_row(kind: str, task: str, top: dict[str, Any], data: Any, notice: tup
             name,
             {"first": PolicySpec(robots, None), "second": PolicySpec(robots, bases, robots, bases)},
             oracle=robots if task == "catcher" else None,
+            paper=paper,
         )
     if kind == "transfer":
         source, target = _robots(data["source"], f"{where} source", n), _robots(data["target"], f"{where} target", n)
@@ -384,6 +390,7 @@ def _parse_row(kind: str, task: str, top: dict[str, Any], data: Any, notice: tup
                 "first": PolicySpec(target, native_a, target, native_a, seed_offset=offset),
                 "second": PolicySpec(target, bases, source, native_a),
             },
+            paper=paper,
         )
     robots = _robots(data["robots"], f"{where} robots", n)
     baseline = data["bases"] == "baseline"
@@ -400,7 +407,20 @@ def _parse_row(kind: str, task: str, top: dict[str, Any], data: Any, notice: tup
     spec = PolicySpec(robots, bases, notice_robots, notice_bases) if bases else PolicySpec(robots, None)
     if kind == "curves" and spec.role == "transfer":
         raise ValueError(f"{where}: a zero-shot transfer has no training curve; curves are of trained runs")
-    return Row(name, {"policy": spec})
+    return Row(name, {"policy": spec}, paper=paper)
+
+
+PAPER_VALUES = {"versus": 4, "transfer": 4, "rewards": 2}
+"""How many of the paper's numbers a row gives: the four comparison counts, or max and mean reward."""
+
+
+def _paper(value: list, kind: str, where: str) -> tuple[float, ...]:
+    if not value:
+        return ()
+    wanted = PAPER_VALUES[kind]
+    if len(value) != wanted or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in value):
+        raise ValueError(f"{where}: expected {wanted} numbers (the paper's row), got {value!r}")
+    return tuple(float(v) for v in value)
 
 
 # ---------------------------------------------------------------------- jobs
@@ -928,6 +948,8 @@ def table_rows(plan: Plan, jobs: dict[str, Job], jobs_root: Path) -> list[dict[s
         if row.name in plan.oracle:
             oracle = load_eval(jobs_root, jobs[plan.oracle[row.name]])
             entry["oracle_successes"] = int(oracle.success.sum())
+        if row.paper:
+            entry["paper"] = " / ".join(f"{v:g}" for v in row.paper)
         rows.append(entry)
     return rows
 
@@ -954,8 +976,9 @@ def write_table(plan: Plan, rows: list[dict[str, Any]], out: Path, provenance: d
     out.mkdir(parents=True, exist_ok=True)
     headers = _headers(target)
     has_oracle = any("oracle_successes" in r for r in rows)
+    has_paper = any("paper" in r for r in rows)
     keys = ["row", *(f"{k}_{s}" for k, _ in headers for s in ("mean", "std"))]
-    keys += ["oracle_successes"] * has_oracle + ["seeds", "presets"]
+    keys += ["oracle_successes"] * has_oracle + ["paper"] * has_paper + ["seeds", "presets"]
     buffer = io.StringIO()
     writer = csv.DictWriter(buffer, fieldnames=keys, extrasaction="ignore", lineterminator="\n")
     writer.writeheader()
@@ -975,11 +998,14 @@ def write_table(plan: Plan, rows: list[dict[str, Any]], out: Path, provenance: d
         "",
     ]
     names = ["config", *(h for _, h in headers)] + ["oracle successes"] * has_oracle
+    names += [f"paper ({', '.join(h for _, h in headers[: PAPER_VALUES[target.kind]])})"] * has_paper
     lines += ["| " + " | ".join(names) + " |", "|" + "---|" * len(names)]
     for r in rows:
         cells = [r["row"], *(f"{r[k + '_mean']:.{digits}f} ± {r[k + '_std']:.{digits}f}" for k, _ in headers)]
         if has_oracle:
             cells.append(str(r.get("oracle_successes", "")))
+        if has_paper:
+            cells.append(r.get("paper", ""))
         lines.append("| " + " | ".join(cells) + " |")
     lines += [
         "",
