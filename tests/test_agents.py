@@ -119,8 +119,8 @@ def test_agent_contract(setup):
     z = agent.normalize(x)
     assert z.shape == x.shape and z.abs().max() <= 10.0
     dist = agent.distribution(z)
-    assert dist.mean.shape == (batch, dims) and dist.stddev.shape == (batch, dims)
-    torch.testing.assert_close(dist.stddev, torch.full((batch, dims), float(np.exp(-0.5))))
+    assert dist.mean.shape == (batch, dims) and dist.std.shape == (batch, dims)
+    torch.testing.assert_close(dist.std, torch.full((batch, dims), float(np.exp(-0.5))))
 
     # Even far-out samples become valid env actions.
     sample = (5.0 * dist.sample()).numpy()
@@ -215,3 +215,24 @@ def test_agents_refuse_the_wrong_number_of_bases():
     with pytest.raises(ValueError, match="no output base of type C or D"):
         BaseAgent(notice, [a_in, a_in], [a_out, a_out], 40)
     env.close()
+
+
+def test_diagonal_gaussian_is_torch_normal_bit_for_bit():
+    from torch.distributions import Normal
+
+    from unn.policy.gaussian import DiagonalGaussian
+
+    g = torch.Generator().manual_seed(3)
+    mean, log_std = torch.randn(256, 4, generator=g), torch.randn(4, generator=g)
+    ours, torchs = DiagonalGaussian(mean, log_std), Normal(mean, log_std.exp().expand_as(mean))
+    value = torch.randn(256, 4, generator=g)
+    assert torch.equal(ours.log_prob(value), torchs.log_prob(value))
+    assert torch.equal(ours.entropy(), torchs.entropy())
+    torch.manual_seed(5)
+    drawn = ours.sample()
+    torch.manual_seed(5)
+    assert torch.equal(drawn, torchs.sample())
+    # By hand, one dimension: N(0.5; mean 0, std 1) has log density -0.125 - log(sqrt(2 pi)) = -1.0439385.
+    one = DiagonalGaussian(torch.zeros(1, 1), torch.zeros(1))
+    assert float(one.log_prob(torch.full((1, 1), 0.5))) == pytest.approx(-1.0439385, abs=1e-6)
+    assert float(one.entropy()) == pytest.approx(1.4189385, abs=1e-6)  # 0.5 + 0.5 log(2 pi)

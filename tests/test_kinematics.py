@@ -138,6 +138,16 @@ def test_bar_twist_is_jacobian_times_qdot(preset, rng):
     np.testing.assert_allclose(twist[:, 2], qdot.sum(-1), atol=1e-12)
 
 
+def test_bar_state_is_bar_pose_and_bar_twist_exactly(preset, rng):
+    from unn.robots.kinematics import bar_state
+
+    q = rng.uniform(-4, 4, (200, preset.n_joints))
+    qdot = rng.uniform(-3, 3, (200, preset.n_joints))
+    for q_, qdot_ in ((q, qdot), (q[0], qdot[0]), (q.reshape(10, 20, -1), qdot.reshape(10, 20, -1))):
+        pose, twist = bar_state(preset, q_, qdot_)
+        assert np.array_equal(pose, bar_pose(preset, q_)) and np.array_equal(twist, bar_twist(preset, q_, qdot_))
+
+
 # --------------------------------------------------------------------------- inverse kinematics
 def mid_q(arm: ArmSpec, rng: np.random.Generator, count: int) -> np.ndarray:
     """Configurations well inside the limits and away from the stretched singularity."""

@@ -6,7 +6,7 @@ import numpy as np
 
 from unn.bases.interface import INSTRUCTION_SCALE, split_robot_obs
 from unn.envs.physics import PhysicsConfig
-from unn.robots.kinematics import bar_pose, bar_twist, inverse_kinematics
+from unn.robots.kinematics import bar_state, inverse_kinematics
 from unn.robots.spec import ArmSpec
 
 CONTROL_DT = PhysicsConfig().dt
@@ -22,8 +22,7 @@ class AnalyticalInputBase:
 
     def features(self, robot_obs: np.ndarray) -> np.ndarray:
         q, qdot = split_robot_obs(robot_obs, self.arm.n_joints)
-        pose = bar_pose(self.arm, q)
-        twist = bar_twist(self.arm, q, qdot)
+        pose, twist = bar_state(self.arm, q, qdot)
         features = [pose[..., :2], np.cos(pose[..., 2:]), np.sin(pose[..., 2:]), twist]
         return np.concatenate(features, axis=-1)
 

@@ -11,8 +11,8 @@ happens decides where the Gaussian sits:
 
 The critic sees the whole observation, has its own statistics and is never part of the notice.
 Every agent's `act` is its deterministic policy (the Gaussian's mean), as used in evaluation.
-The Gaussians skip torch's argument validation (``validate_args=False``): their parameters are
-finite by construction, and the checks cost about 6 % of a rollout.
+The Gaussian is a `DiagonalGaussian` (torch's Normal arithmetic without its distribution
+machinery, which cost several percent of a rollout).
 """
 
 from __future__ import annotations
@@ -20,10 +20,10 @@ from __future__ import annotations
 import numpy as np
 import torch
 from torch import nn
-from torch.distributions import Normal
 
 from unn.bases.interface import INSTRUCTION, InputBase, OutputBase
 from unn.bases.learned import RLOutputBase
+from unn.policy.gaussian import DiagonalGaussian
 from unn.policy.networks import mlp
 from unn.policy.normalization import RunningNorm
 from unn.policy.notice import Notice
@@ -66,7 +66,7 @@ class Agent(nn.Module):
     def normalize(self, x: torch.Tensor, update: bool = False) -> torch.Tensor:
         raise NotImplementedError
 
-    def distribution(self, x_normalized: torch.Tensor) -> Normal:
+    def distribution(self, x_normalized: torch.Tensor) -> DiagonalGaussian:
         raise NotImplementedError
 
     def env_actions(self, sample: np.ndarray, obs: dict[str, np.ndarray]) -> np.ndarray:
@@ -99,9 +99,8 @@ class NoticeAgent(Agent):
             self.notice.norm.update(x)
         return self.notice.norm(x)
 
-    def distribution(self, x_normalized: torch.Tensor) -> Normal:
-        mean = self.notice.mean(x_normalized)
-        return Normal(mean, self.notice.log_std.exp().expand_as(mean), validate_args=False)
+    def distribution(self, x_normalized: torch.Tensor) -> DiagonalGaussian:
+        return DiagonalGaussian(self.notice.mean(x_normalized), self.notice.log_std)
 
     def env_actions(self, sample: np.ndarray, obs: dict[str, np.ndarray]) -> np.ndarray:
         return joint_actions(self.outputs, instructions(sample, len(self.outputs)), obs)
@@ -146,12 +145,11 @@ class BaseAgent(Agent):
             parts.append(base.norm(segment))
         return torch.cat(parts, dim=-1)
 
-    def distribution(self, x_normalized: torch.Tensor) -> Normal:
+    def distribution(self, x_normalized: torch.Tensor) -> DiagonalGaussian:
         widths = [b.norm.mean.shape[0] for b in self.trained]
         segments = torch.split(x_normalized, widths, dim=-1)
         mean = torch.cat([b.mean(s) for b, s in zip(self.trained, segments, strict=True)], dim=-1)
-        std = torch.cat([b.log_std for b in self.trained]).exp().expand_as(mean)
-        return Normal(mean, std, validate_args=False)
+        return DiagonalGaussian(mean, torch.cat([b.log_std for b in self.trained]))
 
     def env_actions(self, sample: np.ndarray, obs: dict[str, np.ndarray]) -> np.ndarray:
         keys = robot_keys(obs)
@@ -184,9 +182,8 @@ class BaselineAgent(Agent):
             self.norm.update(x)
         return self.norm(x)
 
-    def distribution(self, x_normalized: torch.Tensor) -> Normal:
-        mean = self.net(x_normalized)
-        return Normal(mean, self.log_std.exp().expand_as(mean), validate_args=False)
+    def distribution(self, x_normalized: torch.Tensor) -> DiagonalGaussian:
+        return DiagonalGaussian(self.net(x_normalized), self.log_std)
 
     def env_actions(self, sample: np.ndarray, obs: dict[str, np.ndarray]) -> np.ndarray:
         return np.clip(sample, -1.0, 1.0).astype(np.float32)

@@ -57,6 +57,25 @@ def bar_twist(arm: ArmSpec, q: np.ndarray, qdot: np.ndarray) -> np.ndarray:
     return np.einsum("...ij,...j->...i", bar_jacobian(arm, q), np.asarray(qdot, dtype=np.float64))
 
 
+def bar_state(arm: ArmSpec, q: np.ndarray, qdot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(bar_pose(arm, q), bar_twist(arm, q, qdot))`` with the trigonometry done once.
+
+    The same operations in the same order as the two functions, so the values are identical to
+    theirs (tested); this is the input base's per-step forward model.
+    """
+    q = np.asarray(q, dtype=np.float64)
+    phi = np.cumsum(q, axis=-1)
+    lengths = np.asarray(arm.link_lengths)
+    lc, ls = lengths * np.cos(phi), lengths * np.sin(phi)
+    base = np.asarray(arm.base)
+    tip = np.stack([base[0] + np.cumsum(lc, axis=-1)[..., -1], base[1] + np.cumsum(ls, axis=-1)[..., -1]], axis=-1)
+    pose = np.concatenate([tip, (q.sum(axis=-1) + BAR_ANGLE_OFFSET)[..., None]], axis=-1)
+    dx = -np.flip(np.cumsum(np.flip(ls, -1), -1), -1)
+    dy = np.flip(np.cumsum(np.flip(lc, -1), -1), -1)
+    jac = np.stack([dx, dy, np.ones_like(dx)], axis=-2)
+    return pose, np.einsum("...ij,...j->...i", jac, np.asarray(qdot, dtype=np.float64))
+
+
 def inverse_kinematics(
     arm: ArmSpec,
     q: np.ndarray,

@@ -1,0 +1,37 @@
+"""The diagonal Gaussian every agent samples from, as a plain object.
+
+The arithmetic is exactly that of ``torch.distributions.Normal`` (same operations in the same
+order, so training runs are bit-identical with it); what goes is the distribution machinery
+around it (shape broadcasting, constraint bookkeeping), which cost about 7 % of a notice's
+rollout step on the 64-env catcher.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+_LOG_SQRT_2PI = math.log(math.sqrt(2 * math.pi))
+
+
+class DiagonalGaussian:
+    """Independent normals per action dimension: ``mean`` (batch, n) and a state-independent std."""
+
+    __slots__ = ("mean", "std")
+
+    def __init__(self, mean: torch.Tensor, log_std: torch.Tensor) -> None:
+        self.mean = mean
+        self.std = log_std.exp().expand_as(mean)
+
+    def sample(self, generator: torch.Generator | None = None) -> torch.Tensor:
+        with torch.no_grad():
+            return torch.normal(self.mean, self.std, generator=generator)
+
+    def log_prob(self, value: torch.Tensor) -> torch.Tensor:
+        """Per-dimension log densities (sum over the last axis for the action's)."""
+        return -((value - self.mean) ** 2) / (2 * self.std**2) - self.std.log() - _LOG_SQRT_2PI
+
+    def entropy(self) -> torch.Tensor:
+        """Per-dimension entropies."""
+        return 0.5 + 0.5 * math.log(2 * math.pi) + torch.log(self.std)
