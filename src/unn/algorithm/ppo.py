@@ -167,7 +167,7 @@ class PPO:
         self.batch_size = self.num_envs * config.num_steps
         self.iterations = max(1, total_steps // self.batch_size)
         self.optimizer = torch.optim.Adam(
-            [p for p in agent.parameters() if p.requires_grad], lr=config.learning_rate, eps=1e-5
+            [p for p in agent.parameters() if p.requires_grad], lr=config.learning_rate, eps=1e-5, foreach=True
         )
         self.reward_scale = RunningReturnScale(self.num_envs, config.gamma)
         self.generator = torch.Generator().manual_seed(seed)
