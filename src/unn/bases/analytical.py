@@ -30,8 +30,8 @@ class AnalyticalInputBase:
 IK_DAMPING = 0.3
 """Damping of the least-squares IK (m). The notice lifts the ball as high as the arm goes, next
 to the stretched singularity; with 0.05 the IK answered there with full-speed joint jerks that
-kicked the ball off the bars of arm5 and arm6 (measured: 1 % vs 48 % success of a notice moved
-from arm3 to arm5)."""
+kicked the ball off the bars of arm5 and arm6 (measured with the env's v0 physics: 1 % vs 48 %
+success of a notice moved from arm3 to arm5)."""
 MAX_JOINT_ACCELERATION = 60.0
 """The output base's commands change joint speeds by at most this (rad/s^2): long chains track a
 sudden jump of all their joints badly (each motor's reaction loads the joints below it)."""
