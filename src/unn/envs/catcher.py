@@ -14,7 +14,6 @@ from unn.envs.physics import (
     ANGLE,
     BAR_LENGTH,
     BAR_RADIUS,
-    OBJECT_FILTER,
     OMEGA,
     VX,
     VY,
@@ -22,6 +21,7 @@ from unn.envs.physics import (
     PhysicsConfig,
     X,
     Y,
+    add_object,
     arm_joint_state,
 )
 from unn.envs.render import Scene, draw_scene
@@ -81,15 +81,8 @@ class CatcherTask(BatchedTask):
         self._update(self.worlds.read())
 
     def _add_ball(self, space: pymunk.Space, offset: tuple[float, float]) -> list[pymunk.Body]:
-        body = pymunk.Body()
-        circle = pymunk.Circle(body, BALL_RADIUS)
-        circle.mass = BALL_MASS
-        circle.elasticity = BALL_ELASTICITY
-        circle.friction = BALL_FRICTION
-        circle.filter = OBJECT_FILTER
-        body.position = (offset[0], offset[1] + 2.0)
-        space.add(body, circle)
-        return [body]
+        shape = lambda body: pymunk.Circle(body, BALL_RADIUS)  # noqa: E731  (a shape for add_object's body)
+        return add_object(space, offset, shape, BALL_MASS, BALL_ELASTICITY, BALL_FRICTION)
 
     # ------------------------------------------------------------------ episodes
     def reset_worlds(self, worlds: np.ndarray, presets: list[int | None], rng: np.random.Generator) -> None:

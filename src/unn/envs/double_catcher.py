@@ -17,7 +17,6 @@ from unn.envs.physics import (
     ANGLE,
     BAR_LENGTH,
     BAR_RADIUS,
-    OBJECT_FILTER,
     OMEGA,
     VX,
     VY,
@@ -25,6 +24,7 @@ from unn.envs.physics import (
     PhysicsConfig,
     X,
     Y,
+    add_object,
     arm_joint_state,
 )
 from unn.envs.render import Scene, draw_scene
@@ -175,15 +175,9 @@ class DoubleCatcherTask(BatchedTask):
         self._update(self.worlds.read())
 
     def _add_beam(self, space: pymunk.Space, offset: tuple[float, float]) -> list[pymunk.Body]:
-        body = pymunk.Body()
-        segment = pymunk.Segment(body, (-BEAM_LENGTH / 2, 0.0), (BEAM_LENGTH / 2, 0.0), BEAM_RADIUS)
-        segment.mass = BEAM_MASS
-        segment.elasticity = BEAM_ELASTICITY
-        segment.friction = BEAM_FRICTION
-        segment.filter = OBJECT_FILTER
-        body.position = (offset[0], offset[1] + 2.0)
-        space.add(body, segment)
-        return [body]
+        ends = (-BEAM_LENGTH / 2, 0.0), (BEAM_LENGTH / 2, 0.0)
+        shape = lambda body: pymunk.Segment(body, *ends, BEAM_RADIUS)  # noqa: E731  (a shape for add_object's body)
+        return add_object(space, offset, shape, BEAM_MASS, BEAM_ELASTICITY, BEAM_FRICTION)
 
     # ------------------------------------------------------------------ episodes
     def reset_worlds(self, worlds: np.ndarray, presets: list[int | None], rng: np.random.Generator) -> None:

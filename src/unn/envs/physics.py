@@ -110,6 +110,26 @@ AddObjects = Callable[[pymunk.Space, tuple[float, float]], list[pymunk.Body]]
 """Adds a world's free objects (ball, beam) at a world offset and returns their bodies."""
 
 
+def add_object(
+    space: pymunk.Space,
+    offset: tuple[float, float],
+    make_shape: Callable[[pymunk.Body], pymunk.Shape],
+    mass: float,
+    elasticity: float,
+    friction: float,
+) -> list[pymunk.Body]:
+    """A free body of one shape, 2 m above the world's origin (a reset moves it), touching only bars."""
+    body = pymunk.Body()
+    shape = make_shape(body)
+    shape.mass = mass
+    shape.elasticity = elasticity
+    shape.friction = friction
+    shape.filter = OBJECT_FILTER
+    body.position = (offset[0], offset[1] + 2.0)
+    space.add(body, shape)
+    return [body]
+
+
 class BatchedWorlds:
     """``n_worlds`` copies of a scene: the given arms, then the objects that ``add_objects`` makes.
 
