@@ -36,6 +36,16 @@ def test_env_checker(robots):
     assert env.action_space.shape == (n0 + n1,)
 
 
+@pytest.mark.parametrize(
+    ("robots", "expected"), [(("arm3", "arm3"), (4, 10)), (("arm3", "arm4"), (6, 14)), (("arm6", "arm3"), (8, 20))]
+)
+def test_physics_follows_the_longer_arm(robots, expected):
+    # Both arms share each world's space, so the space is stepped as the longer chain needs.
+    task = gym.make(ENV_ID, robots=robots).unwrapped.task
+    assert (task.physics.substeps, task.physics.iterations) == expected
+    assert {space.iterations for space in task.worlds.spaces} == {expected[1]}
+
+
 def test_render_is_an_image():
     env = gym.make(ENV_ID, robots=("arm3", "arm4"), render_mode="rgb_array")
     env.reset(seed=0)
