@@ -29,7 +29,7 @@ from unn.bases.analytical import (
     limit_acceleration,
 )
 from unn.bases.interface import FEATURES, INSTRUCTION, INSTRUCTION_SCALE, split_robot_obs
-from unn.policy.networks import layer, mlp
+from unn.policy.networks import mlp
 from unn.policy.normalization import RunningNorm
 from unn.robots.kinematics import inverse_kinematics
 from unn.robots.spec import ArmSpec
@@ -227,7 +227,7 @@ class RLOutputBase(nn.Module):
         self.kind = kind
         n_in = len(INSTRUCTION) + 2 * arm.n_joints
         self.norm = RunningNorm(n_in)
-        self.net = nn.Sequential(layer(n_in, 64), nn.Tanh(), layer(64, arm.n_joints, 0.01))
+        self.net = mlp(n_in, (64,), arm.n_joints, out_gain=0.01)
         self.log_std = nn.Parameter(torch.full((arm.n_joints,), log_std))
 
     def inputs(self, instruction: np.ndarray, robot_obs: np.ndarray) -> torch.Tensor:

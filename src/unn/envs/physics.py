@@ -166,6 +166,9 @@ class BatchedWorlds:
             raise ValueError(f"n_worlds must be at most {MAX_WORLDS} per space, got {n_worlds}")
         index = np.arange(n_worlds) * (not space_per_world)
         self.offsets = _ORIGIN + WORLD_SPACING * np.stack([index % _PER_ROW, index // _PER_ROW], axis=-1)
+        # The same, as a (W, 1, 6) row of body states, so that `read` shifts every body in one subtraction.
+        self._state_offsets = np.zeros((n_worlds, 1, 6))
+        self._state_offsets[:, 0, X], self._state_offsets[:, 0, Y] = self.offsets[:, 0], self.offsets[:, 1]
         self.link_slices = []
         start = 0
         for arm in self.arms:
@@ -201,6 +204,8 @@ class BatchedWorlds:
         # Setting SimpleMotor.rate through pymunk's property costs ~0.75 us; Chipmunk's own
         # setter on the same constraint ~0.25 us, and this loop is the step's only per-joint work.
         self._motor_handles = [motor._constraint for motor in self.motors]
+        # The same shortcut for the bodies that a reset places (pymunk's Body setters wrap these calls).
+        self._body_handles = [[body._body for body in world] for world in self.bodies]
         # pymunk.batch also lists a space's static body once a joint holds on to it; find where
         # our bodies sit in its output once, so that `read` is a slice (or one gather).
         self._buffer.clear()
@@ -259,10 +264,8 @@ class BatchedWorlds:
         for space in self.spaces:
             pymunk.batch.get_space_bodies(space, _FIELDS, self._buffer)
         rows = np.frombuffer(self._buffer.float_buf(), dtype=np.float64).reshape(-1, 6)[self._rows]
-        state = rows.reshape(self.n_worlds, self.bodies_per_world, 6).copy()  # the buffer is reused
-        state[..., X] -= self.offsets[:, None, 0]
-        state[..., Y] -= self.offsets[:, None, 1]
-        return state
+        # A new array (the buffer is reused); x - 0.0 == x exactly, so the other columns are untouched.
+        return rows.reshape(self.n_worlds, self.bodies_per_world, 6) - self._state_offsets
 
     def set_arms(self, worlds: np.ndarray, arm_index: int, q: np.ndarray) -> None:
         """Put arm ``arm_index`` of each of ``worlds`` at rest in configuration ``q[k]``: ``(k, n)``."""
@@ -270,12 +273,10 @@ class BatchedWorlds:
         points = (joint_positions(arm, q)[:, :-1] + self.offsets[worlds, None]).tolist()
         phi = np.cumsum(q, axis=-1).tolist()
         # Chipmunk clears forces after every step, so positions and velocities are the whole state.
+        links = self.link_slices[arm_index]
         for k, w in enumerate(worlds.tolist()):
-            for i, body in enumerate(self.bodies[w][self.link_slices[arm_index]]):
-                body.angle = phi[k][i]  # angle first: pymunk rotates a body about its centre of mass
-                body.position = points[k][i]
-                body.velocity = (0.0, 0.0)
-                body.angular_velocity = 0.0
+            for handle, angle, point in zip(self._body_handles[w][links], phi[k], points[k], strict=True):
+                _place(handle, point, (0.0, 0.0), angle, 0.0)
 
     def set_bodies(
         self,
@@ -300,11 +301,7 @@ class BatchedWorlds:
             strict=True,
         )
         for w, p, v, a, omega in rows:
-            body = self.bodies[w][index]
-            body.angle = a
-            body.position = p
-            body.velocity = v
-            body.angular_velocity = omega
+            _place(self._body_handles[w][index], p, v, a, omega)
 
     def step(self, joint_speeds: np.ndarray, q: np.ndarray | None = None) -> None:
         """Drive every joint motor at ``joint_speeds`` (rad/s, ``(W, n_links)``) for one env step.
@@ -327,6 +324,16 @@ class BatchedWorlds:
         for _ in range(self.config.substeps):
             for space in self.spaces:
                 space.step(h)
+
+
+def _place(handle, position, velocity, angle: float, angular_velocity: float) -> None:
+    """Set one Chipmunk body's state, as pymunk's Body setters do, without their Python layers.
+
+    Angle first: Chipmunk rotates a body about its centre of gravity."""
+    _lib.cpBodySetAngle(handle, angle)
+    _lib.cpBodySetPosition(handle, position)
+    _lib.cpBodySetVelocity(handle, velocity)
+    _lib.cpBodySetAngularVelocity(handle, angular_velocity)
 
 
 def arm_joint_state(state: np.ndarray, link_slice: slice) -> tuple[np.ndarray, np.ndarray]:

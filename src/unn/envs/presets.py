@@ -8,6 +8,8 @@ below changes: results computed on another version are not comparable.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from unn.robots.spec import ArmSpec
@@ -53,14 +55,24 @@ def draw_arm_start(arm: ArmSpec, rng: np.random.Generator, count: int | None = N
     start bar orientations; a per-joint range would start a 6-joint arm's bar upside down.
     Shape ``(n,)``, or ``(count, n)`` when ``count`` is given.
     """
+    low, high, lowest, highest = _start_bounds(arm)
+    q = rng.uniform(low, high, None if count is None else (count, arm.n_joints))
+    return np.clip(q, lowest, highest)
+
+
+@functools.lru_cache(maxsize=64)
+def _start_bounds(arm: ArmSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """`draw_arm_start`'s sampling box, and the arm's limits shrunk by a margin of 5 % of each
+    range (the start is clipped into them); computed once per arm, resets are frequent."""
     n = arm.n_joints
     bend = 2.0 / max(n - 1, 1)
     low = np.array([0.5] + [-bend] * (n - 1))
     high = np.array([np.pi - 0.5] + [bend] * (n - 1))
-    q = rng.uniform(low, high, None if count is None else (count, n))
-    # Shrink into the arm's own limits, keeping a margin of 5 % of each range.
     margin = 0.05 * (np.asarray(arm.joint_upper) - np.asarray(arm.joint_lower))
-    return np.clip(q, np.asarray(arm.joint_lower) + margin, np.asarray(arm.joint_upper) - margin)
+    bounds = (low, high, np.asarray(arm.joint_lower) + margin, np.asarray(arm.joint_upper) - margin)
+    for array in bounds:
+        array.flags.writeable = False  # shared by every call
+    return bounds
 
 
 def catcher_ball(index: int) -> np.ndarray:

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import math
 
+import torch
 from torch import nn
+from torch.nn import functional as F
 
 
 def layer(n_in: int, n_out: int, gain: float = math.sqrt(2)) -> nn.Linear:
@@ -15,7 +17,23 @@ def layer(n_in: int, n_out: int, gain: float = math.sqrt(2)) -> nn.Linear:
     return linear
 
 
-def mlp(n_in: int, hidden: tuple[int, ...], n_out: int, out_gain: float = 1.0) -> nn.Sequential:
+class MLP(nn.Sequential):
+    """Linear layers with tanh between them: an ``nn.Sequential`` (same parameters and state-dict
+    keys) whose forward calls the layers' functions directly. The same operations, without a
+    module call per layer, which was a visible share of a 64-env rollout step."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        for module in self:
+            if isinstance(module, nn.Linear):
+                x = F.linear(x, module.weight, module.bias)
+            elif isinstance(module, nn.Tanh):
+                x = torch.tanh(x)
+            else:
+                x = module(x)
+        return x
+
+
+def mlp(n_in: int, hidden: tuple[int, ...], n_out: int, out_gain: float = 1.0) -> MLP:
     """``n_in -> hidden... -> n_out`` with tanh between layers (gain sqrt(2) hidden, ``out_gain`` last)."""
     parts: list[nn.Module] = []
     size = n_in
@@ -23,4 +41,4 @@ def mlp(n_in: int, hidden: tuple[int, ...], n_out: int, out_gain: float = 1.0) -
         parts += [layer(size, width), nn.Tanh()]
         size = width
     parts.append(layer(size, n_out, out_gain))
-    return nn.Sequential(*parts)
+    return MLP(*parts)

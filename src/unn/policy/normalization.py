@@ -35,8 +35,24 @@ class RunningNorm(nn.Module):
         self.count.copy_(total)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        z = (x - self.mean.to(x.dtype)) / torch.sqrt(self.var.to(x.dtype) + self.eps)
-        return z.clamp(-self.clip, self.clip)
+        mean, scale = self._shift_and_scale(x.dtype)
+        return ((x - mean) / scale).clamp(-self.clip, self.clip)
+
+    def _shift_and_scale(self, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+        """``mean`` and ``sqrt(var + eps)`` in ``dtype``, recomputed only when the statistics change.
+
+        Between updates (a whole rollout, all of an evaluation) they are constants; a tensor's
+        ``_version`` counts its in-place changes (`update`, `load_state_dict`), and holding the
+        statistics tensors keeps their ids from being reused while cached.
+        """
+        key = (dtype, id(self.mean), self.mean._version, id(self.var), self.var._version)
+        cache = self.__dict__.get("_cached")
+        if cache is None or cache[0] != key:
+            with torch.no_grad():
+                shift, scale = self.mean.to(dtype), torch.sqrt(self.var.to(dtype) + self.eps)
+            cache = (key, shift, scale, self.mean, self.var)
+            self.__dict__["_cached"] = cache
+        return cache[1], cache[2]
 
 
 class RunningReturnScale:

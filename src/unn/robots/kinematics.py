@@ -17,6 +17,7 @@ from unn.robots.spec import ArmSpec
 
 BAR_ANGLE_OFFSET = -np.pi / 2
 """theta_bar = phi_n + BAR_ANGLE_OFFSET."""
+_EYE3 = np.eye(3)
 
 
 def joint_positions(arm: ArmSpec, q: np.ndarray) -> np.ndarray:
@@ -42,14 +43,17 @@ def bar_jacobian(arm: ArmSpec, q: np.ndarray) -> np.ndarray:
 
     Column j is the bar twist produced by a unit speed of joint j: it moves every link from j on,
     so dx/dq_j = -sum_{i>=j} l_i sin(phi_i), dy/dq_j = sum_{i>=j} l_i cos(phi_i), dtheta/dq_j = 1.
+
+    The result is read-only and the last one is remembered: in a control step the input base,
+    the output base (and the oracle's several parts) ask for the Jacobian at the same ``q``.
     """
     q = np.asarray(q, dtype=np.float64)
-    phi = np.cumsum(q, axis=-1)
-    lengths = np.asarray(arm.link_lengths)
-    # Suffix sums: sum over i >= j, by reversing, cumulating and reversing back.
-    dx = -np.flip(np.cumsum(np.flip(lengths * np.sin(phi), -1), -1), -1)
-    dy = np.flip(np.cumsum(np.flip(lengths * np.cos(phi), -1), -1), -1)
-    return np.stack([dx, dy, np.ones_like(dx)], axis=-2)
+    key = (arm, q.shape, q.tobytes())
+    last = _last_jacobian
+    if last is not None and last[0] == key:
+        return last[1]
+    _, lc, ls = _link_terms(arm, q)
+    return _remember_jacobian(key, lc, ls)
 
 
 def bar_twist(arm: ArmSpec, q: np.ndarray, qdot: np.ndarray) -> np.ndarray:
@@ -64,16 +68,33 @@ def bar_state(arm: ArmSpec, q: np.ndarray, qdot: np.ndarray) -> tuple[np.ndarray
     theirs (tested); this is the input base's per-step forward model.
     """
     q = np.asarray(q, dtype=np.float64)
-    phi = np.cumsum(q, axis=-1)
-    lengths = np.asarray(arm.link_lengths)
-    lc, ls = lengths * np.cos(phi), lengths * np.sin(phi)
+    phi, lc, ls = _link_terms(arm, q)
     base = np.asarray(arm.base)
     tip = np.stack([base[0] + np.cumsum(lc, axis=-1)[..., -1], base[1] + np.cumsum(ls, axis=-1)[..., -1]], axis=-1)
     pose = np.concatenate([tip, (q.sum(axis=-1) + BAR_ANGLE_OFFSET)[..., None]], axis=-1)
-    dx = -np.flip(np.cumsum(np.flip(ls, -1), -1), -1)
-    dy = np.flip(np.cumsum(np.flip(lc, -1), -1), -1)
-    jac = np.stack([dx, dy, np.ones_like(dx)], axis=-2)
+    jac = _remember_jacobian((arm, q.shape, q.tobytes()), lc, ls)
     return pose, np.einsum("...ij,...j->...i", jac, np.asarray(qdot, dtype=np.float64))
+
+
+_last_jacobian: tuple[tuple, np.ndarray] | None = None
+
+
+def _link_terms(arm: ArmSpec, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Absolute link angles ``phi`` and the links' ``l cos(phi)``, ``l sin(phi)``."""
+    phi = np.cumsum(q, axis=-1)
+    lengths = np.asarray(arm.link_lengths)
+    return phi, lengths * np.cos(phi), lengths * np.sin(phi)
+
+
+def _remember_jacobian(key: tuple, lc: np.ndarray, ls: np.ndarray) -> np.ndarray:
+    global _last_jacobian
+    # Suffix sums (over i >= j): cumulate the reversed links, then reverse back.
+    dx = -np.cumsum(ls[..., ::-1], -1)[..., ::-1]
+    dy = np.cumsum(lc[..., ::-1], -1)[..., ::-1]
+    jac = np.stack([dx, dy, np.ones_like(dx)], axis=-2)
+    jac.flags.writeable = False
+    _last_jacobian = (key, jac)
+    return jac
 
 
 def inverse_kinematics(
@@ -110,5 +131,5 @@ def limit_joint_speed(qdot: np.ndarray, max_speed: float) -> np.ndarray:
 
 
 def _dls(jac: np.ndarray, twist: np.ndarray, damping: float) -> np.ndarray:
-    gram = jac @ np.swapaxes(jac, -1, -2) + damping**2 * np.eye(3)
+    gram = jac @ np.swapaxes(jac, -1, -2) + damping**2 * _EYE3
     return np.einsum("...ji,...j->...i", jac, np.linalg.solve(gram, twist[..., None])[..., 0])
