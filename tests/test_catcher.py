@@ -520,3 +520,29 @@ def test_tunnelling_check_detects_a_too_long_physics_step():
     physics = PhysicsConfig(substeps=1, iterations=10)
     crossings = [strike("arm3", offset, 0.0, physics)[1] for offset in (0.0, 0.05, 0.1)]
     assert any(crossings)
+
+
+def test_blown_up_flags_non_finite_and_impossibly_fast_worlds():
+    from unn.envs.catcher import MAX_SPEED, MAX_SPIN, blown_up
+    from unn.envs.physics import OMEGA, VX, VY
+
+    state = np.zeros((6, 4, 6))
+    state[1, 2, X] = np.nan  # a NaN anywhere
+    state[2, 0, VY] = -np.inf
+    state[3, 3, VX] = -(MAX_SPEED + 0.1)  # too fast, either sign
+    state[4, 1, OMEGA] = MAX_SPIN + 1.0  # spinning too fast
+    state[5, :, VX] = MAX_SPEED  # at the limit: still fine
+    state[5, :, OMEGA] = -MAX_SPIN
+    assert blown_up(state).tolist() == [False, True, True, True, True, False]
+
+
+def test_a_blown_up_world_terminates_with_no_reward_and_says_so():
+    env = make_vec(num_envs=2, autoreset_mode="Disabled")
+    env.reset(seed=0)
+    task = env.unwrapped.task
+    # Fling world 1's ball at 200 m/s: the next state is "impossibly fast".
+    task.worlds.set_bodies(np.array([1]), task.ball, np.array([[0.0, 2.4]]), np.array([[200.0, 0.0]]))
+    _, reward, terminated, truncated, info = env.step(np.zeros((2, 3), np.float32))
+    assert terminated.tolist() == [False, True] and not truncated.any()
+    assert info["physics_error"].tolist() == [False, True]
+    assert reward[1] == 0.0

@@ -136,9 +136,12 @@ class CatcherTask(BatchedTask):
 
 def blown_up(state: np.ndarray) -> np.ndarray:
     """Worlds whose body states ``(W, B, 6)`` are not finite or move impossibly fast."""
-    speed = np.abs(state[..., VX : VY + 1]).max(axis=(1, 2))
-    spin = np.abs(state[..., OMEGA]).max(axis=1)
-    return ~np.isfinite(state).all(axis=(1, 2)) | (speed > MAX_SPEED) | (spin > MAX_SPIN)
+    too_fast = (np.abs(state[..., VX : OMEGA + 1]) > _SPEED_LIMITS).any(axis=(1, 2))
+    return ~np.isfinite(state).all(axis=(1, 2)) | too_fast
+
+
+_SPEED_LIMITS = np.array([MAX_SPEED, MAX_SPEED, MAX_SPIN])
+"""Limits of the state columns VX, VY, OMEGA (adjacent: see `unn.envs.physics`)."""
 
 
 def bar_frame(arm: ArmSpec, last_link: np.ndarray) -> np.ndarray:
@@ -153,7 +156,8 @@ def touches_bar(bar: np.ndarray, point: np.ndarray, radius: float) -> np.ndarray
     """Whether a disc of ``radius`` at ``point`` touches each bar ``(W, 4)``, within the tolerance."""
     d = point - bar[:, :2]
     along = np.clip((d * bar[:, 2:]).sum(-1), -BAR_LENGTH / 2, BAR_LENGTH / 2)
-    gap = np.linalg.norm(d - along[:, None] * bar[:, 2:], axis=-1)
+    off = d - along[:, None] * bar[:, 2:]
+    gap = np.sqrt((off * off).sum(-1))  # np.linalg.norm's own arithmetic, without its overhead
     return gap <= radius + BAR_RADIUS + CONTACT_TOLERANCE
 
 
