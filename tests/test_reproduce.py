@@ -240,6 +240,7 @@ def test_table_end_to_end_in_a_process_pool_then_resumed(tmp_path):
     assert "| 3 joints |" in markdown and "success baseline only" in markdown and " ± " in markdown
     provenance = json.loads((out / "provenance.json").read_text())["tiny-table1"]
     assert provenance["command"].startswith("unn reproduce") and provenance["git_commit"]
+    assert provenance["git_dirty"] in (True, False)  # in a git checkout
     assert len(provenance["jobs"]) == 13
 
     second = reproduce(path, "quick", out, workers=2, log=lambda _: None)
@@ -334,3 +335,36 @@ def test_table_on_a_real_local_ray_instance(tmp_path):
         assert main(["reproduce", path, "--out", str(out), "--ray", context.address_info["address"]]) == 0
     finally:
         ray.shutdown()
+
+
+def test_a_job_another_process_is_running_is_refused_until_that_process_exits(tmp_path):
+    import subprocess
+    import textwrap
+
+    spec = {"task": "catcher", "robots": ["arm3"], "presets": 2, "num_envs": 2}
+    folder = tmp_path / "jobs" / "oracle-abc"
+    folder.mkdir(parents=True)
+    holder = textwrap.dedent(
+        f"""
+        import fcntl, os, sys
+        handle = open({str(folder / ".lock")!r}, "a+")
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        handle.write(f"pid {{os.getpid()}} on test"); handle.flush()
+        print("locked", flush=True)
+        sys.stdin.read()  # hold the lock until the test closes our stdin
+        """
+    )
+    child = subprocess.Popen([sys.executable, "-c", holder], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert child.stdout.readline().strip() == "locked"
+        with pytest.raises(
+            rp.JobBusy, match=rf"oracle-abc is being run by another process \(pid {child.pid} on test\)"
+        ):
+            rp.run_job("oracle", spec, "abc", str(tmp_path / "jobs"))
+        assert not (folder / "result.json").exists()
+    finally:
+        child.stdin.close()
+        child.wait(timeout=30)
+    # The holder is gone, and with it its lock: the job runs.
+    result = rp.run_job("oracle", spec, "abc", str(tmp_path / "jobs"))
+    assert result["hash"] == "abc" and (folder / "result.json").is_file()

@@ -72,16 +72,18 @@ table1), fig6 45 min (25 min after table1), fig8 2 h (nothing after table4); ``a
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import hashlib
 import io
 import json
+import os
 import platform
 import shlex
 import subprocess
 import time
 import tomllib
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field, fields
 from datetime import UTC, datetime
@@ -591,20 +593,57 @@ def run_job(kind: str, spec: dict[str, Any], job_hash: str, jobs_root: str) -> d
     import torch
 
     torch.set_num_threads(1)  # one core per job: parallelism comes from running jobs side by side
+    if kind not in JOB_KINDS:
+        raise ValueError(f"unknown job kind {kind!r}; kinds are {list(JOB_KINDS)}")
     root = Path(jobs_root)
     folder = root / f"{kind}-{job_hash}"
-    folder.mkdir(parents=True, exist_ok=True)
-    atomic_write(folder / "job.json", json.dumps({"hash": job_hash, "kind": kind, "spec": spec}, indent=2))
-    start = time.perf_counter()
-    if kind == "train":
-        output = _run_train(spec, folder, root)
-    elif kind in ("evaluate", "transfer", "oracle"):
-        output = _run_evaluation(kind, spec, folder, root)
-    else:
-        raise ValueError(f"unknown job kind {kind!r}; kinds are {list(JOB_KINDS)}")
-    result = {"hash": job_hash, "kind": kind, "seconds": time.perf_counter() - start, **output}
-    atomic_write(folder / "result.json", json.dumps(result, indent=2))
+    with job_lock(folder):
+        atomic_write(folder / "job.json", json.dumps({"hash": job_hash, "kind": kind, "spec": spec}, indent=2))
+        start = time.perf_counter()
+        output = _run_train(spec, folder, root) if kind == "train" else _run_evaluation(kind, spec, folder, root)
+        result = {"hash": job_hash, "kind": kind, "seconds": time.perf_counter() - start, **output}
+        atomic_write(folder / "result.json", json.dumps(result, indent=2))
     return result
+
+
+class JobBusy(RuntimeError):
+    """Another process is running this job (in the same jobs folder) right now."""
+
+
+@contextlib.contextmanager
+def job_lock(folder: Path) -> Iterator[None]:
+    """Hold an exclusive lock on a job folder while its job runs.
+
+    Two reproductions writing into the same ``--out`` (or a pool worker that outlived a killed
+    parent) would otherwise run one job twice into one folder, mixing its checkpoints. The
+    lock is an advisory ``flock`` on ``folder/.lock``: the operating system drops it when its
+    holder exits, however it exits, so there is no stale lock to clean up. Where ``fcntl`` does
+    not exist (Windows) jobs run unlocked.
+    """
+    folder.mkdir(parents=True, exist_ok=True)
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover  (not on Linux or macOS)
+        yield
+        return
+    with open(folder / ".lock", "a+") as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            handle.seek(0)
+            holder = handle.read().strip() or "unknown"
+            raise JobBusy(
+                f"{folder.name} is being run by another process ({holder}): another `unn reproduce` into the "
+                "same --out? Let it finish (or stop it), then rerun; finished jobs are skipped."
+            ) from None
+        handle.seek(0)
+        handle.truncate()
+        handle.write(f"pid {os.getpid()} on {platform.node()}\n")
+        handle.flush()
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
 
 
 def _run_train(spec: dict[str, Any], folder: Path, root: Path) -> dict[str, Any]:
@@ -837,18 +876,22 @@ def reproduce(
     plans = [plan_target(planner, t, preset) for t in targets]
     log(f"{', '.join(t.name for t in targets)} ({preset}): {len(planner.jobs)} job(s) -> {out}")
     jobs_root = out / "jobs"
+    commit, dirty = git_commit(), git_dirty()  # the code the jobs start with
     ran, skipped = execute(planner.jobs, jobs_root, workers, ray_address, log)
     report = RunReport(out, ran, skipped)
     command = command or shlex.join(["unn", "reproduce", str(target), "--preset", preset, "--out", str(out)])
     provenance = {
         "command": command,
-        "git_commit": git_commit(),
+        "git_commit": commit,
+        "git_dirty": dirty,
         "finished": datetime.now(UTC).isoformat(timespec="seconds"),
         "preset": preset,
         "python": platform.python_version(),
         "torch": _version("torch"),
         "unn": _version("unn"),
     }
+    if git_commit() != commit:
+        provenance["git_commit_at_end"] = git_commit()  # the checkout moved while the jobs ran
     for plan in plans:
         if plan.target.kind == "curves":
             rows, files = figures.write_figure(plan, planner.jobs, jobs_root, out)
@@ -891,6 +934,21 @@ def git_commit(cwd: Path = REPO_ROOT) -> str:
     except (OSError, subprocess.SubprocessError):
         return "unknown"
     return done.stdout.strip() if done.returncode == 0 and done.stdout.strip() else "unknown"
+
+
+def git_dirty(cwd: Path = REPO_ROOT) -> bool | None:
+    """Whether tracked files differ from the commit (None when unknown)."""
+    try:
+        done = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=cwd,
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return bool(done.stdout.strip()) if done.returncode == 0 else None
 
 
 def _version(package: str) -> str:
