@@ -91,7 +91,7 @@ def main() -> None:
 
     def report(label: str, policy) -> None:
         summary = evaluate(env_id, policy, args.presets, num_envs=args.num_envs, **env_kwargs).summary()
-        print(f"  {label:58s} success {summary['success_rate']:6.1%}   mean return {summary['mean_return']:8.1f}")
+        print(f"  {label:66s} success {summary['success_rate']:6.1%}   mean return {summary['mean_return']:8.1f}")
 
     print(f"{args.task} {' + '.join(names)}, presets 0..{args.presets - 1}:")
     report("oracle, its own joint commands", oracle())
