@@ -1,0 +1,105 @@
+"""Does a notice learn better through a less damped A output base? A pilot, one seed per setting.
+
+    python benchmarks/a_base_pilot.py [--task catcher|double-catcher] [--robots arm3 ...]
+                                      [--steps 3e6] [--seed 0] [--damping 0.3 0.05]
+                                      [--range-factor 1] [--transfer arm4 arm5 arm6]
+
+`benchmarks/base_ceiling.py` shows that the A output base bends the motions of the scripted
+oracle, most of all through its IK damping (`IK_DAMPING` = 0.3). This trains a notice through A
+bases whose output base uses another damping (and optionally a wider instruction range:
+an instruction of 1 then asks for ``range_factor`` times `INSTRUCTION_SCALE`), with the same PPO
+and budget as `unn train`, and evaluates it on the presets (2000 catcher, 1500 double-catcher);
+on the catcher it also moves the notice zero-shot to the ``--transfer`` arms through A bases of
+the same damping. One line per damping. Only this script builds such bases: the library's A
+bases, and every result in results/, use the defaults.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+import unn  # noqa: F401  (registers the envs)
+from unn.algorithm.ppo import PPO, PPOConfig
+from unn.bases.analytical import AnalyticalInputBase, AnalyticalOutputBase
+from unn.envs import CATCHER_ID, DOUBLE_CATCHER_ID
+from unn.evaluation import evaluate
+from unn.experiments.train import signature_for
+from unn.policy.agents import ModularPolicy, NoticeAgent
+from unn.policy.notice import Notice
+from unn.robots.spec import ArmSpec, resolve_arm
+
+
+def output_bases(arms: list[ArmSpec], damping: float, range_factor: float) -> list[AnalyticalOutputBase]:
+    bases = [AnalyticalOutputBase(arm, damping=damping) for arm in arms]
+    for base in bases:
+        base.scale = base.scale * range_factor
+    return bases
+
+
+def env_kwargs(arms: list[ArmSpec]) -> dict:
+    return {"robot": arms[0]} if len(arms) == 1 else {"robots": tuple(arms)}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--task", choices=["catcher", "double-catcher"], default="catcher")
+    parser.add_argument("--robots", nargs="+", default=None)
+    parser.add_argument("--steps", type=float, default=3e6)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--damping", type=float, nargs="+", default=[0.3, 0.05])
+    parser.add_argument("--range-factor", type=float, default=1.0)
+    parser.add_argument("--transfer", nargs="*", default=["arm4", "arm5", "arm6"], help="catcher only")
+    parser.add_argument("--num-envs", type=int, default=64)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    double = args.task == "double-catcher"
+    arms = [resolve_arm(r) for r in (args.robots or (["arm3", "arm3"] if double else ["arm3"]))]
+    if len(arms) != (2 if double else 1):
+        parser.error(f"--robots: the {args.task} takes {2 if double else 1} robot(s)")
+    env_id, presets = (DOUBLE_CATCHER_ID, 1500) if double else (CATCHER_ID, 2000)
+
+    for damping in args.damping:
+        torch.manual_seed(args.seed)
+        env = gym.make_vec(
+            env_id,
+            num_envs=args.num_envs,
+            vectorization_mode="vector_entry_point",
+            autoreset_mode="SameStep",
+            **env_kwargs(arms),
+        )
+        n_obs = sum(int(np.prod(space.shape)) for space in env.single_observation_space.values())
+        inputs = [AnalyticalInputBase(arm) for arm in arms]
+        agent = NoticeAgent(
+            Notice(signature_for(env, env_id)), inputs, output_bases(arms, damping, args.range_factor), n_obs
+        )
+        ppo = PPO(agent, env, PPOConfig(), int(args.steps), args.seed)
+        start = time.perf_counter()
+        while ppo.iteration < ppo.iterations:
+            ppo.iterate()
+        seconds = time.perf_counter() - start
+        env.close()
+        policy = ModularPolicy(agent.notice, agent.inputs, agent.outputs)
+        result = evaluate(env_id, policy, presets, num_envs=args.num_envs, **env_kwargs(arms)).summary()
+        line = (
+            f"damping {damping:g}, range x{args.range_factor:g}, {args.task} {'+'.join(a.name for a in arms)}, "
+            f"seed {args.seed}, {ppo.global_step} steps ({seconds:.0f} s): {result['successes']}/{presets} "
+            f"successes, mean return {result['mean_return']:.1f}"
+        )
+        if not double:
+            for name in args.transfer:
+                arm = resolve_arm(name)
+                moved = ModularPolicy(
+                    agent.notice, [AnalyticalInputBase(arm)], output_bases([arm], damping, args.range_factor)
+                )
+                summary = evaluate(env_id, moved, presets, num_envs=args.num_envs, robot=arm).summary()
+                line += f"; zero-shot {name} {summary['successes']}"
+        print(line, flush=True)
+
+
+if __name__ == "__main__":
+    main()
