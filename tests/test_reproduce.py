@@ -368,3 +368,40 @@ def test_a_job_another_process_is_running_is_refused_until_that_process_exits(tm
     # The holder is gone, and with it its lock: the job runs.
     result = rp.run_job("oracle", spec, "abc", str(tmp_path / "jobs"))
     assert result["hash"] == "abc" and (folder / "result.json").is_file()
+
+
+def test_a_job_finished_meanwhile_is_not_run_again(tmp_path, monkeypatch):
+    spec = {"task": "catcher", "robots": ["arm3"], "presets": 2, "num_envs": 2}
+    first = rp.run_job("oracle", spec, "abc", str(tmp_path))
+    calls = []
+    monkeypatch.setattr(rp, "_run_evaluation", lambda *args: calls.append(args) or {})
+    # A second reproduction that planned the job before the first finished it gets its result.
+    assert rp.run_job("oracle", spec, "abc", str(tmp_path)) == first and calls == []
+
+
+def test_git_dirty_looks_at_the_code_not_at_results(tmp_path):
+    import shutil
+    import subprocess
+
+    if shutil.which("git") is None:
+        pytest.skip("git is not installed")
+
+    def git(*args):
+        subprocess.run(["git", *args], cwd=tmp_path, check=True, capture_output=True)
+
+    (tmp_path / "src").mkdir()
+    (tmp_path / "results").mkdir()
+    (tmp_path / "src" / "code.py").write_text("x = 1\n")
+    (tmp_path / "results" / "table.md").write_text("| a |\n")
+    git("init", "-q")
+    git("add", ".")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "init")
+    assert rp.git_dirty(tmp_path) is False
+    (tmp_path / "results" / "table.md").write_text("| b |\n")  # a reproduction rewrote its table
+    assert rp.git_dirty(tmp_path) is False
+    (tmp_path / "src" / "new.py").write_text("y = 2\n")  # a new module is code too
+    assert rp.git_dirty(tmp_path) is True
+    (tmp_path / "src" / "new.py").unlink()
+    (tmp_path / "src" / "code.py").write_text("x = 2\n")
+    assert rp.git_dirty(tmp_path) is True
+    assert rp.git_dirty(tmp_path / "src" / "code.py") is None  # not a folder: unknown

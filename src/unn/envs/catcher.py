@@ -134,14 +134,15 @@ class CatcherTask(BatchedTask):
         return draw_scene(scene, size)
 
 
+_SPEED_LIMITS = np.array([MAX_SPEED, MAX_SPEED, MAX_SPIN])
+"""Limits of the state columns VX, VY, OMEGA, in that order."""
+assert (VY, OMEGA) == (VX + 1, VX + 2), "blown_up reads VX, VY, OMEGA as one slice of adjacent columns"
+
+
 def blown_up(state: np.ndarray) -> np.ndarray:
     """Worlds whose body states ``(W, B, 6)`` are not finite or move impossibly fast."""
     too_fast = (np.abs(state[..., VX : OMEGA + 1]) > _SPEED_LIMITS).any(axis=(1, 2))
     return ~np.isfinite(state).all(axis=(1, 2)) | too_fast
-
-
-_SPEED_LIMITS = np.array([MAX_SPEED, MAX_SPEED, MAX_SPIN])
-"""Limits of the state columns VX, VY, OMEGA (adjacent: see `unn.envs.physics`)."""
 
 
 def bar_frame(arm: ArmSpec, last_link: np.ndarray) -> np.ndarray:

@@ -74,6 +74,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import errno
 import hashlib
 import io
 import json
@@ -83,6 +84,7 @@ import shlex
 import subprocess
 import time
 import tomllib
+import warnings
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field, fields
@@ -92,6 +94,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+try:
+    import fcntl  # job folder locks; absent on Windows, where jobs run unlocked
+except ImportError:  # pragma: no cover
+    fcntl = None
 
 from unn.algorithm.ppo import PPOConfig
 from unn.bases.files import check_base_type
@@ -598,6 +605,9 @@ def run_job(kind: str, spec: dict[str, Any], job_hash: str, jobs_root: str) -> d
     root = Path(jobs_root)
     folder = root / f"{kind}-{job_hash}"
     with job_lock(folder):
+        done = _finished_result(folder, job_hash)
+        if done is not None:  # another reproduction finished it while this one waited to start it
+            return done
         atomic_write(folder / "job.json", json.dumps({"hash": job_hash, "kind": kind, "spec": spec}, indent=2))
         start = time.perf_counter()
         output = _run_train(spec, folder, root) if kind == "train" else _run_evaluation(kind, spec, folder, root)
@@ -617,33 +627,54 @@ def job_lock(folder: Path) -> Iterator[None]:
     Two reproductions writing into the same ``--out`` (or a pool worker that outlived a killed
     parent) would otherwise run one job twice into one folder, mixing its checkpoints. The
     lock is an advisory ``flock`` on ``folder/.lock``: the operating system drops it when its
-    holder exits, however it exits, so there is no stale lock to clean up. Where ``fcntl`` does
-    not exist (Windows) jobs run unlocked.
+    holder exits, however it exits, so there is no stale lock to clean up. Jobs run unlocked
+    where there is no ``flock``: on Windows, and on file systems that refuse it (some network
+    mounts; NFS may also grant it per node only, so on a multi-node Ray cluster the lock guards
+    one node's processes).
     """
     folder.mkdir(parents=True, exist_ok=True)
-    try:
-        import fcntl
-    except ImportError:  # pragma: no cover  (not on Linux or macOS)
-        yield
-        return
     with open(folder / ".lock", "a+") as handle:
-        try:
-            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
+        locked = _try_lock(handle, folder)
+        if locked:
             handle.seek(0)
-            holder = handle.read().strip() or "unknown"
-            raise JobBusy(
-                f"{folder.name} is being run by another process ({holder}): another `unn reproduce` into the "
-                "same --out? Let it finish (or stop it), then rerun; finished jobs are skipped."
-            ) from None
-        handle.seek(0)
-        handle.truncate()
-        handle.write(f"pid {os.getpid()} on {platform.node()}\n")
-        handle.flush()
+            handle.truncate()
+            handle.write(f"pid {os.getpid()} on {platform.node()}\n")
+            handle.flush()
         try:
             yield
         finally:
-            fcntl.flock(handle, fcntl.LOCK_UN)
+            if locked:
+                fcntl.flock(handle, fcntl.LOCK_UN)
+
+
+def _try_lock(handle: Any, folder: Path) -> bool:
+    """Take the lock (True), find no locking here (False), or raise `JobBusy`."""
+    if fcntl is None:
+        return False
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        handle.seek(0)
+        holder = handle.read().strip() or "unknown"
+        raise JobBusy(
+            f"{folder.name} is being run by another process ({holder}): another `unn reproduce` into the "
+            "same --out? Let it finish (or stop it), then rerun; finished jobs are skipped."
+        ) from None
+    except OSError as error:
+        if error.errno in (errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOSYS, errno.EINVAL):
+            warnings.warn(f"{folder}: this file system refuses flock ({error}); the job runs unlocked", stacklevel=3)
+            return False
+        raise
+    return True
+
+
+def _finished_result(folder: Path, job_hash: str) -> dict[str, Any] | None:
+    path = folder / "result.json"
+    try:
+        result = json.loads(path.read_text()) if path.is_file() else None
+    except (json.JSONDecodeError, OSError):
+        return None
+    return result if isinstance(result, dict) and result.get("hash") == job_hash else None
 
 
 def _run_train(spec: dict[str, Any], folder: Path, root: Path) -> dict[str, Any]:
@@ -720,13 +751,7 @@ class RunReport:
 
 
 def is_done(jobs_root: Path, job: Job) -> bool:
-    path = jobs_root / job.folder / "result.json"
-    if not path.is_file():
-        return False
-    try:
-        return json.loads(path.read_text()).get("hash") == job.hash
-    except (json.JSONDecodeError, OSError):
-        return False
+    return _finished_result(jobs_root / job.folder, job.hash) is not None
 
 
 def execute(
@@ -890,8 +915,11 @@ def reproduce(
         "torch": _version("torch"),
         "unn": _version("unn"),
     }
-    if git_commit() != commit:
-        provenance["git_commit_at_end"] = git_commit()  # the checkout moved while the jobs ran
+    end_commit = git_commit()
+    if end_commit != commit:
+        provenance["git_commit_at_end"] = end_commit  # the checkout moved while the jobs ran
+    if git_dirty() and not dirty:
+        provenance["git_dirty_at_end"] = True  # code changed while the jobs ran
     for plan in plans:
         if plan.target.kind == "curves":
             rows, files = figures.write_figure(plan, planner.jobs, jobs_root, out)
@@ -936,16 +964,16 @@ def git_commit(cwd: Path = REPO_ROOT) -> str:
     return done.stdout.strip() if done.returncode == 0 and done.stdout.strip() else "unknown"
 
 
+CODE_PATHS = ("src", "experiments", "pyproject.toml")
+"""What `git_dirty` looks at: the code and the experiment definitions, not results/ (which a
+reproduction itself rewrites)."""
+
+
 def git_dirty(cwd: Path = REPO_ROOT) -> bool | None:
-    """Whether tracked files differ from the commit (None when unknown)."""
+    """Whether the code differs from the commit, new untracked files included (None when unknown)."""
+    command = ["git", "--no-optional-locks", "status", "--porcelain", "--untracked-files=all", "--", *CODE_PATHS]
     try:
-        done = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no"],
-            cwd=cwd,
-            capture_output=True,
-            text=True,
-            timeout=10,
-        )
+        done = subprocess.run(command, cwd=cwd, capture_output=True, text=True, timeout=10)
     except (OSError, subprocess.SubprocessError):
         return None
     return bool(done.stdout.strip()) if done.returncode == 0 else None

@@ -20,7 +20,9 @@ def layer(n_in: int, n_out: int, gain: float = math.sqrt(2)) -> nn.Linear:
 class MLP(nn.Sequential):
     """Linear layers with tanh between them: an ``nn.Sequential`` (same parameters and state-dict
     keys) whose forward calls the layers' functions directly. The same operations, without a
-    module call per layer, which was a visible share of a 64-env rollout step."""
+    module call per layer, which was a visible share of a 64-env rollout step. Hooks registered
+    on its layers are therefore not called (nothing here uses them); a layer other than Linear
+    or Tanh is called as a module."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         for module in self:

@@ -41,18 +41,30 @@ class RunningNorm(nn.Module):
     def _shift_and_scale(self, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
         """``mean`` and ``sqrt(var + eps)`` in ``dtype``, recomputed only when the statistics change.
 
-        Between updates (a whole rollout, all of an evaluation) they are constants; a tensor's
-        ``_version`` counts its in-place changes (`update`, `load_state_dict`), and holding the
-        statistics tensors keeps their ids from being reused while cached.
+        Between updates (a whole rollout, all of an evaluation) they are constants. The cache
+        holds the statistics tensors themselves with their ``_version`` (which counts in-place
+        changes: `update`, `load_state_dict`), so a replaced or modified buffer is always seen.
+        Not for modules built under ``torch.inference_mode`` (their tensors have no version).
         """
-        key = (dtype, id(self.mean), self.mean._version, id(self.var), self.var._version)
-        cache = self.__dict__.get("_cached")
-        if cache is None or cache[0] != key:
+        cache = getattr(self, "_cached", None)
+        if (
+            cache is None
+            or cache[0] != dtype
+            or cache[1] is not self.mean
+            or cache[2] != self.mean._version
+            or cache[3] is not self.var
+            or cache[4] != self.var._version
+        ):
             with torch.no_grad():
                 shift, scale = self.mean.to(dtype), torch.sqrt(self.var.to(dtype) + self.eps)
-            cache = (key, shift, scale, self.mean, self.var)
-            self.__dict__["_cached"] = cache
-        return cache[1], cache[2]
+            cache = (dtype, self.mean, self.mean._version, self.var, self.var._version, shift, scale)
+            self._cached = cache
+        return cache[5], cache[6]
+
+    def __getstate__(self) -> dict:
+        state = dict(super().__getstate__())
+        state.pop("_cached", None)  # derived; rebuilt on the next forward
+        return state
 
 
 class RunningReturnScale:

@@ -18,6 +18,9 @@ from unn.robots.spec import ArmSpec
 BAR_ANGLE_OFFSET = -np.pi / 2
 """theta_bar = phi_n + BAR_ANGLE_OFFSET."""
 _EYE3 = np.eye(3)
+"""The damping term's identity (J J^T is 3 x 3 for every arm)."""
+_last_jacobian: tuple[tuple, np.ndarray] | None = None
+"""A one-entry memo, ``(key, jacobian)``: see `bar_jacobian`."""
 
 
 def joint_positions(arm: ArmSpec, q: np.ndarray) -> np.ndarray:
@@ -76,9 +79,6 @@ def bar_state(arm: ArmSpec, q: np.ndarray, qdot: np.ndarray) -> tuple[np.ndarray
     return pose, np.einsum("...ij,...j->...i", jac, np.asarray(qdot, dtype=np.float64))
 
 
-_last_jacobian: tuple[tuple, np.ndarray] | None = None
-
-
 def _link_terms(arm: ArmSpec, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Absolute link angles ``phi`` and the links' ``l cos(phi)``, ``l sin(phi)``."""
     phi = np.cumsum(q, axis=-1)
@@ -87,6 +87,8 @@ def _link_terms(arm: ArmSpec, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np
 
 
 def _remember_jacobian(key: tuple, lc: np.ndarray, ls: np.ndarray) -> np.ndarray:
+    """The Jacobian from the links' ``l cos(phi)``, ``l sin(phi)``, made read-only and remembered
+    under ``key = (arm, q.shape, q.tobytes())``."""
     global _last_jacobian
     # Suffix sums (over i >= j): cumulate the reversed links, then reverse back.
     dx = -np.cumsum(ls[..., ::-1], -1)[..., ::-1]
