@@ -26,23 +26,17 @@ import torch
 import unn  # noqa: F401  (registers the envs)
 from unn.algorithm.ppo import PPO, PPOConfig
 from unn.bases.analytical import AnalyticalInputBase, AnalyticalOutputBase
-from unn.envs import CATCHER_ID, DOUBLE_CATCHER_ID
+from unn.bases.interface import INSTRUCTION_SCALE
 from unn.evaluation import evaluate
-from unn.experiments.train import signature_for
+from unn.experiments.train import TASK_IDS, signature_for, task_env_kwargs
 from unn.policy.agents import ModularPolicy, NoticeAgent
 from unn.policy.notice import Notice
 from unn.robots.spec import ArmSpec, resolve_arm
 
 
 def output_bases(arms: list[ArmSpec], damping: float, range_factor: float) -> list[AnalyticalOutputBase]:
-    bases = [AnalyticalOutputBase(arm, damping=damping) for arm in arms]
-    for base in bases:
-        base.scale = base.scale * range_factor
-    return bases
-
-
-def env_kwargs(arms: list[ArmSpec]) -> dict:
-    return {"robot": arms[0]} if len(arms) == 1 else {"robots": tuple(arms)}
+    scale = tuple(np.asarray(INSTRUCTION_SCALE) * range_factor)
+    return [AnalyticalOutputBase(arm, damping=damping, scale=scale) for arm in arms]
 
 
 def main() -> None:
@@ -58,10 +52,12 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     double = args.task == "double-catcher"
-    arms = [resolve_arm(r) for r in (args.robots or (["arm3", "arm3"] if double else ["arm3"]))]
-    if len(arms) != (2 if double else 1):
-        parser.error(f"--robots: the {args.task} takes {2 if double else 1} robot(s)")
-    env_id, presets = (DOUBLE_CATCHER_ID, 1500) if double else (CATCHER_ID, 2000)
+    try:
+        kwargs = task_env_kwargs(args.task, args.robots or (["arm3", "arm3"] if double else ["arm3"]))
+    except ValueError as error:
+        parser.error(f"--robots: {error}")
+    arms = list(kwargs["robots"]) if double else [kwargs["robot"]]
+    env_id, presets = TASK_IDS[args.task], (1500 if double else 2000)
 
     for damping in args.damping:
         torch.manual_seed(args.seed)
@@ -70,7 +66,7 @@ def main() -> None:
             num_envs=args.num_envs,
             vectorization_mode="vector_entry_point",
             autoreset_mode="SameStep",
-            **env_kwargs(arms),
+            **kwargs,
         )
         n_obs = sum(int(np.prod(space.shape)) for space in env.single_observation_space.values())
         inputs = [AnalyticalInputBase(arm) for arm in arms]
@@ -84,7 +80,7 @@ def main() -> None:
         seconds = time.perf_counter() - start
         env.close()
         policy = ModularPolicy(agent.notice, agent.inputs, agent.outputs)
-        result = evaluate(env_id, policy, presets, num_envs=args.num_envs, **env_kwargs(arms)).summary()
+        result = evaluate(env_id, policy, presets, num_envs=args.num_envs, **kwargs).summary()
         line = (
             f"damping {damping:g}, range x{args.range_factor:g}, {args.task} {'+'.join(a.name for a in arms)}, "
             f"seed {args.seed}, {ppo.global_step} steps ({seconds:.0f} s): {result['successes']}/{presets} "

@@ -34,10 +34,10 @@ from unn.bases.analytical import IK_DAMPING, MAX_JOINT_ACCELERATION, AnalyticalO
 from unn.bases.interface import INSTRUCTION_SCALE
 from unn.control import CatcherOracle
 from unn.control.double_oracle import DoubleCatcherOracle
-from unn.envs import CATCHER_ID, DOUBLE_CATCHER_ID
 from unn.evaluation import evaluate
+from unn.experiments.train import TASK_IDS, task_env_kwargs
 from unn.robots.kinematics import bar_jacobian
-from unn.robots.spec import ArmSpec, resolve_arm
+from unn.robots.spec import ArmSpec
 
 
 class ThroughOutputBases:
@@ -48,10 +48,8 @@ class ThroughOutputBases:
     ) -> None:
         self.oracle = oracle
         self.arms = arms
-        self.bases = [AnalyticalOutputBase(arm, damping, max_acceleration) for arm in arms]
-        self.scale = np.asarray(INSTRUCTION_SCALE) * range_factor
-        for base in self.bases:
-            base.scale = self.scale  # an instruction of 1 asks for range_factor times the usual twist
+        self.scale = np.asarray(INSTRUCTION_SCALE) * range_factor  # an instruction of 1 asks for this twist
+        self.bases = [AnalyticalOutputBase(arm, damping, max_acceleration, tuple(self.scale)) for arm in arms]
 
     def reset(self, worlds: np.ndarray) -> None:
         self.oracle.reset(worlds)
@@ -81,10 +79,12 @@ def main() -> None:
     torch.set_num_threads(1)
     double = args.task == "double-catcher"
     names = args.robots or (["arm3", "arm3"] if double else ["arm3"])
-    if len(names) != (2 if double else 1):
-        parser.error(f"--robots: the {args.task} takes {2 if double else 1} robot(s), got {len(names)}")
-    arms = [resolve_arm(name) for name in names]
-    env_id, env_kwargs = (DOUBLE_CATCHER_ID, {"robots": tuple(arms)}) if double else (CATCHER_ID, {"robot": arms[0]})
+    try:
+        env_kwargs = task_env_kwargs(args.task, names)
+    except ValueError as error:
+        parser.error(f"--robots: {error}")
+    arms = list(env_kwargs["robots"]) if double else [env_kwargs["robot"]]
+    env_id = TASK_IDS[args.task]
 
     def oracle():
         return DoubleCatcherOracle(tuple(arms)) if double else CatcherOracle(arms[0])

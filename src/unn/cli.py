@@ -40,16 +40,6 @@ def make_policy(name: str, task: str, robots: list[str]):
     return DoubleCatcherOracle(tuple(robots))
 
 
-def env_kwargs(task: str, robots: list) -> dict:
-    if task == "catcher":
-        if len(robots) != 1:
-            raise ValueError(f"the catcher takes one robot, got {robots}")
-        return {"robot": resolve_arm(robots[0])}
-    if len(robots) != 2:
-        raise ValueError(f"the double-catcher takes two robots, got {robots}")
-    return {"robots": tuple(resolve_arm(r) for r in robots)}
-
-
 def run_evaluation(console: Console, label: str, env_id: str, policy, presets: int, **kwargs) -> EvalResult:
     with progress_bar(console) as bar:
         job = bar.add_task(f"evaluating {label}", total=presets)
@@ -138,9 +128,10 @@ def cmd_compare(args: argparse.Namespace, console: Console) -> int:
 
 def cmd_transfer(args: argparse.Namespace, console: Console) -> int:
     from unn.experiments.artifacts import load_policy, transfer_policy
+    from unn.experiments.train import task_env_kwargs
 
     robots = args.robot or (["arm3"] if args.task == "catcher" else ["arm3", "arm3"])
-    kwargs = env_kwargs(args.task, robots)
+    kwargs = task_env_kwargs(args.task, robots)
     arms = [kwargs["robot"]] if args.task == "catcher" else list(kwargs["robots"])
     bases = args.bases * len(arms) if len(args.bases) == 1 else args.bases
     policy = transfer_policy(args.notice, args.task, arms, bases)
@@ -189,8 +180,10 @@ def cmd_render(args: argparse.Namespace, console: Console) -> int:
         policy, config = load_policy(args.agent)
         env_id, kwargs, label = config.env_id, config.env_kwargs(), args.agent
     else:
+        from unn.experiments.train import task_env_kwargs
+
         robots = args.robot or (["arm3"] if args.task == "catcher" else ["arm3", "arm3"])
-        kwargs = env_kwargs(args.task, robots)
+        kwargs = task_env_kwargs(args.task, robots)
         policy, env_id, label = make_policy(args.policy, args.task, robots), TASKS[args.task], f"{args.policy} {robots}"
     out = record_episode(env_id, policy, args.out, preset=args.preset, **kwargs)
     console.print(

@@ -44,12 +44,17 @@ class AnalyticalOutputBase:
     kind = "A"
 
     def __init__(
-        self, arm: ArmSpec, damping: float = IK_DAMPING, max_acceleration: float = MAX_JOINT_ACCELERATION
+        self,
+        arm: ArmSpec,
+        damping: float = IK_DAMPING,
+        max_acceleration: float = MAX_JOINT_ACCELERATION,
+        scale: tuple[float, float, float] = INSTRUCTION_SCALE,
     ) -> None:
         self.arm = arm
         self.damping = damping
         self.max_acceleration = max_acceleration
-        self.scale = np.asarray(INSTRUCTION_SCALE)
+        self.scale = np.asarray(scale)
+        """The twist an instruction of 1 asks for (m/s, m/s, rad/s); the notice interface's by default."""
 
     def joint_actions(self, instruction: np.ndarray, robot_obs: np.ndarray) -> np.ndarray:
         q, qdot_now = split_robot_obs(robot_obs, self.arm.n_joints)

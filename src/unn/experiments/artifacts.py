@@ -10,7 +10,7 @@ import numpy as np
 
 from unn.bases.files import load_bases, make_bases
 from unn.evaluation import Policy
-from unn.experiments.train import TASK_IDS, TrainConfig, signature_for
+from unn.experiments.train import TASK_IDS, TrainConfig, signature_for, task_env_kwargs
 from unn.files import read_torch_file
 from unn.policy.agents import BaselineAgent, ModularPolicy
 from unn.policy.notice import Notice
@@ -48,9 +48,7 @@ def transfer_policy(
     notice_path: str | Path, task: str, robots: list[ArmSpec], bases: list[str], seed: int = 0
 ) -> ModularPolicy:
     """A notice plugged zero-shot into other robots through new bases of type A or B (or saved bases files)."""
-    if task not in TASK_IDS:
-        raise ValueError(f"unknown task {task!r}; tasks are {sorted(TASK_IDS)}")
-    env_kwargs = {"robot": robots[0]} if task == "catcher" else {"robots": tuple(robots)}
+    env_kwargs = task_env_kwargs(task, robots)
     expected = signature_for(_env(TASK_IDS[task], env_kwargs), TASK_IDS[task])
     notice = Notice.load(notice_path, expected=expected)
     inputs, outputs = [], []

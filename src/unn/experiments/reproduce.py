@@ -103,7 +103,7 @@ except ImportError:  # pragma: no cover
 from unn.algorithm.ppo import PPOConfig
 from unn.bases.files import check_base_type
 from unn.evaluation import EvalResult, compare
-from unn.experiments.train import TASK_IDS, TrainConfig
+from unn.experiments.train import TASK_IDS, TrainConfig, task_env_kwargs
 from unn.files import atomic_write
 from unn.robots.spec import resolve_arm
 
@@ -700,7 +700,7 @@ def _run_evaluation(kind: str, spec: dict[str, Any], folder: Path, root: Path) -
     else:
         arms = [resolve_arm(r) for r in spec["robots"]]
         env_id = TASK_IDS[spec["task"]]
-        env_kwargs = {"robot": arms[0]} if spec["task"] == "catcher" else {"robots": tuple(arms)}
+        env_kwargs = task_env_kwargs(spec["task"], arms)
         if kind == "transfer":
             from unn.experiments.artifacts import transfer_policy
 

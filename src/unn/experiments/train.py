@@ -37,6 +37,21 @@ from unn.policy.notice import Notice, NoticeSignature
 from unn.robots.spec import resolve_arm
 
 TASK_IDS = {"catcher": CATCHER_ID, "double-catcher": DOUBLE_CATCHER_ID}
+
+
+def task_env_kwargs(task: str, robots: list | tuple) -> dict[str, Any]:
+    """The env keyword arguments of ``task`` for ``robots`` (preset names, .toml paths or ArmSpecs)."""
+    if task not in TASK_IDS:
+        raise ValueError(f"unknown task {task!r}; tasks are {sorted(TASK_IDS)}")
+    if task == "catcher":
+        if len(robots) != 1:
+            raise ValueError(f"the catcher takes one robot, got {list(robots)}")
+        return {"robot": resolve_arm(robots[0])}
+    if len(robots) != 2:
+        raise ValueError(f"the double-catcher takes two robots, got {list(robots)}")
+    return {"robots": tuple(resolve_arm(r) for r in robots)}
+
+
 AGENTS = ("notice", "baseline", "bases")
 
 
@@ -102,9 +117,7 @@ class TrainConfig:
         return TASK_IDS[self.task]
 
     def env_kwargs(self) -> dict[str, Any]:
-        if self.task == "catcher":
-            return {"robot": resolve_arm(self.robots[0])}
-        return {"robots": tuple(resolve_arm(r) for r in self.robots)}
+        return task_env_kwargs(self.task, self.robots)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -51,7 +51,7 @@ def bar_jacobian(arm: ArmSpec, q: np.ndarray) -> np.ndarray:
     the output base (and the oracle's several parts) ask for the Jacobian at the same ``q``.
     """
     q = np.asarray(q, dtype=np.float64)
-    key = (arm, q.shape, q.tobytes())
+    key = _jacobian_key(arm, q)
     last = _last_jacobian
     if last is not None and last[0] == key:
         return last[1]
@@ -75,7 +75,7 @@ def bar_state(arm: ArmSpec, q: np.ndarray, qdot: np.ndarray) -> tuple[np.ndarray
     base = np.asarray(arm.base)
     tip = np.stack([base[0] + np.cumsum(lc, axis=-1)[..., -1], base[1] + np.cumsum(ls, axis=-1)[..., -1]], axis=-1)
     pose = np.concatenate([tip, (q.sum(axis=-1) + BAR_ANGLE_OFFSET)[..., None]], axis=-1)
-    jac = _remember_jacobian((arm, q.shape, q.tobytes()), lc, ls)
+    jac = _remember_jacobian(_jacobian_key(arm, q), lc, ls)
     return pose, np.einsum("...ij,...j->...i", jac, np.asarray(qdot, dtype=np.float64))
 
 
@@ -86,9 +86,14 @@ def _link_terms(arm: ArmSpec, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np
     return phi, lengths * np.cos(phi), lengths * np.sin(phi)
 
 
+def _jacobian_key(arm: ArmSpec, q: np.ndarray) -> tuple:
+    """What the Jacobian depends on: the arm and the exact (float64) joint angles."""
+    return (arm, q.shape, q.tobytes())
+
+
 def _remember_jacobian(key: tuple, lc: np.ndarray, ls: np.ndarray) -> np.ndarray:
     """The Jacobian from the links' ``l cos(phi)``, ``l sin(phi)``, made read-only and remembered
-    under ``key = (arm, q.shape, q.tobytes())``."""
+    under ``key`` (see `_jacobian_key`)."""
     global _last_jacobian
     # Suffix sums (over i >= j): cumulate the reversed links, then reverse back.
     dx = -np.cumsum(ls[..., ::-1], -1)[..., ::-1]
