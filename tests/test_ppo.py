@@ -83,6 +83,21 @@ def test_truncation_bootstraps_and_termination_does_not():
     assert np.isfinite(task.state[:, task.ball, [X, VX, VY]]).all()
 
 
+def test_rollout_logprobs_and_values_are_those_of_each_step():
+    # collect computes them over the whole rollout at once; step by step they must be the same.
+    _, ppo = _train_notice(32 * 32 * 2, seed=1)  # two iterations: the statistics have moved
+    batch, _ = ppo.collect()
+    n = ppo.num_envs
+    values = batch.returns - batch.advantages
+    with torch.no_grad():
+        for t in range(ppo.config.num_steps):
+            rows = slice(t * n, (t + 1) * n)
+            dist = ppo.agent.distribution(batch.actor_x[rows])
+            logprob = dist.log_prob(batch.actions[rows]).sum(-1)
+            torch.testing.assert_close(batch.logprobs[rows], logprob, rtol=0, atol=1e-5)
+            torch.testing.assert_close(values[rows], ppo.agent.critic(batch.critic_x[rows]), rtol=0, atol=1e-4)
+
+
 def test_ppo_config_validation():
     with pytest.raises(ValueError, match="gamma"):
         PPOConfig(gamma=1.5)

@@ -111,22 +111,27 @@ def ppo_update(
         "clipfrac": [],
     }
     for _ in range(config.update_epochs):
+        # Shuffle the rollout once per epoch; the minibatches are then contiguous slices of it.
         order = torch.randperm(size, generator=generator)
+        actor_x, critic_x, actions, old_logprobs, advantages, returns = (
+            t[order] for t in (b.actor_x, b.critic_x, b.actions, b.logprobs, b.advantages, b.returns)
+        )
         for start in range(0, size, minibatch):
-            mb_inds = order[start : start + minibatch]
-            dist = agent.distribution(b.actor_x[mb_inds])
-            new_logprob = dist.log_prob(b.actions[mb_inds]).sum(-1)
-            entropy = dist.entropy().sum(-1).mean()
-            log_ratio = new_logprob - b.logprobs[mb_inds]
+            mb = slice(start, start + minibatch)
+            dist = agent.distribution(actor_x[mb])
+            new_logprob = dist.log_prob(actions[mb]).sum(-1)
+            with torch.set_grad_enabled(config.ent_coef != 0):  # no graph for a term weighted 0
+                entropy = dist.entropy().sum(-1).mean()
+            log_ratio = new_logprob - old_logprobs[mb]
             ratio = log_ratio.exp()
 
             # Policy: the clipped surrogate, on advantages normalized within the minibatch.
-            mb_adv = b.advantages[mb_inds]
+            mb_adv = advantages[mb]
             mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
             policy_loss = clipped_surrogate(ratio, mb_adv, config.clip_coef)
 
             # Value: plain regression on the GAE returns.
-            value_loss = 0.5 * ((agent.critic(b.critic_x[mb_inds]) - b.returns[mb_inds]) ** 2).mean()
+            value_loss = 0.5 * ((agent.critic(critic_x[mb]) - returns[mb]) ** 2).mean()
 
             loss = policy_loss - config.ent_coef * entropy + config.vf_coef * value_loss
             optimizer.zero_grad()
@@ -184,7 +189,7 @@ class PPO:
     def collect(self) -> tuple[Batch, EpisodeLog]:
         """One rollout: ``num_steps`` steps of every env, then GAE."""
         cfg, agent = self.config, self.agent
-        actor_x, critic_x, actions, logprobs, rewards, dones, values = [], [], [], [], [], [], []
+        actor_x, critic_x, actions, rewards, dones = [], [], [], [], []
         raw_actor, raw_critic = [], []
         log = EpisodeLog()
         # Observation statistics stay fixed during a rollout (so every stored input is normalized
@@ -192,14 +197,9 @@ class PPO:
         for _ in range(cfg.num_steps):
             raw_actor.append(agent.actor_inputs(self.obs))
             raw_critic.append(agent.critic.inputs(self.obs))
-            x = agent.normalize(raw_actor[-1])
-            c = agent.critic.norm(raw_critic[-1])
-            dist = agent.distribution(x)
-            action = dist.sample()
-            logprobs.append(dist.log_prob(action).sum(-1))
-            values.append(agent.critic(c))
-            actor_x.append(x)
-            critic_x.append(c)
+            actor_x.append(agent.normalize(raw_actor[-1]))
+            critic_x.append(agent.critic.norm(raw_critic[-1]))
+            action = agent.distribution(actor_x[-1]).sample()
             actions.append(action)
 
             env_action = agent.env_actions(action.numpy(), self.obs)
@@ -223,21 +223,26 @@ class PPO:
             self._episode_return[done] = 0.0
             self._episode_length[done] = 0
         self.global_step += self.batch_size
+        actor_x, critic_x, actions = torch.cat(actor_x), torch.cat(critic_x), torch.cat(actions)
+        # The networks did not change during the rollout: its log-probabilities and values are
+        # computed once, over the whole batch, rather than one step at a time.
+        logprobs = agent.distribution(actor_x).log_prob(actions).sum(-1)
+        values = agent.critic(critic_x).reshape(cfg.num_steps, self.num_envs)
         agent.normalize(torch.cat(raw_actor), update=True)
         agent.critic.norm.update(torch.cat(raw_critic))
 
-        values_t = torch.stack(values)
         last_value = agent.critic(self._critic_x(self.obs))
-        advantages = gae(torch.stack(rewards), values_t, torch.stack(dones), last_value, cfg.gamma, cfg.gae_lambda)
+        rewards, dones = torch.stack(rewards), torch.stack(dones)
+        advantages = gae(rewards, values, dones, last_value, cfg.gamma, cfg.gae_lambda)
         batch = Batch(
-            actor_x=torch.cat(actor_x),
-            critic_x=torch.cat(critic_x),
-            actions=torch.cat(actions),
-            logprobs=torch.cat(logprobs),
+            actor_x=actor_x,
+            critic_x=critic_x,
+            actions=actions,
+            logprobs=logprobs,
             advantages=advantages.reshape(-1),
-            returns=(advantages + values_t).reshape(-1),
-            rewards=torch.stack(rewards),
-            dones=torch.stack(dones),
+            returns=(advantages + values).reshape(-1),
+            rewards=rewards,
+            dones=dones,
         )
         return batch, log
 
