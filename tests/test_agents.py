@@ -217,21 +217,26 @@ def test_agents_refuse_the_wrong_number_of_bases():
     env.close()
 
 
-def test_diagonal_gaussian_is_torch_normal_bit_for_bit():
+@pytest.mark.parametrize("shape", [(256, 4), (64, 3), (32, 6), (7, 5), (1, 3)])
+def test_diagonal_gaussian_is_torch_normal_bit_for_bit(shape):
     from torch.distributions import Normal
 
     from unn.policy.gaussian import DiagonalGaussian
 
     g = torch.Generator().manual_seed(3)
-    mean, log_std = torch.randn(256, 4, generator=g), torch.randn(4, generator=g)
+    mean, log_std = torch.randn(*shape, generator=g), torch.randn(shape[1], generator=g)
     ours, torchs = DiagonalGaussian(mean, log_std), Normal(mean, log_std.exp().expand_as(mean))
-    value = torch.randn(256, 4, generator=g)
+    value = torch.randn(*shape, generator=g)
     assert torch.equal(ours.log_prob(value), torchs.log_prob(value))
     assert torch.equal(ours.entropy(), torchs.entropy())
     torch.manual_seed(5)
     drawn = ours.sample()
     torch.manual_seed(5)
     assert torch.equal(drawn, torchs.sample())
+    assert torch.equal(
+        ours.sample(torch.Generator().manual_seed(6)),
+        torch.normal(mean, ours.std, generator=torch.Generator().manual_seed(6)),
+    )
     # By hand, one dimension: N(0.5; mean 0, std 1) has log density -0.125 - log(sqrt(2 pi)) = -1.0439385.
     one = DiagonalGaussian(torch.zeros(1, 1), torch.zeros(1))
     assert float(one.log_prob(torch.full((1, 1), 0.5))) == pytest.approx(-1.0439385, abs=1e-6)

@@ -189,7 +189,7 @@ class PPO:
     def collect(self) -> tuple[Batch, EpisodeLog]:
         """One rollout: ``num_steps`` steps of every env, then GAE."""
         cfg, agent = self.config, self.agent
-        actor_x, critic_x, actions, rewards, dones = [], [], [], [], []
+        actor_x, actions, rewards, dones = [], [], [], []
         raw_actor, raw_critic = [], []
         log = EpisodeLog()
         # Observation statistics stay fixed during a rollout (so every stored input is normalized
@@ -198,7 +198,6 @@ class PPO:
             raw_actor.append(agent.actor_inputs(self.obs))
             raw_critic.append(agent.critic.inputs(self.obs))
             actor_x.append(agent.normalize(raw_actor[-1]))
-            critic_x.append(agent.critic.norm(raw_critic[-1]))
             action = agent.distribution(actor_x[-1]).sample()
             actions.append(action)
 
@@ -207,12 +206,12 @@ class PPO:
             done = terminated | truncated
             r = torch.as_tensor(reward, dtype=torch.float32)
             if cfg.scale_rewards:
-                r = self.reward_scale(r, torch.as_tensor(done))
+                r = self.reward_scale(r, done)
             if truncated.any():  # the time limit is not part of the task: bootstrap from V(s_T)
                 final = {k: v[truncated] for k, v in info["final_obs"].items()}
                 r[torch.as_tensor(truncated)] += cfg.gamma * agent.critic(self._critic_x(final))
             rewards.append(r)
-            dones.append(torch.as_tensor(done, dtype=torch.float32))
+            dones.append(done)
 
             self._episode_return += reward
             self._episode_length += 1
@@ -223,16 +222,17 @@ class PPO:
             self._episode_return[done] = 0.0
             self._episode_length[done] = 0
         self.global_step += self.batch_size
-        actor_x, critic_x, actions = torch.cat(actor_x), torch.cat(critic_x), torch.cat(actions)
-        # The networks did not change during the rollout: its log-probabilities and values are
-        # computed once, over the whole batch, rather than one step at a time.
+        actor_x, actions, raw_critic = torch.cat(actor_x), torch.cat(actions), torch.cat(raw_critic)
+        # The critic and the policy did not change during the rollout: what only the update needs
+        # (the critic's inputs, values, log-probabilities) is computed once, over the whole batch.
+        critic_x = agent.critic.norm(raw_critic)
         logprobs = agent.distribution(actor_x).log_prob(actions).sum(-1)
         values = agent.critic(critic_x).reshape(cfg.num_steps, self.num_envs)
         agent.normalize(torch.cat(raw_actor), update=True)
-        agent.critic.norm.update(torch.cat(raw_critic))
+        agent.critic.norm.update(raw_critic)
 
         last_value = agent.critic(self._critic_x(self.obs))
-        rewards, dones = torch.stack(rewards), torch.stack(dones)
+        rewards, dones = torch.stack(rewards), torch.as_tensor(np.stack(dones), dtype=torch.float32)
         advantages = gae(rewards, values, dones, last_value, cfg.gamma, cfg.gae_lambda)
         batch = Batch(
             actor_x=actor_x,

@@ -82,14 +82,14 @@ class RunningReturnScale:
         self.returns = np.zeros(num_envs)
         self.mean, self.var, self.count = 0.0, 1.0, 1e-4
 
-    def __call__(self, reward: torch.Tensor, done: torch.Tensor) -> torch.Tensor:
+    def __call__(self, reward: torch.Tensor, done: np.ndarray | torch.Tensor) -> torch.Tensor:
         self.returns = self.returns * self.gamma + reward.numpy().astype(np.float64)
         batch_mean, batch_var, n = _mean_var(self.returns)
         delta, weight = batch_mean - self.mean, n / (self.count + n)
         self.mean += delta * weight
         self.var = self.var * (1 - weight) + batch_var * weight + delta**2 * weight * (1 - weight)
         self.count += n
-        self.returns[done.numpy()] = 0.0
+        self.returns[np.asarray(done)] = 0.0
         return reward / math.sqrt(self.var + self.eps)
 
     def state_dict(self) -> dict:
