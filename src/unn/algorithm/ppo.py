@@ -19,6 +19,7 @@ import numpy as np
 import torch
 from gymnasium.vector import VectorEnv
 
+from unn.algorithm.optim import Adam, clip_grad_norm_
 from unn.policy.agents import Agent
 from unn.policy.normalization import RunningReturnScale
 
@@ -136,7 +137,7 @@ def ppo_update(
             loss = policy_loss - config.ent_coef * entropy + config.vf_coef * value_loss
             optimizer.zero_grad()
             loss.backward()
-            torch.nn.utils.clip_grad_norm_(params, config.max_grad_norm)
+            clip_grad_norm_(params, config.max_grad_norm)
             optimizer.step()
 
             with torch.no_grad():
@@ -171,9 +172,7 @@ class PPO:
         self.num_envs = env.num_envs
         self.batch_size = self.num_envs * config.num_steps
         self.iterations = max(1, total_steps // self.batch_size)
-        self.optimizer = torch.optim.Adam(
-            [p for p in agent.parameters() if p.requires_grad], lr=config.learning_rate, eps=1e-5, foreach=True
-        )
+        self.optimizer = Adam([p for p in agent.parameters() if p.requires_grad], lr=config.learning_rate, eps=1e-5)
         self.reward_scale = RunningReturnScale(self.num_envs, config.gamma)
         self.generator = torch.Generator().manual_seed(seed)
         self.iteration = 0
