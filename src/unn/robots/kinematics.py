@@ -11,6 +11,8 @@ once, so one call serves a whole batch of environments. Conventions:
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from unn.robots.spec import ArmSpec
@@ -73,8 +75,8 @@ def bar_state(arm: ArmSpec, q: np.ndarray, qdot: np.ndarray) -> tuple[np.ndarray
     q = np.asarray(q, dtype=np.float64)
     phi, lc, ls = _link_terms(arm, q)
     base = np.asarray(arm.base)
-    tip = np.stack([base[0] + np.cumsum(lc, axis=-1)[..., -1], base[1] + np.cumsum(ls, axis=-1)[..., -1]], axis=-1)
-    pose = np.concatenate([tip, (q.sum(axis=-1) + BAR_ANGLE_OFFSET)[..., None]], axis=-1)
+    x, y = base[0] + np.cumsum(lc, axis=-1)[..., -1], base[1] + np.cumsum(ls, axis=-1)[..., -1]
+    pose = np.stack([x, y, q.sum(axis=-1) + BAR_ANGLE_OFFSET], axis=-1)
     jac = _remember_jacobian(_jacobian_key(arm, q), lc, ls)
     return pose, np.einsum("...ij,...j->...i", jac, np.asarray(qdot, dtype=np.float64))
 
@@ -95,10 +97,11 @@ def _remember_jacobian(key: tuple, lc: np.ndarray, ls: np.ndarray) -> np.ndarray
     """The Jacobian from the links' ``l cos(phi)``, ``l sin(phi)``, made read-only and remembered
     under ``key`` (see `_jacobian_key`)."""
     global _last_jacobian
-    # Suffix sums (over i >= j): cumulate the reversed links, then reverse back.
-    dx = -np.cumsum(ls[..., ::-1], -1)[..., ::-1]
-    dy = np.cumsum(lc[..., ::-1], -1)[..., ::-1]
-    jac = np.stack([dx, dy, np.ones_like(dx)], axis=-2)
+    # Suffix sums (over i >= j): cumulate the reversed links into the reversed rows.
+    jac = np.ones(lc.shape[:-1] + (3, lc.shape[-1]))
+    np.cumsum(ls[..., ::-1], axis=-1, out=jac[..., 0, ::-1])
+    np.negative(jac[..., 0, :], out=jac[..., 0, :])
+    np.cumsum(lc[..., ::-1], axis=-1, out=jac[..., 1, ::-1])
     jac.flags.writeable = False
     _last_jacobian = (key, jac)
     return jac
@@ -122,13 +125,21 @@ def inverse_kinematics(
     q = np.asarray(q, dtype=np.float64)
     twist = np.asarray(twist, dtype=np.float64)
     jac = bar_jacobian(arm, q)
-    lower, upper = np.asarray(arm.joint_lower), np.asarray(arm.joint_upper)
+    lower, upper = _limits(arm)
     # A joint pinned at a limit is removed from the Jacobian so the others take over its share.
     qdot = _dls(jac, twist, damping)
     blocked = ((q < lower + limit_margin) & (qdot < 0)) | ((q > upper - limit_margin) & (qdot > 0))
     if blocked.any():
         qdot = np.where(blocked, 0.0, _dls(jac * ~blocked[..., None, :], twist, damping))
     return limit_joint_speed(qdot, arm.max_joint_speed) if limit_speed else qdot
+
+
+@functools.lru_cache(maxsize=64)
+def _limits(arm: ArmSpec) -> tuple[np.ndarray, np.ndarray]:
+    """The arm's joint limits as (read-only) arrays, made once per arm: IK runs every step."""
+    lower, upper = np.array(arm.joint_lower), np.array(arm.joint_upper)
+    lower.flags.writeable = upper.flags.writeable = False
+    return lower, upper
 
 
 def limit_joint_speed(qdot: np.ndarray, max_speed: float) -> np.ndarray:
