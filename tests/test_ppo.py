@@ -28,6 +28,24 @@ def test_gae_matches_hand_computation():
     assert torch.allclose(adv[:, 0], torch.tensor([1.4 + 0.72 * 1.0, 1.0, 3.3]))
 
 
+def test_gae_is_the_torch_recursion_to_the_bit():
+    # gae runs in numpy; the docstring promises torch's float32 numbers (training is reproduced bitwise).
+    def torch_gae(rewards, values, dones, last_value, gamma, lam):
+        advantages, next_advantage, next_value = torch.zeros_like(rewards), torch.zeros_like(last_value), last_value
+        for t in reversed(range(rewards.shape[0])):
+            alive = 1.0 - dones[t]
+            next_advantage = rewards[t] + gamma * next_value * alive - values[t] + gamma * lam * alive * next_advantage
+            advantages[t] = next_advantage
+            next_value = values[t]
+        return advantages
+
+    g = torch.Generator().manual_seed(0)
+    for steps, envs, gamma, lam in ((64, 64, 0.99, 0.95), (7, 3, 0.9, 0.8), (1, 5, 1.0, 1.0), (33, 17, 0.5, 0.0)):
+        r, v = torch.randn(steps, envs, generator=g) * 30, torch.randn(steps, envs, generator=g) * 30
+        d, last = (torch.rand(steps, envs, generator=g) < 0.1).float(), torch.randn(envs, generator=g)
+        assert torch.equal(gae(r, v, d, last, gamma, lam), torch_gae(r, v, d, last, gamma, lam))
+
+
 def test_clipped_surrogate_by_hand():
     ratio = torch.tensor([0.5, 1.0, 1.5], requires_grad=True)
     # advantages +1: max(-r, -clip(r)) = (-0.5, -1, -1.2) -> mean -0.9

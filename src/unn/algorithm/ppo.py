@@ -63,9 +63,13 @@ def gae(
 
     ``dones[t]`` is 1 where the episode ended at step t (terminated or truncated): nothing flows
     back across it. A truncated episode's bootstrap ``gamma * V(s_T)`` is already in its reward.
+    The recursion runs in numpy on the tensors' memory (float32 either way, the same numbers as
+    torch's operations): T steps of a few operations on N numbers, where torch's per-call
+    overhead was four fifths of the time.
     """
-    advantages = torch.zeros_like(rewards)
-    next_advantage = torch.zeros_like(last_value)
+    rewards, values, dones, last_value = (t.numpy() for t in (rewards, values, dones, last_value))
+    advantages = np.zeros_like(rewards)
+    next_advantage = np.zeros_like(last_value)
     next_value = last_value
     for t in reversed(range(rewards.shape[0])):
         alive = 1.0 - dones[t]
@@ -73,7 +77,7 @@ def gae(
         next_advantage = delta + gamma * lam * alive * next_advantage
         advantages[t] = next_advantage
         next_value = values[t]
-    return advantages
+    return torch.from_numpy(advantages)
 
 
 def clipped_surrogate(ratio: torch.Tensor, advantages: torch.Tensor, clip_coef: float) -> torch.Tensor:
