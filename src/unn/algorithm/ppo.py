@@ -207,12 +207,12 @@ class PPO:
             env_action = agent.env_actions(action.numpy(), self.obs)
             self.obs, reward, terminated, truncated, info = self.env.step(env_action)
             done = terminated | truncated
-            r = torch.as_tensor(reward, dtype=torch.float32)
+            r = reward.astype(np.float32)
             if cfg.scale_rewards:
                 r = self.reward_scale(r, done)
             if truncated.any():  # the time limit is not part of the task: bootstrap from V(s_T)
                 final = {k: v[truncated] for k, v in info["final_obs"].items()}
-                r[torch.as_tensor(truncated)] += cfg.gamma * agent.critic(self._critic_x(final))
+                r[truncated] += cfg.gamma * agent.critic(self._critic_x(final)).numpy()
             rewards.append(r)
             dones.append(done)
 
@@ -235,7 +235,7 @@ class PPO:
         agent.critic.norm.update(raw_critic)
 
         last_value = agent.critic(self._critic_x(self.obs))
-        rewards, dones = torch.stack(rewards), torch.as_tensor(np.stack(dones), dtype=torch.float32)
+        rewards, dones = torch.as_tensor(np.stack(rewards)), torch.as_tensor(np.stack(dones), dtype=torch.float32)
         advantages = gae(rewards, values, dones, last_value, cfg.gamma, cfg.gae_lambda)
         batch = Batch(
             actor_x=actor_x,

@@ -7,6 +7,7 @@ frozen module keeps them frozen (`update` is then never called).
 from __future__ import annotations
 
 import math
+from typing import TypeVar
 
 import numpy as np
 import torch
@@ -69,6 +70,9 @@ class RunningNorm(nn.Module):
         return state
 
 
+Array = TypeVar("Array", np.ndarray, torch.Tensor)
+
+
 class RunningReturnScale:
     """Scales rewards by the running std of the discounted return (as SB3's VecNormalize does).
 
@@ -82,8 +86,9 @@ class RunningReturnScale:
         self.returns = np.zeros(num_envs)
         self.mean, self.var, self.count = 0.0, 1.0, 1e-4
 
-    def __call__(self, reward: torch.Tensor, done: np.ndarray | torch.Tensor) -> torch.Tensor:
-        self.returns = self.returns * self.gamma + reward.numpy().astype(np.float64)
+    def __call__(self, reward: Array, done: np.ndarray | torch.Tensor) -> Array:
+        """The float32 ``reward`` of every env (an array or a tensor) scaled; ``done`` ends returns."""
+        self.returns = self.returns * self.gamma + np.asarray(reward).astype(np.float64)
         batch_mean, batch_var, n = _mean_var(self.returns)
         delta, weight = batch_mean - self.mean, n / (self.count + n)
         self.mean += delta * weight
