@@ -101,19 +101,19 @@ def test_truncation_bootstraps_and_termination_does_not():
     assert np.isfinite(task.state[:, task.ball, [X, VX, VY]]).all()
 
 
-def test_rollout_logprobs_and_values_are_those_of_each_step():
-    # collect computes them over the whole rollout at once; step by step they must be the same.
-    _, ppo = _train_notice(32 * 32 * 2, seed=1)  # two iterations: the statistics have moved
+@pytest.mark.parametrize("num_envs", [5, 32])
+def test_rollout_logprobs_and_values_are_those_of_each_step(num_envs):
+    # collect computes them after the rollout; they must be, to the bit, what the policy and the
+    # critic give for each step's rows (a matmul over another batch size may differ in the last bits).
+    _, ppo = _train_notice(num_envs * 32 * 2, seed=1, num_envs=num_envs)  # two iterations: statistics moved
     batch, _ = ppo.collect()
-    n = ppo.num_envs
-    values = batch.returns - batch.advantages
     with torch.no_grad():
         for t in range(ppo.config.num_steps):
-            rows = slice(t * n, (t + 1) * n)
-            dist = ppo.agent.distribution(batch.actor_x[rows])
-            logprob = dist.log_prob(batch.actions[rows]).sum(-1)
-            torch.testing.assert_close(batch.logprobs[rows], logprob, rtol=0, atol=1e-5)
-            torch.testing.assert_close(values[rows], ppo.agent.critic(batch.critic_x[rows]), rtol=0, atol=1e-4)
+            rows = slice(t * num_envs, (t + 1) * num_envs)
+            logprob = ppo.agent.distribution(batch.actor_x[rows]).log_prob(batch.actions[rows]).sum(-1)
+            assert torch.equal(batch.logprobs[rows], logprob)
+            assert torch.equal(batch.values[t], ppo.agent.critic(batch.critic_x[rows]))
+    torch.testing.assert_close(batch.returns, (batch.advantages + batch.values.reshape(-1)))
 
 
 def test_ppo_config_validation():
@@ -123,11 +123,15 @@ def test_ppo_config_validation():
         PPOConfig(num_minibatches=0)
 
 
-def _train_notice(steps: int, seed: int) -> tuple[NoticeAgent, PPO]:
+def _train_notice(steps: int, seed: int, num_envs: int = 32) -> tuple[NoticeAgent, PPO]:
     torch.manual_seed(seed)
     arm = preset_arm("arm3")
     env = gym.make_vec(
-        "unn/Catcher-v1", num_envs=32, vectorization_mode="vector_entry_point", robot=arm, autoreset_mode="SameStep"
+        "unn/Catcher-v1",
+        num_envs=num_envs,
+        vectorization_mode="vector_entry_point",
+        robot=arm,
+        autoreset_mode="SameStep",
     )
     signature = NoticeSignature("unn/Catcher-v1", 0, 1, env.unwrapped.task.task_obs)
     agent = NoticeAgent(

@@ -1,12 +1,14 @@
 """torch's Adam and gradient-norm clipping, the same arithmetic with less bookkeeping per step.
 
-A PPO minibatch step on networks of a few thousand parameters spends more time in the generic
-layers around the arithmetic (hooks, profiler records, state look-ups, grouping the tensors by
-device and dtype, checks for features not in use) than in the arithmetic. Both functions here
-run torch's own multi-tensor (``_foreach``) operations in torch's order on torch's state, so the
-results are identical to the bit (tested against ``torch.optim.Adam(foreach=True)`` and
-``torch.nn.utils.clip_grad_norm_``) and optimizer checkpoints are interchangeable with torch's.
-Measured: 5.5 ms of a 133 ms PPO iteration in ``benchmarks/train_speed.py``.
+A PPO minibatch step on networks of a few thousand parameters spends much of its optimizer time
+in generic layers around the arithmetic: per-parameter state look-ups and checks, grouping the
+tensors by device and dtype, per-tensor bias corrections, dispatch to the functional API. Both
+functions here run torch's own multi-tensor (``_foreach``) operations in torch's order on
+torch's state, so the results are identical to the bit (tested against
+``torch.optim.Adam(foreach=True)`` and ``torch.nn.utils.clip_grad_norm_``) and optimizer
+checkpoints are interchangeable with torch's. (torch still wraps `Adam.step` in its own
+hook-and-profiler layer, so step hooks fire as usual.) Measured: 5.5 ms of a 133 ms PPO
+iteration of ``benchmarks/train_speed.py``, in one process against torch's.
 """
 
 from __future__ import annotations

@@ -63,11 +63,11 @@ def gae(
 
     ``dones[t]`` is 1 where the episode ended at step t (terminated or truncated): nothing flows
     back across it. A truncated episode's bootstrap ``gamma * V(s_T)`` is already in its reward.
-    The recursion runs in numpy on the tensors' memory (float32 either way, the same numbers as
-    torch's operations): T steps of a few operations on N numbers, where torch's per-call
-    overhead was four fifths of the time.
+    The recursion runs in numpy on the (CPU) tensors' memory, in their dtype, with the same
+    numbers as torch's operations (tested): T steps of a few operations on N numbers, where
+    torch's per-call overhead was four fifths of the time.
     """
-    rewards, values, dones, last_value = (t.numpy() for t in (rewards, values, dones, last_value))
+    rewards, values, dones, last_value = (t.detach().numpy() for t in (rewards, values, dones, last_value))
     advantages = np.zeros_like(rewards)
     next_advantage = np.zeros_like(last_value)
     next_value = last_value
@@ -95,6 +95,8 @@ class Batch:
     logprobs: torch.Tensor
     advantages: torch.Tensor
     returns: torch.Tensor
+    values: torch.Tensor
+    """(T, N) the critic's values of the rollout's states."""
     rewards: torch.Tensor
     """(T, N) scaled rewards, truncation bootstraps included (kept for diagnostics and tests)."""
     dones: torch.Tensor
@@ -192,19 +194,18 @@ class PPO:
     def collect(self) -> tuple[Batch, EpisodeLog]:
         """One rollout: ``num_steps`` steps of every env, then GAE."""
         cfg, agent = self.config, self.agent
-        actor_x, actions, rewards, dones = [], [], [], []
-        raw_actor, raw_critic = [], []
+        raw_actor, raw_critic, inputs, dists, samples, rewards, dones = [], [], [], [], [], [], []
         log = EpisodeLog()
         # Observation statistics stay fixed during a rollout (so every stored input is normalized
         # alike) and absorb the rollout's raw inputs at its end.
         for _ in range(cfg.num_steps):
             raw_actor.append(agent.actor_inputs(self.obs))
             raw_critic.append(agent.critic.inputs(self.obs))
-            actor_x.append(agent.normalize(raw_actor[-1]))
-            action = agent.distribution(actor_x[-1]).sample()
-            actions.append(action)
+            inputs.append(agent.normalize(raw_actor[-1]))
+            dists.append(agent.distribution(inputs[-1]))
+            samples.append(dists[-1].sample())
 
-            env_action = agent.env_actions(action.numpy(), self.obs)
+            env_action = agent.env_actions(samples[-1].numpy(), self.obs)
             self.obs, reward, terminated, truncated, info = self.env.step(env_action)
             done = terminated | truncated
             r = reward.astype(np.float32)
@@ -225,27 +226,30 @@ class PPO:
             self._episode_return[done] = 0.0
             self._episode_length[done] = 0
         self.global_step += self.batch_size
-        actor_x, actions, raw_critic = torch.cat(actor_x), torch.cat(actions), torch.cat(raw_critic)
-        # The critic and the policy did not change during the rollout: what only the update needs
-        # (the critic's inputs, values, log-probabilities) is computed once, over the whole batch.
-        critic_x = agent.critic.norm(raw_critic)
-        logprobs = agent.distribution(actor_x).log_prob(actions).sum(-1)
-        values = agent.critic(critic_x).reshape(cfg.num_steps, self.num_envs)
+        # The policy and the critic did not change during the rollout, so what only the update
+        # needs is computed after it, away from the env steps (among which it ran slower): the
+        # log-probabilities and the values, still one step's rows at a time (a matmul's batch
+        # size can change its last bits: these are the numbers a step-by-step rollout computes).
+        logprobs = torch.cat([dist.log_prob(a).sum(-1) for dist, a in zip(dists, samples, strict=True)])
+        critic_x = agent.critic.norm(torch.cat(raw_critic))  # elementwise: the same as per step
+        values = torch.stack([agent.critic(c) for c in critic_x.split(self.num_envs)])
         agent.normalize(torch.cat(raw_actor), update=True)
-        agent.critic.norm.update(raw_critic)
+        agent.critic.norm.update(torch.cat(raw_critic))
 
         last_value = agent.critic(self._critic_x(self.obs))
-        rewards, dones = torch.as_tensor(np.stack(rewards)), torch.as_tensor(np.stack(dones), dtype=torch.float32)
-        advantages = gae(rewards, values, dones, last_value, cfg.gamma, cfg.gae_lambda)
+        reward_t = torch.as_tensor(np.stack(rewards))
+        done_t = torch.as_tensor(np.stack(dones), dtype=torch.float32)
+        advantages = gae(reward_t, values, done_t, last_value, cfg.gamma, cfg.gae_lambda)
         batch = Batch(
-            actor_x=actor_x,
+            actor_x=torch.cat(inputs),
             critic_x=critic_x,
-            actions=actions,
+            actions=torch.cat(samples),
             logprobs=logprobs,
             advantages=advantages.reshape(-1),
             returns=(advantages + values).reshape(-1),
-            rewards=rewards,
-            dones=dones,
+            values=values,
+            rewards=reward_t,
+            dones=done_t,
         )
         return batch, log
 
