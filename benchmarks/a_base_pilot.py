@@ -2,7 +2,7 @@
 
     python benchmarks/a_base_pilot.py [--task catcher|double-catcher] [--robots arm3 ...]
                                       [--steps 3e6] [--seed 0] [--damping 0.3 0.05]
-                                      [--range-factor 1] [--reach-features]
+                                      [--range-factor 1] [--reach-features] [--ent-coef 0]
                                       [--transfer arm4 arm5 arm6]
 
 `benchmarks/base_ceiling.py` shows that the A output base bends the motions of the scripted
@@ -72,6 +72,7 @@ def main() -> None:
     parser.add_argument("--damping", type=float, nargs="+", default=[0.3, 0.05])
     parser.add_argument("--range-factor", type=float, default=1.0)
     parser.add_argument("--reach-features", action="store_true", help="append ReachInputBase's two features")
+    parser.add_argument("--ent-coef", type=float, default=0.0, help="PPO's entropy bonus (unn train: 0)")
     parser.add_argument("--transfer", nargs="*", default=["arm4", "arm5", "arm6"], help="catcher only")
     parser.add_argument("--num-envs", type=int, default=64)
     args = parser.parse_args()
@@ -100,7 +101,7 @@ def main() -> None:
         if args.reach_features:
             signature = dataclasses.replace(signature, features=REACH_FEATURES)
         agent = NoticeAgent(Notice(signature), inputs, output_bases(arms, damping, args.range_factor), n_obs)
-        ppo = PPO(agent, env, PPOConfig(), int(args.steps), args.seed)
+        ppo = PPO(agent, env, PPOConfig(ent_coef=args.ent_coef), int(args.steps), args.seed)
         start = time.perf_counter()
         while ppo.iteration < ppo.iterations:
             ppo.iterate()
@@ -110,7 +111,8 @@ def main() -> None:
         result = evaluate(env_id, policy, presets, num_envs=args.num_envs, **kwargs).summary()
         line = (
             f"damping {damping:g}, range x{args.range_factor:g}, "
-            f"{'reach features, ' * args.reach_features}{args.task} {'+'.join(a.name for a in arms)}, "
+            f"{'reach features, ' * args.reach_features}entropy bonus {args.ent_coef:g}, "
+            f"{args.task} {'+'.join(a.name for a in arms)}, "
             f"seed {args.seed}, {ppo.global_step} steps ({seconds:.0f} s): {result['successes']}/{presets} "
             f"successes, mean return {result['mean_return']:.1f}"
         )

@@ -208,7 +208,7 @@ class PPO:
             env_action = agent.env_actions(samples[-1].numpy(), self.obs)
             self.obs, reward, terminated, truncated, info = self.env.step(env_action)
             done = terminated | truncated
-            r = reward.astype(np.float32)
+            r = np.array(reward, dtype=np.float32)  # a copy: the bootstrap below writes into it
             if cfg.scale_rewards:
                 r = self.reward_scale(r, done)
             if truncated.any():  # the time limit is not part of the task: bootstrap from V(s_T)
