@@ -40,7 +40,7 @@ from unn.evaluation import evaluate
 from unn.experiments.train import TASK_IDS, signature_for, task_env_kwargs
 from unn.policy.agents import ModularPolicy, NoticeAgent
 from unn.policy.notice import Notice
-from unn.robots.kinematics import bar_jacobian
+from unn.robots.kinematics import bar_jacobian, joint_limits
 from unn.robots.spec import ArmSpec, resolve_arm
 
 REACH_FEATURES = (*FEATURES, "joint_margin", "manipulability")
@@ -51,7 +51,7 @@ class ReachInputBase(AnalyticalInputBase):
 
     def features(self, robot_obs: np.ndarray) -> np.ndarray:
         q, _ = split_robot_obs(robot_obs, self.arm.n_joints)
-        lower, upper = np.asarray(self.arm.joint_lower), np.asarray(self.arm.joint_upper)
+        lower, upper = joint_limits(self.arm)
         margin = (np.minimum(q - lower, upper - q) / ((upper - lower) / 2)).min(axis=-1)
         jac = bar_jacobian(self.arm, q)
         manipulability = np.sqrt(np.abs(np.linalg.det(jac @ np.swapaxes(jac, -1, -2)))) / self.arm.reach**2

@@ -231,10 +231,11 @@ class PPO:
         # log-probabilities and the values, still one step's rows at a time (a matmul's batch
         # size can change its last bits: these are the numbers a step-by-step rollout computes).
         logprobs = torch.cat([dist.log_prob(a).sum(-1) for dist, a in zip(dists, samples, strict=True)])
-        critic_x = agent.critic.norm(torch.cat(raw_critic))  # elementwise: the same as per step
+        raw_critic = torch.cat(raw_critic)
+        critic_x = agent.critic.norm(raw_critic)  # elementwise: the same as per step
         values = torch.stack([agent.critic(c) for c in critic_x.split(self.num_envs)])
         agent.normalize(torch.cat(raw_actor), update=True)
-        agent.critic.norm.update(torch.cat(raw_critic))
+        agent.critic.norm.update(raw_critic)
 
         last_value = agent.critic(self._critic_x(self.obs))
         reward_t = torch.as_tensor(np.stack(rewards))

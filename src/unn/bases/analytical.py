@@ -66,4 +66,4 @@ class AnalyticalOutputBase:
 def limit_acceleration(arm: ArmSpec, qdot: np.ndarray, qdot_now: np.ndarray, max_acceleration: float) -> np.ndarray:
     """Clip commanded joint speeds to within one control step of acceleration of the current ones."""
     step = max_acceleration * CONTROL_DT
-    return np.minimum(np.maximum(qdot, qdot_now - step), qdot_now + step)  # np.clip, without its overhead
+    return np.clip(qdot, qdot_now - step, qdot_now + step)

@@ -12,6 +12,7 @@ import functools
 
 import numpy as np
 
+from unn.robots.kinematics import joint_limits
 from unn.robots.spec import ArmSpec
 
 PRESET_VERSION = 3
@@ -68,8 +69,9 @@ def _start_bounds(arm: ArmSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.
     bend = 2.0 / max(n - 1, 1)
     low = np.array([0.5] + [-bend] * (n - 1))
     high = np.array([np.pi - 0.5] + [bend] * (n - 1))
-    margin = 0.05 * (np.asarray(arm.joint_upper) - np.asarray(arm.joint_lower))
-    bounds = (low, high, np.asarray(arm.joint_lower) + margin, np.asarray(arm.joint_upper) - margin)
+    lower, upper = joint_limits(arm)
+    margin = 0.05 * (upper - lower)
+    bounds = (low, high, lower + margin, upper - margin)
     for array in bounds:
         array.flags.writeable = False  # shared by every call
     return bounds

@@ -214,7 +214,7 @@ def joint_actions(outputs: list[OutputBase], per_robot: list[np.ndarray], obs: d
     """Every robot's output base applied to its instruction, concatenated in robot order."""
     keys = robot_keys(obs)
     parts = [base.joint_actions(u, obs[key]) for base, u, key in zip(outputs, per_robot, keys, strict=True)]
-    return (parts[0] if len(parts) == 1 else np.concatenate(parts, axis=-1)).astype(np.float32)
+    return np.concatenate(parts, axis=-1).astype(np.float32)
 
 
 class ModularPolicy:

@@ -97,11 +97,10 @@ def _remember_jacobian(key: tuple, lc: np.ndarray, ls: np.ndarray) -> np.ndarray
     """The Jacobian from the links' ``l cos(phi)``, ``l sin(phi)``, made read-only and remembered
     under ``key`` (see `_jacobian_key`)."""
     global _last_jacobian
-    # Suffix sums (over i >= j): cumulate the reversed links into the reversed rows.
-    jac = np.ones(lc.shape[:-1] + (3, lc.shape[-1]))
-    np.cumsum(ls[..., ::-1], axis=-1, out=jac[..., 0, ::-1])
-    np.negative(jac[..., 0, :], out=jac[..., 0, :])
-    np.cumsum(lc[..., ::-1], axis=-1, out=jac[..., 1, ::-1])
+    # Suffix sums (over i >= j): cumulate the reversed links, then reverse back.
+    dx = -np.cumsum(ls[..., ::-1], -1)[..., ::-1]
+    dy = np.cumsum(lc[..., ::-1], -1)[..., ::-1]
+    jac = np.stack([dx, dy, np.ones_like(dx)], axis=-2)
     jac.flags.writeable = False
     _last_jacobian = (key, jac)
     return jac
@@ -125,7 +124,7 @@ def inverse_kinematics(
     q = np.asarray(q, dtype=np.float64)
     twist = np.asarray(twist, dtype=np.float64)
     jac = bar_jacobian(arm, q)
-    lower, upper = _limits(arm)
+    lower, upper = joint_limits(arm)
     # A joint pinned at a limit is removed from the Jacobian so the others take over its share.
     qdot = _dls(jac, twist, damping)
     blocked = ((q < lower + limit_margin) & (qdot < 0)) | ((q > upper - limit_margin) & (qdot > 0))
@@ -135,8 +134,9 @@ def inverse_kinematics(
 
 
 @functools.lru_cache(maxsize=64)
-def _limits(arm: ArmSpec) -> tuple[np.ndarray, np.ndarray]:
-    """The arm's joint limits as (read-only) arrays, made once per arm: IK runs every step."""
+def joint_limits(arm: ArmSpec) -> tuple[np.ndarray, np.ndarray]:
+    """The arm's joint limits ``(lower, upper)`` as read-only arrays, made once per arm (IK and
+    resets, which run every step, need them as arrays)."""
     lower, upper = np.array(arm.joint_lower), np.array(arm.joint_upper)
     lower.flags.writeable = upper.flags.writeable = False
     return lower, upper
