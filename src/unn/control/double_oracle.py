@@ -39,9 +39,9 @@ from pathlib import Path
 
 import numpy as np
 
-from unn.envs.double_catcher import BEAM_RADIUS, place_arms, wrap_angle
+from unn.envs.double_catcher import BEAM_RADIUS, place_arms
 from unn.envs.physics import BAR_RADIUS
-from unn.robots.kinematics import bar_jacobian, bar_pose, inverse_kinematics
+from unn.robots.kinematics import bar_jacobian, bar_pose, inverse_kinematics, null_space_project, wrap_angle
 from unn.robots.spec import ArmSpec
 
 GRAVITY = 9.81
@@ -201,7 +201,7 @@ class DoubleCatcherOracle:
             hold = inverse_kinematics(arm, q[slot], feed + self.gain * pose_error)
             if arm.n_joints > 3:
                 middle_q = 0.5 * (np.asarray(arm.joint_lower) + np.asarray(arm.joint_upper))
-                hold += null_project(bar_jacobian(arm, q[slot]), self.posture_gain * (middle_q - q[slot]))
+                hold += null_space_project(bar_jacobian(arm, q[slot]), self.posture_gain * (middle_q - q[slot]))
 
             command = np.where(caught, hold, reach)
             step = np.where(caught, self.hold_accel, accel) * self.dt
@@ -308,13 +308,6 @@ def grip_pose(beam: np.ndarray, grip: float | np.ndarray) -> np.ndarray:
     normal = np.stack([-u[:, 1], u[:, 0]], axis=-1)
     point = beam[:, :2] + np.asarray(grip)[..., None] * u - GRIP_DEPTH * normal
     return np.concatenate([point, beam[:, 2:]], axis=-1)
-
-
-def null_project(jac: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """``(I - J^+ J) v``: the part of joint motion ``v`` ``(..., n)`` that leaves the bar in place."""
-    gram = jac @ np.swapaxes(jac, -1, -2) + 1e-6 * np.eye(3)
-    moved = np.einsum("...ij,...j->...i", jac, v)
-    return v - np.einsum("...ji,...j->...i", jac, np.linalg.solve(gram, moved[..., None])[..., 0])
 
 
 def solve_pose(arm: ArmSpec, q: np.ndarray, pose: np.ndarray, iterations: int, step: float = 0.5) -> np.ndarray:

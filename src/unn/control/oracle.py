@@ -50,7 +50,15 @@ import numpy as np
 
 from unn.envs.catcher import BALL_RADIUS
 from unn.envs.physics import BAR_RADIUS
-from unn.robots.kinematics import bar_jacobian, bar_pose, bar_twist, inverse_kinematics
+from unn.robots.kinematics import (
+    bar_jacobian,
+    bar_pose,
+    bar_twist,
+    damped_least_squares,
+    inverse_kinematics,
+    null_space_project,
+    wrap_angle,
+)
 from unn.robots.spec import ArmSpec, resolve_arm
 
 GRAVITY = 9.81
@@ -348,19 +356,19 @@ class CatcherOracle:
         # Aim at the goal orientation nearest to the current one (angles are unwrapped).
         goal = goal.copy()
         theta = bar_pose(self.arm, sol)[..., 2]
-        goal[..., 2] = theta + _wrap(goal[..., 2] - theta)
+        goal[..., 2] = theta + wrap_angle(goal[..., 2] - theta)
         middle = 0.5 * (self.lower + self.upper)
         for _ in range(iterations):
             err = goal - bar_pose(self.arm, sol)
             jac = bar_jacobian(self.arm, sol)
-            delta = _dls(jac, err, 1e-3)
+            delta = damped_least_squares(jac, err, 1e-3)
             if prefer:
-                delta += _null_project(jac, 0.3 * (middle - sol))
+                delta += null_space_project(jac, 0.3 * (middle - sol))
             if origin is not None:
                 # A descent direction of a soft maximum of |sol - origin| (the largest dominate).
                 d = sol - origin
                 weight = (np.abs(d) / np.maximum(np.abs(d).max(axis=-1, keepdims=True), 1e-9)) ** 4
-                delta += _null_project(jac, -0.5 * d * weight)
+                delta += null_space_project(jac, -0.5 * d * weight)
             sol = np.clip(sol + np.clip(delta, -0.5, 0.5), self.lower, self.upper)
         err = goal - bar_pose(self.arm, sol)
         return sol, np.linalg.norm(err[..., :2], axis=-1) + 0.1 * np.abs(err[..., 2])
@@ -402,7 +410,7 @@ class CatcherOracle:
         twist[:, :2] = state["ref_v"] + self.hold_gain * (state["ref"] - pose[:, :2])
         twist[:, 2] = self.tilt_rate * (tilt - pose[:, 2])
         qdot = inverse_kinematics(self.arm, q, twist)
-        posture = _null_project(bar_jacobian(self.arm, q), self.posture_gain * (state["q_rest"] - q))
+        posture = null_space_project(bar_jacobian(self.arm, q), self.posture_gain * (state["q_rest"] - q))
         qdot = qdot + posture
         peak = np.abs(qdot).max(axis=-1, keepdims=True)
         return qdot * np.minimum(1.0, self.arm.max_joint_speed / np.maximum(peak, 1e-12))
@@ -422,22 +430,6 @@ class CatcherOracle:
         norm = np.linalg.norm(change, axis=-1, keepdims=True)
         state["ref_v"] += change * np.minimum(1.0, self.max_accel * DT / np.maximum(norm, 1e-9))
         state["ref"] += state["ref_v"] * DT
-
-
-def _dls(jac: np.ndarray, err: np.ndarray, damping: float) -> np.ndarray:
-    """Damped least-squares step ``J^T (J J^T + damping I)^-1 err``: ``(..., n)``."""
-    gram = jac @ np.swapaxes(jac, -1, -2) + damping * np.eye(3)
-    return np.einsum("...ji,...j->...i", jac, np.linalg.solve(gram, err[..., None])[..., 0])
-
-
-def _null_project(jac: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """``(I - J^+ J) v``: the part of joint motion ``v`` that leaves the bar's pose unchanged."""
-    return v - _dls(jac, np.einsum("...ij,...j->...i", jac, v), 1e-6)
-
-
-def _wrap(angle: np.ndarray) -> np.ndarray:
-    """Angles reduced to [-pi, pi)."""
-    return (angle + np.pi) % (2.0 * np.pi) - np.pi
 
 
 def oracle_table(

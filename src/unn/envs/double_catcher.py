@@ -28,6 +28,7 @@ from unn.envs.physics import (
     arm_joint_state,
 )
 from unn.envs.render import Scene, draw_scene
+from unn.robots.kinematics import wrap_angle
 from unn.robots.spec import ArmSpec, resolve_arm
 
 ARM_BASES = ((-0.6, 0.0), (0.6, 0.0))
@@ -57,11 +58,6 @@ def place_arms(robots: Sequence[str | Path | ArmSpec]) -> tuple[ArmSpec, ArmSpec
         raise ValueError(f"robots must be a pair (left arm, right arm), got {robots!r}")
     left, right = (dataclasses.replace(resolve_arm(r), base=b) for r, b in zip(robots, ARM_BASES, strict=True))
     return left, right
-
-
-def wrap_angle(angle: np.ndarray) -> np.ndarray:
-    """Angles reduced to [-pi, pi)."""
-    return (np.asarray(angle) + np.pi) % (2 * np.pi) - np.pi
 
 
 def point_segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:

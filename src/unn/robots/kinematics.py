@@ -113,24 +113,45 @@ def inverse_kinematics(
     damping: float = 0.05,
     limit_margin: float = 0.1,
     limit_speed: bool = True,
+    singular_threshold: float | None = None,
+    posture_gain: float = 0.0,
 ) -> np.ndarray:
     """Joint velocities that produce the bar ``twist`` as closely as the arm allows: ``(..., n)``.
 
-    Damped least squares, ``qdot = J^T (J J^T + damping^2 I)^-1 twist``, stays bounded near
-    singularities. Joints closer than ``limit_margin`` rad to a limit are not driven further into
-    it, and (with ``limit_speed``) the whole vector is scaled down, keeping its direction, so
-    that no joint exceeds ``arm.max_joint_speed``.
+    Damped least squares, ``qdot = J^T (J J^T + lambda^2 I)^-1 twist``, stays bounded near
+    singularities. By default ``lambda = damping`` everywhere; with ``singular_threshold`` (epsilon)
+    the damping is scheduled on the smallest singular value of J (Chiaverini 1994, KDL's wdls):
+    ``lambda^2 = damping^2 (1 - (sigma_min / epsilon)^2)`` below epsilon and 0 above, so the twist
+    is followed exactly wherever the arm is well conditioned. ``posture_gain`` (1/s) adds a pull of
+    the joints towards the middle of their ranges in the Jacobian's null space (redundant arms
+    only; it does not move the bar). Joints closer than ``limit_margin`` rad to a limit are not
+    driven further into it, and (with ``limit_speed``) the whole vector is scaled down, keeping its
+    direction, so that no joint exceeds ``arm.max_joint_speed``.
     """
     q = np.asarray(q, dtype=np.float64)
     twist = np.asarray(twist, dtype=np.float64)
     jac = bar_jacobian(arm, q)
     lower, upper = joint_limits(arm)
+    damping_sq = damping**2 if singular_threshold is None else scheduled_damping(jac, damping, singular_threshold)
+    posture = posture_gain * (0.5 * (lower + upper) - q) if posture_gain and arm.n_joints > 3 else None
+
+    def solve(jac: np.ndarray) -> np.ndarray:
+        qdot = damped_least_squares(jac, twist, damping_sq)
+        return qdot if posture is None else qdot + null_space_project(jac, posture)
+
     # A joint pinned at a limit is removed from the Jacobian so the others take over its share.
-    qdot = _dls(jac, twist, damping)
+    qdot = solve(jac)
     blocked = ((q < lower + limit_margin) & (qdot < 0)) | ((q > upper - limit_margin) & (qdot > 0))
     if blocked.any():
-        qdot = np.where(blocked, 0.0, _dls(jac * ~blocked[..., None, :], twist, damping))
+        qdot = np.where(blocked, 0.0, solve(jac * ~blocked[..., None, :]))
     return limit_joint_speed(qdot, arm.max_joint_speed) if limit_speed else qdot
+
+
+def scheduled_damping(jac: np.ndarray, damping: float, threshold: float) -> np.ndarray:
+    """``lambda^2`` per configuration ``(..., 1, 1)``: ``damping^2 (1 - (sigma_min / threshold)^2)``
+    where the smallest singular value of ``jac`` is below ``threshold``, else 0."""
+    sigma_sq = np.linalg.eigvalsh(jac @ np.swapaxes(jac, -1, -2))[..., :1, None]  # ascending: the smallest
+    return damping**2 * np.clip(1.0 - sigma_sq / threshold**2, 0.0, 1.0)
 
 
 @functools.lru_cache(maxsize=64)
@@ -148,6 +169,18 @@ def limit_joint_speed(qdot: np.ndarray, max_speed: float) -> np.ndarray:
     return qdot * np.minimum(1.0, max_speed / np.maximum(peak, 1e-12))
 
 
-def _dls(jac: np.ndarray, twist: np.ndarray, damping: float) -> np.ndarray:
-    gram = jac @ np.swapaxes(jac, -1, -2) + damping**2 * _EYE3
+def damped_least_squares(jac: np.ndarray, twist: np.ndarray, damping_sq: float | np.ndarray) -> np.ndarray:
+    """``J^T (J J^T + damping_sq I)^-1 twist``: ``(..., n)``, the damped least-squares solution
+    (``damping_sq`` is lambda^2, a number or one per configuration, broadcast as ``(..., 1, 1)``)."""
+    gram = jac @ np.swapaxes(jac, -1, -2) + damping_sq * _EYE3
     return np.einsum("...ji,...j->...i", jac, np.linalg.solve(gram, twist[..., None])[..., 0])
+
+
+def null_space_project(jac: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``(I - J^+ J) v``: the part of joint motion ``v`` that leaves the bar's pose unchanged."""
+    return v - damped_least_squares(jac, np.einsum("...ij,...j->...i", jac, v), 1e-6)
+
+
+def wrap_angle(angle: np.ndarray) -> np.ndarray:
+    """Angles reduced to [-pi, pi)."""
+    return (np.asarray(angle) + np.pi) % (2.0 * np.pi) - np.pi
