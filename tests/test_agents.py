@@ -120,7 +120,9 @@ def test_agent_contract(setup):
     assert z.shape == x.shape and z.abs().max() <= 10.0
     dist = agent.distribution(z)
     assert dist.mean.shape == (batch, dims) and dist.std.shape == (batch, dims)
-    torch.testing.assert_close(dist.std, torch.full((batch, dims), float(np.exp(-0.5))))
+    # The initial spread: e^-2 of the instruction range for a notice, e^-0.5 of the joint range otherwise.
+    initial = -2.0 if case.agent == "notice" else -0.5
+    torch.testing.assert_close(dist.std, torch.full((batch, dims), float(np.exp(initial))))
 
     # Even far-out samples become valid env actions.
     sample = (5.0 * dist.sample()).numpy()

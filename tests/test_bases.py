@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 import torch
 
-import unn.bases.analytical as base_module
-from unn.bases.analytical import AnalyticalInputBase, AnalyticalOutputBase
+from unn.bases.analytical import AnalyticalInputBase, AnalyticalOutputBase, saturate
 from unn.bases.files import BASE_TYPES, load_bases, make_bases, save_bases
 from unn.bases.interface import FEATURES, INSTRUCTION_SCALE
 from unn.bases.learned import (
+    JACOBIAN_TRANSPOSE_GAIN,
     LearnedInputBase,
     LearnedOutputBase,
     RLOutputBase,
@@ -74,40 +74,51 @@ def test_analytical_input_base_is_the_forward_kinematics(preset, rng):
 
 def test_analytical_output_base_produces_the_instructed_twist(preset, rng):
     q = away_from_limits_and_singularities(preset, rng, 64)
+    obs = np.concatenate([q, rng.uniform(-1, 1, q.shape)], axis=-1)  # the joint speeds play no part
+    instruction = rng.uniform(-0.02, 0.02, (64, 3))  # at most 0.16 m/s, 0.2 rad/s: within every joint's speed
+    action = AnalyticalOutputBase(preset, smoothing=0.0).joint_actions(instruction, obs)
+    produced = np.einsum("bij,bj->bi", bar_jacobian(preset, q), action * preset.max_joint_speed)
+    # No damping: the twist asked for, exactly, by the minimum-norm joint speeds.
+    np.testing.assert_allclose(produced, instruction * SCALE, atol=1e-10)
+    pinv = np.einsum("bij,bj->bi", np.linalg.pinv(bar_jacobian(preset, q)), instruction * SCALE)
+    np.testing.assert_allclose(action * preset.max_joint_speed, pinv, atol=1e-10)
+    # The default base keeps 30 % of the measured joint speeds (clipped to the top speed).
+    smoothed = AnalyticalOutputBase(preset).joint_actions(instruction, obs)
+    now = np.clip(obs[:, preset.n_joints :] / preset.max_joint_speed, -1, 1)
+    np.testing.assert_allclose(smoothed, 0.7 * action + 0.3 * now, atol=1e-12)
+    with pytest.raises(ValueError, match="smoothing must be in"):
+        AnalyticalOutputBase(preset, smoothing=1.0)
+
+
+def test_analytical_output_base_saturates_an_instruction_in_its_direction(preset, rng):
+    q = away_from_limits_and_singularities(preset, rng, 64)
     obs = np.concatenate([q, np.zeros_like(q)], axis=-1)
-    instruction = rng.uniform(-0.05, 0.05, (64, 3))  # at most 0.1 m/s, 0.2 rad/s: within every joint's speed
-    wanted = instruction * SCALE
-    # Nearly undamped, the inverse kinematics is exact.
-    action = AnalyticalOutputBase(preset, damping=1e-3).joint_actions(instruction, obs)
-    produced = np.einsum("bij,bj->bi", bar_jacobian(preset, q), action * preset.max_joint_speed)
-    np.testing.assert_allclose(produced, wanted, atol=1e-4)
-    # With the default damping, the twist's component along the Jacobian's singular direction i is
-    # produced up to a factor sigma_i^2 / (sigma_i^2 + damping^2): the relative error is at most
-    # damping^2 / (sigma_min^2 + damping^2).
-    base = AnalyticalOutputBase(preset)
-    action = base.joint_actions(instruction, obs)
-    produced = np.einsum("bij,bj->bi", bar_jacobian(preset, q), action * preset.max_joint_speed)
-    error = np.linalg.norm(produced - wanted, axis=-1) / np.linalg.norm(wanted, axis=-1)
-    sigma_min = np.linalg.svd(bar_jacobian(preset, q), compute_uv=False)[:, -1]
-    bound = base.damping**2 / (sigma_min**2 + base.damping**2)
-    assert (error <= bound + 1e-9).all()
-    assert error.mean() > 0.01  # and the damping is really there
+    small = rng.uniform(-0.02, 0.02, (64, 3))
+    factor = 2.0 / np.abs(small).max(axis=-1, keepdims=True)  # a peak entry of 2: twice the range
+    base = AnalyticalOutputBase(preset, smoothing=0.0)
+    # Too large an instruction is scaled back as a whole (to a peak of 1), not clipped per entry.
+    np.testing.assert_allclose(
+        base.joint_actions(small * factor, obs), base.joint_actions(small * factor / 2, obs), atol=1e-12
+    )
+    np.testing.assert_allclose(saturate(np.array([[2.0, -1.0, 0.5]])), [[1.0, -0.5, 0.25]])
+    np.testing.assert_allclose(saturate(np.array([[0.5, -1.0, 0.2]])), [[0.5, -1.0, 0.2]])
 
 
 def test_analytical_output_base_stays_within_the_action_range(preset, rng):
     obs = sample_robot_obs(preset, rng, 1000)
-    actions = AnalyticalOutputBase(preset).joint_actions(rng.uniform(-5.0, 5.0, (1000, 3)), obs)
+    instruction = rng.uniform(-5.0, 5.0, (1000, 3))
+    actions = AnalyticalOutputBase(preset, smoothing=0.0).joint_actions(instruction, obs)
     assert actions.shape == (1000, preset.n_joints)
     assert np.isfinite(actions).all()
-    assert np.abs(actions).max() <= 1.0 + 1e-9
-    # Every command stays within one control step of acceleration of the measured joint speeds.
-    n, step = preset.n_joints, base_module.MAX_JOINT_ACCELERATION * base_module.CONTROL_DT
-    assert np.abs(actions * preset.max_joint_speed - obs[:, n:]).max() <= step + 1e-9
-    # Without that limit (and nearly undamped), large instructions saturate: the speed limit
-    # scales the command so that the fastest joint runs at full speed (unless limits block it).
-    free = AnalyticalOutputBase(preset, damping=1e-3, max_acceleration=np.inf)
-    actions = free.joint_actions(rng.uniform(-5.0, 5.0, (1000, 3)), obs)
+    assert np.abs(actions).max() <= 1.0 + 1e-12
+    # Large instructions saturate: the fastest joint runs at full speed (unless limits block it),
+    # and the bar moves towards the instructed twist.
     assert np.median(np.abs(actions).max(axis=-1)) > 0.99
+    n = preset.n_joints
+    produced = np.einsum("bij,bj->bi", bar_jacobian(preset, obs[:, :n]), actions)
+    wanted = saturate(instruction) * SCALE
+    cosine = (produced * wanted).sum(-1) / np.linalg.norm(produced, axis=-1) / np.linalg.norm(wanted, axis=-1)
+    assert np.median(cosine) > 0.6  # measured 0.75 on arm3
 
 
 def test_forward_model_jacobian_of_the_analytical_base_is_the_bar_jacobian(preset, rng):
@@ -156,17 +167,19 @@ def test_learned_output_base_fits_the_inverse_kinematics():
     arm = preset_arm("arm3")
     rng = np.random.default_rng(98)
     held_out = sample_robot_obs(arm, rng, 5000)
-    instruction = rng.uniform(-1.0, 1.0, (5000, 3))
-    truth = AnalyticalOutputBase(arm).joint_actions(instruction, held_out)
+    # As in the fit: instructions of every size, log-uniform from 1 % of the range to all of it.
+    instruction = rng.uniform(-1.0, 1.0, (5000, 3)) * 10.0 ** rng.uniform(-2.0, 0.0, (5000, 1))
+    truth = AnalyticalOutputBase(arm).joint_actions(instruction, held_out)  # smoothed, as B's output is
     base = LearnedOutputBase(arm)
     unfitted = rmse(base.joint_actions(instruction, held_out), truth)
     fit_error = base.fit(samples=20_000, steps=1500, seed=0)
     assert list(fit_error) == ["qdot_0", "qdot_1", "qdot_2"]
     fitted = rmse(base.joint_actions(instruction, held_out), truth)
-    # Measured: 0.24-0.34 per joint (action units; the targets' std is 0.61-0.76), unfitted 0.76-0.87.
-    assert (fitted < 0.42).all()
-    assert (fitted < 0.6 * unfitted).all()
-    assert (fitted < 0.6 * truth.std(axis=0)).all()
+    # Measured (seeds 0, 1): 0.25, 0.39-0.40, 0.24-0.25 per joint (action units; the targets' std is
+    # 0.47, 0.64, 0.49), unfitted 0.53-0.69.
+    assert (fitted < 0.45).all()
+    assert (fitted < 0.75 * unfitted).all()
+    assert (fitted < 0.7 * truth.std(axis=0)).all()
     actions = base.joint_actions(5 * instruction, held_out)
     assert np.abs(actions).max() <= 1.0
 
@@ -191,7 +204,8 @@ def test_c_initialization_fits_a_jacobian_transpose_controller():
     rng = np.random.default_rng(7)
     obs = sample_robot_obs(arm, rng, 4000)
     instruction = rng.uniform(-1.0, 1.0, (4000, 3))
-    target = np.einsum("bij,bi->bj", bar_jacobian(arm, obs[:, :3]), instruction * SCALE) / arm.max_joint_speed
+    twist = instruction * SCALE * JACOBIAN_TRANSPOSE_GAIN
+    target = np.einsum("bij,bi->bj", bar_jacobian(arm, obs[:, :3]), twist) / arm.max_joint_speed
     target = np.clip(target, -1.0, 1.0)
     mean = base.joint_actions(instruction, obs)
     for j in range(arm.n_joints):

@@ -15,7 +15,9 @@ from unn.robots import (
     bar_twist,
     inverse_kinematics,
     joint_positions,
+    saturated_inverse_kinematics,
 )
+from unn.robots.kinematics import limit_joint_speed
 
 PI = math.pi
 
@@ -237,3 +239,86 @@ def test_ik_stays_finite_at_the_stretched_singularity(preset):
     # Without damping the same request explodes (before the speed limit scales it back).
     undamped = inverse_kinematics(replace(preset, max_joint_speed=1e300), q, [0.0, 1.0, 0.0], damping=0.0)
     assert not (np.abs(undamped) < 1e6).all()
+
+
+# --------------------------------------------------------------- the A output base's saturated IK
+def test_saturated_ik_is_the_exact_inverse_on_arm3_at_a_regular_configuration():
+    arm = ArmSpec((0.4, 0.4, 0.4), (0.4, 0.4, 0.4), (0.0, -2.6, -2.6), (PI, 2.6, 2.6), name="paper arm3")
+    q = np.array([PI / 3, 0.8, -0.6])  # elbows bent: J is square and well conditioned
+    qdot = np.array([0.5, -1.0, 2.0])  # within the 3 rad/s limit
+    twist = bar_jacobian(arm, q) @ qdot
+    # Hand-check one column: joint 3 turns only the last link, dx/dq3 = -l3 sin(phi3).
+    phi3 = q.sum()
+    assert bar_jacobian(arm, q)[0, 2] == pytest.approx(-0.4 * math.sin(phi3))
+    np.testing.assert_allclose(saturated_inverse_kinematics(arm, q, twist), qdot, atol=1e-12)
+
+
+def test_saturated_ik_follows_a_fast_feasible_twist_where_scaling_would_slow_it(preset, rng):
+    """The minimum-norm joint speeds of a feasible twist may exceed the limit while another solution
+    fits: scaling them down (the old base) slows the bar; saturating the fastest joint lets the
+    redundant joints take over and keeps the twist."""
+    if preset.n_joints == 3:
+        pytest.skip("no redundancy: the exact inverse is the only solution")
+    q = mid_q(preset, rng, 400)
+    top = preset.max_joint_speed
+    jac = bar_jacobian(preset, q)
+    twist = np.einsum("kij,kj->ki", jac, rng.uniform(-top, top, (400, preset.n_joints)))  # feasible
+    qdot = saturated_inverse_kinematics(preset, q, twist, limit_margin=0.0)
+    assert np.abs(qdot).max() <= top * (1 + 1e-12)
+    achieved = np.einsum("kij,kj->ki", jac, qdot)
+    exact = np.linalg.norm(achieved - twist, axis=-1) < 1e-9
+    pinv = np.einsum("kij,kj->ki", np.linalg.pinv(jac), twist)
+    too_fast = np.abs(pinv).max(-1) > top
+    assert too_fast.sum() >= 10  # measured 29-33 of 400
+    assert exact[~too_fast].all()  # the minimum-norm solution itself
+    np.testing.assert_allclose(qdot[~too_fast], pinv[~too_fast], atol=1e-9)
+    assert exact[too_fast].mean() > 0.9  # measured: all of them
+    scaled = np.einsum("kij,kj->ki", jac, limit_joint_speed(pinv, top))
+    assert (np.linalg.norm(scaled[too_fast] - twist[too_fast], axis=-1) > 1e-9).all()  # slower
+
+
+def test_saturated_ik_moves_the_bar_at_full_speed_towards_an_infeasible_twist(preset, rng):
+    q = mid_q(preset, rng, 400)
+    top = preset.max_joint_speed
+    jac = bar_jacobian(preset, q)
+    twist = rng.uniform(-30, 30, (400, 3))  # far beyond what the arm can do
+    qdot = saturated_inverse_kinematics(preset, q, twist, limit_margin=0.0)
+    np.testing.assert_allclose(np.abs(qdot).max(-1), top)  # the fastest joint runs at full speed
+    unit = twist / np.linalg.norm(twist, axis=-1, keepdims=True)
+    along = (np.einsum("kij,kj->ki", jac, qdot) * unit).sum(-1)
+    scaled = np.einsum("kij,kj->ki", jac, limit_joint_speed((np.linalg.pinv(jac) @ twist[..., None])[..., 0], top))
+    along_scaled = (scaled * unit).sum(-1)
+    # About as fast in the wanted direction as the scaled minimum-norm solution at worst, and
+    # (measured) 5-8 times faster in the median; the direction bends (cosine 0.64-0.74, median).
+    assert (along >= 0.95 * along_scaled).all()
+    assert np.median(along) > 3 * np.median(along_scaled)
+    assert (along > 0).all()
+
+
+def test_saturated_ik_is_bounded_next_to_the_stretched_singularity(preset):
+    q = np.array([PI / 2] + [1e-4] * (preset.n_joints - 1))  # all but straight up
+    for twist in ([0.0, 1.0, 0.0], [0.3, 1.0, 0.0], [0.0, 50.0, 0.0], [1.0, 1.0, 1.0]):
+        qdot = saturated_inverse_kinematics(preset, q, twist)
+        assert np.isfinite(qdot).all()
+        assert np.abs(qdot).max() <= preset.max_joint_speed * (1 + 1e-12)
+    # Along the arm (pure vy) nothing feasible exists: the clamp caps the answer, unlike the raw
+    # pseudo-inverse, which asks for thousands of rad/s.
+    raw = np.linalg.pinv(bar_jacobian(preset, q)) @ np.array([0.0, 1.0, 0.0])
+    assert np.abs(raw).max() > 1e3
+    assert np.linalg.norm(saturated_inverse_kinematics(preset, q, [0.0, 1.0, 0.0])) <= preset.max_joint_speed * (
+        preset.n_joints**0.5
+    )
+
+
+@pytest.mark.parametrize("side", ["upper", "lower"])
+def test_saturated_ik_does_not_drive_into_a_joint_limit(preset, side):
+    n = preset.n_joints
+    q = np.array([PI / 2] + [0.5] * (n - 1))
+    sign = 1.0 if side == "upper" else -1.0
+    q[-1] = preset.joint_upper[-1] - 0.05 if side == "upper" else preset.joint_lower[-1] + 0.05
+    twist = bar_jacobian(preset, q)[:, -1] * sign * 0.5  # what the last joint alone would do
+    assert sign * saturated_inverse_kinematics(preset, q, twist, limit_margin=0.0)[-1] > 0.1
+    qdot = saturated_inverse_kinematics(preset, q, twist)
+    assert qdot[-1] == 0.0
+    assert bar_twist(preset, q, qdot) @ twist > 0.5 * twist @ twist  # the others take over
+    assert -sign * saturated_inverse_kinematics(preset, q, -twist)[-1] > 0.1  # leaving is allowed

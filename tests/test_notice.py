@@ -37,7 +37,7 @@ def test_signature_sizes_and_differences():
     diff = SIGNATURE.differences(replace(SIGNATURE, n_robots=2, task_obs=CATCHER_OBS[:4]))
     assert [d.split(":")[0] for d in diff] == ["n_robots", "task_obs"]
     diff = SIGNATURE.differences(replace(SIGNATURE, instruction_scale=(1.0, 1.0, 1.0)))
-    assert diff == ["instruction_scale: notice has (2.0, 2.0, 4.0), here it is (1.0, 1.0, 1.0)"]
+    assert diff == ["instruction_scale: notice has (8.0, 8.0, 10.0), here it is (1.0, 1.0, 1.0)"]
 
 
 # ---------------------------------------------------------------------- files

@@ -46,13 +46,12 @@ def test_oracle_catches_with_a_long_arm() -> None:
 @pytest.mark.parametrize("robot", ["arm4", "arm6"])
 def test_null_space_motion_keeps_the_bar_still(robot: str) -> None:
     """The holding posture pull moves the joints without moving the bar (to first order)."""
-    from unn.control.oracle import _null_project
-    from unn.robots.kinematics import bar_jacobian
+    from unn.robots.kinematics import bar_jacobian, null_space_project
 
     oracle = CatcherOracle(robot)
     rng = np.random.default_rng(1)
     q = rng.uniform(-1.0, 1.0, (16, oracle.n)) + np.r_[np.pi / 2, np.zeros(oracle.n - 1)]
-    v = _null_project(bar_jacobian(oracle.arm, q), rng.normal(size=(16, oracle.n)))
+    v = null_space_project(bar_jacobian(oracle.arm, q), rng.normal(size=(16, oracle.n)))
     assert np.abs(np.einsum("bij,bj->bi", bar_jacobian(oracle.arm, q), v)).max() < 1e-3
     assert np.linalg.norm(v, axis=-1).min() > 1e-3  # a redundant arm has a null space
 

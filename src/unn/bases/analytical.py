@@ -5,11 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from unn.bases.interface import INSTRUCTION_SCALE, split_robot_obs
-from unn.envs.physics import PhysicsConfig
-from unn.robots.kinematics import bar_state, inverse_kinematics
+from unn.robots.kinematics import bar_state, saturated_inverse_kinematics
 from unn.robots.spec import ArmSpec
-
-CONTROL_DT = PhysicsConfig().dt
 
 
 class AnalyticalInputBase:
@@ -27,43 +24,50 @@ class AnalyticalInputBase:
         return np.concatenate(features, axis=-1)
 
 
-IK_DAMPING = 0.3
-"""Damping of the least-squares IK (m). The notice lifts the ball as high as the arm goes, next
-to the stretched singularity; with 0.05 the IK answered there with full-speed joint jerks that
-kicked the ball off the bars of arm5 and arm6 (measured with the env's v0 physics: 1 % vs 48 %
-success of a notice moved from arm3 to arm5)."""
-MAX_JOINT_ACCELERATION = 60.0
-"""The output base's commands change joint speeds by at most this (rad/s^2): long chains track a
-sudden jump of all their joints badly (each motor's reaction loads the joints below it)."""
+SMOOTHING = 0.3
+"""The fraction of the measured joint speeds kept in each command (see `AnalyticalOutputBase`)."""
 
 
 class AnalyticalOutputBase:
-    """Damped-least-squares inverse kinematics of the instructed bar twist, within joint limits,
-    joint speeds and joint accelerations (relative to the measured joint speeds)."""
+    """Inverse kinematics of the instructed bar twist (`saturated_inverse_kinematics`), smoothed.
+
+    An instruction is first brought into [-1, 1]^3 by scaling it as a whole (`saturate`), so a
+    too large one still asks for a twist in its own direction, then multiplied by ``scale`` (the
+    twist an instruction of 1 asks for). Every twist the arm can produce within its joint speeds
+    and limits is produced exactly; for one it cannot, the joints that can help run at full speed.
+    The command then keeps a fraction ``smoothing`` of the measured joint speeds (a first-order
+    filter): long chains track sudden changes badly (each motor's reaction loads the joints below
+    it), and without it an arm3 notice moved to arm6 shook every ball off (README). No damping:
+    measured with the oracle's own commands routed through the base (benchmarks/base_ceiling.py),
+    a damping of 0.3 m kept 19 % of its successes.
+    """
 
     kind = "A"
 
     def __init__(
-        self,
-        arm: ArmSpec,
-        damping: float = IK_DAMPING,
-        max_acceleration: float = MAX_JOINT_ACCELERATION,
-        scale: tuple[float, float, float] = INSTRUCTION_SCALE,
+        self, arm: ArmSpec, scale: tuple[float, float, float] = INSTRUCTION_SCALE, smoothing: float = SMOOTHING
     ) -> None:
+        if not 0.0 <= smoothing < 1.0:
+            raise ValueError(f"smoothing must be in [0, 1), got {smoothing}")
         self.arm = arm
-        self.damping = damping
-        self.max_acceleration = max_acceleration
-        self.scale = np.asarray(scale)
+        self.scale = np.asarray(scale, dtype=np.float64)
         """The twist an instruction of 1 asks for (m/s, m/s, rad/s); the notice interface's by default."""
+        self.smoothing = smoothing
 
     def joint_actions(self, instruction: np.ndarray, robot_obs: np.ndarray) -> np.ndarray:
         q, qdot_now = split_robot_obs(robot_obs, self.arm.n_joints)
-        twist = np.clip(instruction, -1.0, 1.0) * self.scale
-        qdot = inverse_kinematics(self.arm, q, twist, damping=self.damping)
-        return limit_acceleration(self.arm, qdot, qdot_now, self.max_acceleration) / self.arm.max_joint_speed
+        twist = saturate(np.asarray(instruction, dtype=np.float64)) * self.scale
+        action = saturated_inverse_kinematics(self.arm, q, twist) / self.arm.max_joint_speed
+        return smooth(self.arm, action, qdot_now, self.smoothing)
 
 
-def limit_acceleration(arm: ArmSpec, qdot: np.ndarray, qdot_now: np.ndarray, max_acceleration: float) -> np.ndarray:
-    """Clip commanded joint speeds to within one control step of acceleration of the current ones."""
-    step = max_acceleration * CONTROL_DT
-    return np.clip(qdot, qdot_now - step, qdot_now + step)
+def smooth(arm: ArmSpec, action: np.ndarray, qdot_now: np.ndarray, smoothing: float = SMOOTHING) -> np.ndarray:
+    """Joint actions that keep a fraction ``smoothing`` of the measured joint speeds ``qdot_now``."""
+    now = np.clip(qdot_now / arm.max_joint_speed, -1.0, 1.0)
+    return action + smoothing * (now - action)
+
+
+def saturate(instruction: np.ndarray) -> np.ndarray:
+    """Instructions scaled down as a whole (direction kept) until every entry is within [-1, 1]."""
+    peak = np.abs(instruction).max(axis=-1, keepdims=True)
+    return instruction / np.maximum(peak, 1.0)

@@ -18,8 +18,10 @@ FEATURES = ("bar_x", "bar_y", "bar_cos", "bar_sin", "bar_vx", "bar_vy", "bar_ome
 """s'_i: the bar pose (position, orientation as cos/sin) and the bar twist, task frame, SI units."""
 INSTRUCTION = ("bar_vx", "bar_vy", "bar_omega")
 """o_UNN: the bar twist the notice asks for."""
-INSTRUCTION_SCALE = (2.0, 2.0, 4.0)
-"""An instruction of 1 asks for 2 m/s, 2 m/s, 4 rad/s."""
+INSTRUCTION_SCALE = (8.0, 8.0, 10.0)
+"""An instruction of 1 asks for 8 m/s, 8 m/s, 10 rad/s: more than the preset arms' bars can move
+(about 7 m/s at full joint speed), so the range never cuts a motion the arm could make (the
+oracle's own commands reach 6.8 m/s and 9.2 rad/s). Interface 1 had 2, 2, 4 and cut them."""
 
 
 class InputBase(Protocol):

@@ -8,7 +8,7 @@
   Gaussian with a state-independent diagonal std of size n), trained by PPO on the task reward
   while the notice stays frozen. Our reading of the paper: the forward model is known, the
   inverse model is recovered. **C** starts from an initialization built from the forward model
-  alone (its mean is fitted to a Jacobian-transpose controller, qdot = J(q)^T v, with J the
+  alone (its mean is fitted to a Jacobian-transpose controller, qdot = k J(q)^T v, with J the
   forward model's Jacobian); **D** starts from random weights.
 """
 
@@ -21,18 +21,14 @@ import numpy as np
 import torch
 from torch import nn
 
-from unn.bases.analytical import (
-    IK_DAMPING,
-    MAX_JOINT_ACCELERATION,
-    AnalyticalInputBase,
-    AnalyticalOutputBase,
-    limit_acceleration,
-)
+from unn.bases.analytical import AnalyticalInputBase, AnalyticalOutputBase, saturate, smooth
 from unn.bases.interface import FEATURES, INSTRUCTION, INSTRUCTION_SCALE, split_robot_obs
 from unn.policy.networks import mlp
 from unn.policy.normalization import RunningNorm
-from unn.robots.kinematics import inverse_kinematics
 from unn.robots.spec import ArmSpec
+
+JACOBIAN_TRANSPOSE_GAIN = 0.25
+"""k of the C bases' initial controller qdot = k J^T v (s/m^2)."""
 
 
 def sample_robot_obs(arm: ArmSpec, rng: np.random.Generator, count: int) -> np.ndarray:
@@ -105,10 +101,10 @@ class LearnedInputBase(_ArmNet):
 class LearnedOutputBase(_ArmNet):
     """Type B output base: a learned inverse model, (instruction, q) -> joint velocities.
 
-    The network (two layers of 64 tanh units) is fitted to the damped-least-squares solution of
-    `AnalyticalOutputBase` before its joint-speed limit; the same limit (scale the vector down so
-    that no joint exceeds its top speed) is then applied to the network's output, so the network
-    learns the smooth part of inverse kinematics.
+    The network (two layers of 64 tanh units) is fitted to `AnalyticalOutputBase`'s joint actions
+    before their smoothing, joint-speed saturation included, on instructions of every size from
+    1 % of the range to all of it (log-uniform: a notice's instructions are mostly small); its
+    output is scaled down as a whole where it leaves [-1, 1], then smoothed as A's is.
     """
 
     kind = "B"
@@ -129,28 +125,20 @@ class LearnedOutputBase(_ArmNet):
     def joint_actions(self, instruction: np.ndarray, robot_obs: np.ndarray) -> np.ndarray:
         _, qdot_now = split_robot_obs(robot_obs, self.arm.n_joints)
         out = self.forward(
-            torch.as_tensor(np.clip(instruction, -1, 1), dtype=torch.float32),
+            torch.as_tensor(saturate(np.asarray(instruction, dtype=np.float64)), dtype=torch.float32),
             torch.as_tensor(robot_obs, dtype=torch.float32),
         )
-        speed = self.arm.max_joint_speed
-        qdot = out.numpy().astype(np.float64) * speed
-        return limit_acceleration(self.arm, qdot, qdot_now, MAX_JOINT_ACCELERATION) / speed
+        return smooth(self.arm, out.numpy().astype(np.float64), qdot_now)
 
     def fit(self, samples: int = 200_000, steps: int = 4000, seed: int = 0) -> dict[str, float]:
-        """Fit to damped-least-squares IK; returns (and keeps) the held-out RMSE per joint action."""
-        arm, n = self.arm, self.arm.n_joints
-        scale = np.asarray(INSTRUCTION_SCALE)
-
-        def unlimited(u: np.ndarray, x: np.ndarray) -> np.ndarray:
-            return inverse_kinematics(arm, x[:, :n], u * scale, IK_DAMPING, limit_speed=False) / arm.max_joint_speed
-
-        _fit(self.raw, unlimited, lambda z: (z[:, :3], z[:, 3 : 3 + n]), samples, steps, seed, self, True)
+        """Fit to the A output base (unsmoothed); returns (and keeps) the held-out RMSE per joint action."""
+        teacher = AnalyticalOutputBase(self.arm, smoothing=0.0)
+        n = self.arm.n_joints
+        _fit(self.raw, teacher.joint_actions, lambda z: (z[:, :3], z[:, 3 : 3 + n]), samples, steps, seed, self, True)
         names = tuple(f"qdot_{j}" for j in range(n))
-        # Measured against IK before the acceleration limit (which needs the current joint speeds).
-        teacher = AnalyticalOutputBase(arm, max_acceleration=np.inf)
         self.fit_error = _held_out_error(
-            self.forward, teacher.joint_actions, _split_instruction, seed, names, arm, True
-        )
+            self.forward, teacher.joint_actions, _split_instruction, seed, names, self.arm, True
+        )  # before the smoothing, which only mixes in the measured joint speeds
         return self.fit_error
 
 
@@ -161,7 +149,8 @@ def _split_instruction(z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 def _samples(arm: ArmSpec, rng: np.random.Generator, count: int, teacher: Callable, with_instruction: bool):
     x = sample_robot_obs(arm, rng, count)
     if with_instruction:
-        u = rng.uniform(-1.0, 1.0, (count, len(INSTRUCTION)))
+        size = 10.0 ** rng.uniform(-2.0, 0.0, (count, 1))  # 1 % to 100 % of the range, log-uniform
+        u = rng.uniform(-1.0, 1.0, (count, len(INSTRUCTION))) * size
         return np.concatenate([u, x], axis=-1), teacher(u, x)
     return x, teacher(x)
 
@@ -257,7 +246,8 @@ class RLOutputBase(nn.Module):
         robot_obs = sample_robot_obs(self.arm, rng, samples)
         instruction = rng.uniform(-1.0, 1.0, (samples, len(INSTRUCTION)))
         jac = forward_model_jacobian(input_base, robot_obs, self.arm.n_joints)
-        twist = instruction * np.asarray(INSTRUCTION_SCALE)
+        # k = 1/4 s/m^2: the instruction range is 8 m/s, and with k = 1 nearly every target saturated.
+        twist = instruction * np.asarray(INSTRUCTION_SCALE) * JACOBIAN_TRANSPOSE_GAIN
         target = np.clip(np.einsum("bij,bi->bj", jac, twist) / self.arm.max_joint_speed, -1.0, 1.0)
         x = self.inputs(instruction, robot_obs)
         self.norm.update(x)

@@ -19,7 +19,10 @@ from unn.files import atomic_torch_save, read_torch_file
 from unn.policy.networks import mlp
 from unn.policy.normalization import RunningNorm
 
-NOTICE_FORMAT = "unn-notice/1"
+NOTICE_FORMAT = "unn-notice/2"
+"""2: instructions of up to 8 m/s, 8 m/s, 10 rad/s through saturating A bases. 1 (before
+2026-12-15): up to 2 m/s, 2 m/s, 4 rad/s through damped A bases; such notices cannot be loaded."""
+OLD_FORMATS = {"unn-notice/1": "instructions of +-2 m/s through damped A bases"}
 
 
 @dataclass(frozen=True)
@@ -56,9 +59,13 @@ class NoticeSignature:
 
 
 class Notice(nn.Module):
-    """``s'`` -> mean instruction (one per robot), with a state-independent log-std for training."""
+    """``s'`` -> mean instruction (one per robot), with a state-independent log-std for training.
 
-    def __init__(self, signature: NoticeSignature, hidden: tuple[int, ...] = (64, 64), log_std: float = -0.5) -> None:
+    The initial std, e^-2 = 0.135 of the instruction range (about 1.1 m/s), is about the physical
+    size of the baseline's (0.61 of 3 rad/s per joint); e^-0.5 of the wide range flung the arm.
+    """
+
+    def __init__(self, signature: NoticeSignature, hidden: tuple[int, ...] = (64, 64), log_std: float = -2.0) -> None:
         super().__init__()
         self.signature = signature
         self.hidden = tuple(hidden)
@@ -88,6 +95,11 @@ class Notice(nn.Module):
     def load(cls, path: str | Path, expected: NoticeSignature | None = None) -> Notice:
         """Read a notice; with ``expected``, refuse one whose interface differs."""
         payload = read_torch_file(path, "notice")
+        if payload.get("format") in OLD_FORMATS:
+            raise ValueError(
+                f"{path} is a notice of the old interface {payload['format']} "
+                f"({OLD_FORMATS[payload['format']]}); this version reads {NOTICE_FORMAT}: retrain the notice"
+            )
         if payload.get("format") != NOTICE_FORMAT:
             raise ValueError(
                 f"{path} is not a notice file (format {payload.get('format')!r}, expected {NOTICE_FORMAT})"

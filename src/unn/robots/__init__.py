@@ -1,6 +1,13 @@
 """Robots: planar serial arms (`ArmSpec`), their presets and batched kinematics."""
 
-from unn.robots.kinematics import bar_jacobian, bar_pose, bar_twist, inverse_kinematics, joint_positions
+from unn.robots.kinematics import (
+    bar_jacobian,
+    bar_pose,
+    bar_twist,
+    inverse_kinematics,
+    joint_positions,
+    saturated_inverse_kinematics,
+)
 from unn.robots.spec import (
     PRESET_NAMES,
     ArmSpec,
@@ -20,6 +27,7 @@ __all__ = [
     "bar_twist",
     "equal_link_arm",
     "inverse_kinematics",
+    "saturated_inverse_kinematics",
     "joint_positions",
     "load_arm",
     "preset_arm",

@@ -113,45 +113,78 @@ def inverse_kinematics(
     damping: float = 0.05,
     limit_margin: float = 0.1,
     limit_speed: bool = True,
-    singular_threshold: float | None = None,
-    posture_gain: float = 0.0,
 ) -> np.ndarray:
     """Joint velocities that produce the bar ``twist`` as closely as the arm allows: ``(..., n)``.
 
-    Damped least squares, ``qdot = J^T (J J^T + lambda^2 I)^-1 twist``, stays bounded near
-    singularities. By default ``lambda = damping`` everywhere; with ``singular_threshold`` (epsilon)
-    the damping is scheduled on the smallest singular value of J (Chiaverini 1994, KDL's wdls):
-    ``lambda^2 = damping^2 (1 - (sigma_min / epsilon)^2)`` below epsilon and 0 above, so the twist
-    is followed exactly wherever the arm is well conditioned. ``posture_gain`` (1/s) adds a pull of
-    the joints towards the middle of their ranges in the Jacobian's null space (redundant arms
-    only; it does not move the bar). Joints closer than ``limit_margin`` rad to a limit are not
-    driven further into it, and (with ``limit_speed``) the whole vector is scaled down, keeping its
-    direction, so that no joint exceeds ``arm.max_joint_speed``.
+    Damped least squares, ``qdot = J^T (J J^T + damping^2 I)^-1 twist``, stays bounded near
+    singularities (the oracles' feedback loops use it). Joints closer than ``limit_margin`` rad to
+    a limit are not driven further into it, and (with ``limit_speed``) the whole vector is scaled
+    down, keeping its direction, so that no joint exceeds ``arm.max_joint_speed``. The A output
+    base uses `saturated_inverse_kinematics`, which follows every feasible twist exactly.
     """
     q = np.asarray(q, dtype=np.float64)
     twist = np.asarray(twist, dtype=np.float64)
     jac = bar_jacobian(arm, q)
     lower, upper = joint_limits(arm)
-    damping_sq = damping**2 if singular_threshold is None else scheduled_damping(jac, damping, singular_threshold)
-    posture = posture_gain * (0.5 * (lower + upper) - q) if posture_gain and arm.n_joints > 3 else None
-
-    def solve(jac: np.ndarray) -> np.ndarray:
-        qdot = damped_least_squares(jac, twist, damping_sq)
-        return qdot if posture is None else qdot + null_space_project(jac, posture)
-
     # A joint pinned at a limit is removed from the Jacobian so the others take over its share.
-    qdot = solve(jac)
+    qdot = damped_least_squares(jac, twist, damping**2)
     blocked = ((q < lower + limit_margin) & (qdot < 0)) | ((q > upper - limit_margin) & (qdot > 0))
     if blocked.any():
-        qdot = np.where(blocked, 0.0, solve(jac * ~blocked[..., None, :]))
+        qdot = np.where(blocked, 0.0, damped_least_squares(jac * ~blocked[..., None, :], twist, damping**2))
     return limit_joint_speed(qdot, arm.max_joint_speed) if limit_speed else qdot
 
 
-def scheduled_damping(jac: np.ndarray, damping: float, threshold: float) -> np.ndarray:
-    """``lambda^2`` per configuration ``(..., 1, 1)``: ``damping^2 (1 - (sigma_min / threshold)^2)``
-    where the smallest singular value of ``jac`` is below ``threshold``, else 0."""
-    sigma_sq = np.linalg.eigvalsh(jac @ np.swapaxes(jac, -1, -2))[..., :1, None]  # ascending: the smallest
-    return damping**2 * np.clip(1.0 - sigma_sq / threshold**2, 0.0, 1.0)
+def saturated_inverse_kinematics(
+    arm: ArmSpec,
+    q: np.ndarray,
+    twist: np.ndarray,
+    limit_margin: float = 0.1,
+    max_component: float | None = None,
+) -> np.ndarray:
+    """Joint velocities producing the bar ``twist`` within joint speeds and limits: ``(..., n)``.
+
+    Saturation in the null space (after Flacco, De Luca & Khatib 2012): start from the
+    minimum-norm solution (the pseudo-inverse); a joint within ``limit_margin`` rad of a limit and
+    heading into it is held at 0, and a joint that would run past ``arm.max_joint_speed`` is held
+    at full speed, the fastest first, while the other joints take over its share. A twist the arm
+    can produce is then (nearly always) produced exactly, however fast, where scaling the
+    minimum-norm solution down would slow the bar; for one it cannot, every joint that can help
+    runs at full speed and the rest comes as close to the twist as it can (least squares), so
+    the bar keeps moving instead of being slowed to the pace of its worst-placed joint.
+    Near singularities the pseudo-inverse is clamped per singular direction
+    (`clamped_pseudo_inverse`) at ``max_component`` rad/s, by default ``sqrt(n)`` times the top
+    speed (the most joint motion a feasible command has): only what no feasible command could do
+    is cut.
+    """
+    q = np.asarray(q, dtype=np.float64)
+    twist = np.asarray(twist, dtype=np.float64)
+    n, top = arm.n_joints, arm.max_joint_speed
+    cap = top * np.sqrt(n) if max_component is None else max_component
+    jac = bar_jacobian(arm, q)
+    lower, upper = joint_limits(arm)
+    active = np.ones(q.shape, dtype=bool)
+    held = np.zeros_like(q)  # the speeds of the joints taken out of the solve
+
+    def solve() -> np.ndarray:
+        rest = twist - np.einsum("...ij,...j->...i", jac, held)
+        return np.where(active, clamped_pseudo_inverse(jac * active[..., None, :], rest, cap), held)
+
+    qdot = solve()
+    blocked = ((q < lower + limit_margin) & (qdot < 0)) | ((q > upper - limit_margin) & (qdot > 0))
+    if blocked.any():
+        active &= ~blocked
+        qdot = solve()
+    for _ in range(n):
+        over = active & (np.abs(qdot) > top)
+        rows = over.any(axis=-1)
+        if not rows.any():
+            break
+        worst = np.argmax(np.where(over, np.abs(qdot), 0.0), axis=-1)
+        hit = rows[..., None] & (np.arange(n) == worst[..., None])
+        held = np.where(hit, np.sign(qdot) * top, held)
+        active &= ~hit
+        qdot = solve()
+    return limit_joint_speed(qdot, top)  # a no-op unless the last joints were all held
 
 
 @functools.lru_cache(maxsize=64)
@@ -167,6 +200,19 @@ def limit_joint_speed(qdot: np.ndarray, max_speed: float) -> np.ndarray:
     """Scale each joint-velocity vector down (keeping its direction) so no joint exceeds ``max_speed``."""
     peak = np.abs(qdot).max(axis=-1, keepdims=True)
     return qdot * np.minimum(1.0, max_speed / np.maximum(peak, 1e-12))
+
+
+def clamped_pseudo_inverse(jac: np.ndarray, twist: np.ndarray, max_component: float) -> np.ndarray:
+    """``sum_i v_i clip(u_i . twist / sigma_i, +-max_component)`` over J's singular directions.
+
+    A twist the arm can produce with joint speeds of norm <= ``max_component`` passes exactly (each
+    coefficient is then ``v_i . qdot``); only the part that would need more, along nearly singular
+    directions, is cut (the principle of Buss & Kim's selectively damped least squares).
+    """
+    u, sigma, vt = np.linalg.svd(jac, full_matrices=False)
+    # sigma / (sigma^2 + tiny): 1/sigma, but 0 for the exactly null directions of a masked Jacobian.
+    coeff = np.einsum("...ji,...j->...i", u, twist) * sigma / (sigma**2 + 1e-18)
+    return np.einsum("...ij,...i->...j", vt, np.clip(coeff, -max_component, max_component))
 
 
 def damped_least_squares(jac: np.ndarray, twist: np.ndarray, damping_sq: float | np.ndarray) -> np.ndarray:
