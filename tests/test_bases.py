@@ -19,6 +19,7 @@ from unn.bases.learned import (
     forward_model_jacobian,
     sample_robot_obs,
 )
+from unn.files import atomic_torch_save, read_torch_file
 from unn.robots import PRESET_NAMES, ArmSpec, preset_arm
 from unn.robots.kinematics import bar_jacobian, bar_pose, bar_twist
 
@@ -268,9 +269,9 @@ def test_damaged_bases_files_give_a_clear_error(tmp_path):
     with pytest.raises(ValueError, match="does not exist"):
         load_bases(tmp_path / "missing.pt", arm)
     # The right format with a state of the wrong shape (another arm's network under this arm's name).
-    payload = torch.load(path, weights_only=True)
+    payload = read_torch_file(path, "bases")
     other = cheap_bases(preset_arm("arm4"), "B")
     payload["output"]["state"] = other[1].state_dict()
-    torch.save(payload, tmp_path / "mixed.pt")
+    atomic_torch_save(payload, tmp_path / "mixed.pt")
     with pytest.raises(ValueError, match="damaged bases file"):
         load_bases(tmp_path / "mixed.pt", arm)

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from unn.files import atomic_torch_save, read_torch_file
 from unn.policy.normalization import RunningNorm, RunningReturnScale, _mean_var
 from unn.policy.notice import Notice, NoticeSignature
 
@@ -105,15 +106,15 @@ def test_damaged_or_foreign_files_give_a_clear_error(tmp_path):
         Notice.load(tmp_path / "missing.pt")
     with pytest.raises(ValueError, match="does not exist"):
         Notice.load(tmp_path)  # a folder is not a notice file
-    # The right format, but weights of another shape.
-    payload = torch.load(path, weights_only=True)
+    # The right format and a valid checksum, but weights of another shape.
+    payload = read_torch_file(path, "notice")
     payload["hidden"] = [32, 32]
-    torch.save(payload, tmp_path / "shapes.pt")
-    with pytest.raises(ValueError, match="shapes.pt is a damaged notice file"):
+    atomic_torch_save(payload, tmp_path / "shapes.pt")
+    with pytest.raises(ValueError, match="shapes.pt is a damaged notice file: Error"):
         Notice.load(tmp_path / "shapes.pt")
     del payload["signature"]
-    torch.save(payload, tmp_path / "nosig.pt")
-    with pytest.raises(ValueError, match="nosig.pt is a damaged notice file"):
+    atomic_torch_save(payload, tmp_path / "nosig.pt")
+    with pytest.raises(ValueError, match="nosig.pt is a damaged notice file: 'signature'"):
         Notice.load(tmp_path / "nosig.pt")
 
 

@@ -52,7 +52,7 @@ def _part(base: object) -> dict:
 
 def load_bases(path: str | Path, arm: ArmSpec | None = None) -> tuple[ArmSpec, InputBase, OutputBase]:
     """Read one robot's bases; with ``arm``, refuse bases made for another arm."""
-    payload = read_torch_file(path, "bases")
+    payload = read_torch_file(path, "bases", BASE_FORMAT)
     if payload.get("format") != BASE_FORMAT:
         raise ValueError(f"{path} is not a bases file (format {payload.get('format')!r})")
     try:

@@ -74,18 +74,15 @@ from __future__ import annotations
 
 import contextlib
 import csv
-import errno
 import hashlib
 import io
 import json
-import os
 import platform
 import shlex
 import subprocess
 import time
 import tomllib
-import warnings
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field, fields
 from datetime import UTC, datetime
@@ -95,16 +92,11 @@ from typing import Any
 
 import numpy as np
 
-try:
-    import fcntl  # job folder locks; absent on Windows, where jobs run unlocked
-except ImportError:  # pragma: no cover
-    fcntl = None
-
 from unn.algorithm.ppo import PPOConfig
 from unn.bases.files import check_base_type
 from unn.evaluation import EvalResult, compare
 from unn.experiments.train import TASK_IDS, TrainConfig, task_env_kwargs
-from unn.files import atomic_write
+from unn.files import FolderBusy, atomic_write, folder_lock
 from unn.robots.spec import resolve_arm
 
 TARGETS = ("table1", "table2", "table3", "table4", "fig5", "fig6", "fig8")
@@ -616,56 +608,24 @@ def run_job(kind: str, spec: dict[str, Any], job_hash: str, jobs_root: str) -> d
     return result
 
 
-class JobBusy(RuntimeError):
+class JobBusy(FolderBusy):
     """Another process is running this job (in the same jobs folder) right now."""
 
 
-@contextlib.contextmanager
-def job_lock(folder: Path) -> Iterator[None]:
-    """Hold an exclusive lock on a job folder while its job runs.
+def job_lock(folder: Path) -> contextlib.AbstractContextManager[bool]:
+    """Hold an exclusive lock on a job folder while its job runs (`unn.files.folder_lock`).
 
     Two reproductions writing into the same ``--out`` (or a pool worker that outlived a killed
-    parent) would otherwise run one job twice into one folder, mixing its checkpoints. The
-    lock is an advisory ``flock`` on ``folder/.lock``: the operating system drops it when its
-    holder exits, however it exits, so there is no stale lock to clean up. Jobs run unlocked
-    where there is no ``flock``: on Windows, and on file systems that refuse it (some network
-    mounts; NFS may also grant it per node only, so on a multi-node Ray cluster the lock guards
-    one node's processes).
+    parent) would otherwise run one job twice into one folder, mixing its checkpoints.
     """
-    folder.mkdir(parents=True, exist_ok=True)
-    with open(folder / ".lock", "a+") as handle:
-        locked = _try_lock(handle, folder)
-        if locked:
-            handle.seek(0)
-            handle.truncate()
-            handle.write(f"pid {os.getpid()} on {platform.node()}\n")
-            handle.flush()
-        try:
-            yield
-        finally:
-            if locked:
-                fcntl.flock(handle, fcntl.LOCK_UN)
 
-
-def _try_lock(handle: Any, folder: Path) -> bool:
-    """Take the lock (True), find no locking here (False), or raise `JobBusy`."""
-    if fcntl is None:
-        return False
-    try:
-        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        handle.seek(0)
-        holder = handle.read().strip() or "unknown"
-        raise JobBusy(
+    def busy(holder: str) -> JobBusy:
+        return JobBusy(
             f"{folder.name} is being run by another process ({holder}): another `unn reproduce` into the "
             "same --out? Let it finish (or stop it), then rerun; finished jobs are skipped."
-        ) from None
-    except OSError as error:
-        if error.errno in (errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOSYS, errno.EINVAL):
-            warnings.warn(f"{folder}: this file system refuses flock ({error}); the job runs unlocked", stacklevel=3)
-            return False
-        raise
-    return True
+        )
+
+    return folder_lock(folder, busy)
 
 
 def _finished_result(folder: Path, job_hash: str) -> dict[str, Any] | None:

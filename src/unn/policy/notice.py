@@ -87,7 +87,7 @@ class Notice(nn.Module):
     @classmethod
     def load(cls, path: str | Path, expected: NoticeSignature | None = None) -> Notice:
         """Read a notice; with ``expected``, refuse one whose interface differs."""
-        payload = read_torch_file(path, "notice")
+        payload = read_torch_file(path, "notice", NOTICE_FORMAT)
         if payload.get("format") != NOTICE_FORMAT:
             raise ValueError(
                 f"{path} is not a notice file (format {payload.get('format')!r}, expected {NOTICE_FORMAT})"
