@@ -73,6 +73,11 @@ def evaluate(
     presets = np.asarray(presets, dtype=np.int64)
     if presets.size == 0:
         raise ValueError("no presets to evaluate")
+    if presets.min() < 0 or presets.max() >= task.n_presets:
+        raise ValueError(
+            f"{env_id} has {task.n_presets} presets (0 .. {task.n_presets - 1}), "
+            f"asked for presets {presets.min()} .. {presets.max()}"
+        )
     returns = np.zeros(presets.size)
     held = np.zeros(presets.size, dtype=np.int64)
     success = np.zeros(presets.size, dtype=bool)
@@ -141,7 +146,9 @@ def record_episode(
 ) -> dict[str, Any]:
     """Play one preset episode with ``policy`` and write it as a GIF; returns the episode's outcome."""
     from unn.envs.render import write_gif
+    from unn.files import check_writable_file
 
+    check_writable_file(path, "GIF file")  # before the episode is simulated, not after
     env = gym.make(env_id, render_mode="rgb_array", **env_kwargs)
     env.unwrapped.render_size = size
     obs, info = env.reset(options={"preset": preset})

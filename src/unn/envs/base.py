@@ -7,6 +7,7 @@ with many; both run the same code, which is why the vector env agrees with the s
 
 from __future__ import annotations
 
+import json
 from abc import ABC, abstractmethod
 from typing import Any
 
@@ -75,20 +76,70 @@ class BatchedTask(ABC):
         truncated = (self.steps >= self.max_episode_steps) & ~terminated
         return reward, terminated, truncated
 
-    def check_actions(self, actions: Any) -> np.ndarray:
-        """Validate a batch of actions and clip it into the action space."""
-        shape = (self.n_worlds, *self.action_space.shape)
+    def check_actions(self, actions: Any, single: bool = False) -> np.ndarray:
+        """Validate a batch of actions (one action when ``single``) and clip it into the action space.
+
+        The shape must be exactly ``(n_worlds, *action_shape)`` (``action_shape`` when ``single``):
+        an array of the right size but another shape, e.g. ``(3, 4)`` for 4 envs of 3 joints, is
+        refused rather than reshaped into something nobody meant. The numbers must be real (bool,
+        integer or float, as Gymnasium's ``Box`` accepts) and finite. Returns ``(n_worlds, *action_shape)``.
+        """
+        shape = self.action_space.shape if single else (self.n_worlds, *self.action_space.shape)
+        per_env = "" if single else f" ({self.n_worlds} envs x {self.action_space.shape})"
         try:
-            actions = np.asarray(actions, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise ValueError(f"action must be an array of numbers of shape {shape[1:]}") from None
-        if actions.shape != shape:
-            actions = actions.reshape(shape) if actions.size == np.prod(shape) else None
-            if actions is None:
-                raise ValueError(f"action has the wrong shape: expected {shape[1:]} per env")
-        if not np.isfinite(actions).all():
-            raise ValueError(f"action contains NaN or inf: {actions.tolist()}")
-        return np.clip(actions, self.action_space.low, self.action_space.high)
+            array = np.asarray(actions)
+        except (TypeError, ValueError):  # ragged nested lists
+            raise ValueError(f"action must be an array of numbers of shape {shape}{per_env}") from None
+        if array.dtype.kind not in "biuf":
+            raise ValueError(f"action must be an array of numbers (int or float) of shape {shape}, got {array.dtype}")
+        if array.shape != shape:
+            raise ValueError(f"action has the wrong shape: expected {shape}{per_env}, got {array.shape}")
+        array = array.astype(np.float64).reshape(self.n_worlds, *self.action_space.shape)
+        finite = np.isfinite(array).reshape(self.n_worlds, -1).all(axis=1)
+        if not finite.all():
+            k = int(np.flatnonzero(~finite)[0])
+            where = "" if single else f" in env {k} of {self.n_worlds}"
+            raise ValueError(f"action contains NaN or inf{where}: {array[k].tolist()}")
+        return np.clip(array, self.action_space.low, self.action_space.high)
+
+    # ------------------------------------------------------------------ saving the episodes in flight
+    episode_arrays: tuple[str, ...] = ()
+    """Names of the task's own per-world arrays (beyond the counters) that an episode depends on."""
+
+    def get_state(self) -> dict[str, np.ndarray]:
+        """Everything the episodes in flight depend on, as arrays (copies): every body's state
+        ``(W, B, 6)``, the episode counters and the task's `episode_arrays`."""
+        state = {
+            "bodies": self.worlds.read(),
+            "steps": self.steps.copy(),
+            "held": self.held.copy(),
+            "physics_error": self.physics_error.copy(),
+        }
+        state.update({name: getattr(self, name).copy() for name in self.episode_arrays})
+        return state
+
+    def set_state(self, state: dict[str, np.ndarray]) -> None:
+        """Restart the physics from a `get_state` of a task of the same config.
+
+        The space(s) are built anew and every body placed, so the solver's warm-starting impulses
+        start from zero: what a task computes after ``set_state(get_state())`` is what a fresh
+        task given the same state computes, to the bit, but not what it would have computed
+        without the restart (the impulses of the last step are lost; see the README's Reliability).
+        """
+        current = self.get_state()
+        for key, ref in current.items():
+            value = np.asarray(state[key]) if key in state else None
+            if value is None or value.shape != ref.shape or value.dtype != ref.dtype:
+                got = "nothing" if value is None else f"{value.dtype} {value.shape}"
+                raise ValueError(f"env state {key!r} must be {ref.dtype} {ref.shape} for this task, got {got}")
+        self.worlds.restore(np.asarray(state["bodies"]))
+        for key in ("steps", "held", "physics_error", *self.episode_arrays):
+            getattr(self, key)[:] = state[key]
+        self._update(self.worlds.read())
+
+    @abstractmethod
+    def _update(self, state: np.ndarray) -> None:
+        """Derive the task's per-step quantities (joint states, contacts) from body states ``(W, B, 6)``."""
 
 
 def _preset_list(options: dict | None, n: int, n_presets: int) -> list[int | None]:
@@ -127,7 +178,7 @@ class TaskEnv(gym.Env):
         return _index(self.task.observe(), 0), info
 
     def step(self, action):
-        reward, terminated, truncated, info = self.task.step(self.task.check_actions(action))
+        reward, terminated, truncated, info = self.task.step(self.task.check_actions(action, single=True))
         obs = _index(self.task.observe(), 0)
         return obs, float(reward[0]), bool(terminated[0]), bool(truncated[0]), _index(info, 0)
 
@@ -216,6 +267,31 @@ class TaskVectorEnv(VectorEnv):
                 self.task.reset_worlds(done, [None] * done.size, self.np_random)
             return self.task.observe(), reward, terminated, truncated, info
         return self.task.observe(), reward, terminated, truncated, info
+
+    def observe(self) -> dict[str, np.ndarray]:
+        """The current observation of every sub-env (what the last `step` or `reset` returned)."""
+        return self.task.observe()
+
+    def get_state(self) -> dict[str, Any]:
+        """The episodes in flight and the env's random generator: with `set_state`, a vector env
+        of the same config continues exactly as this one does after ``set_state(get_state())``."""
+        return {
+            "task": self.task.get_state(),
+            "np_random": json.dumps(self.np_random.bit_generator.state),
+            "done": self._done.copy(),
+        }
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        """Continue from a `get_state` (the physics restarts: see `BatchedTask.set_state`)."""
+        generator = json.loads(state["np_random"])
+        if generator.get("bit_generator") != type(self.np_random.bit_generator).__name__:
+            raise ValueError(f"env state: a {generator.get('bit_generator')} generator, not this env's")
+        done = np.asarray(state["done"], dtype=bool)
+        if done.shape != (self.num_envs,):
+            raise ValueError(f"env state 'done' must be {self.num_envs} booleans, got shape {done.shape}")
+        self.task.set_state(state["task"])
+        self.np_random.bit_generator.state = generator
+        self._done = done.copy()
 
     def render(self):
         if self.render_mode == "rgb_array":

@@ -134,6 +134,8 @@ class DoubleCatcherTask(BatchedTask):
         "target_x", "target_y", "target_cos", "target_sin", "contact_0", "contact_1",
     )  # fmt: skip
     """Names of the task observation's entries, in order."""
+    episode_arrays = ("target",)
+    """The target pose drawn at the start of each episode is part of the episode's state."""
 
     def __init__(
         self,

@@ -303,6 +303,14 @@ class BatchedWorlds:
         for w, p, v, a, omega in rows:
             _place(self._body_handles[w][index], p, v, a, omega)
 
+    def restore(self, bodies: np.ndarray) -> None:
+        """Build new space(s) and put every body in the state ``bodies`` (``(W, B, 6)``, as `read` gives)."""
+        self.build()
+        worlds = np.arange(self.n_worlds)
+        for b in range(self.bodies_per_world):
+            row = bodies[:, b]
+            self.set_bodies(worlds, b, row[:, [X, Y]], row[:, [VX, VY]], row[:, ANGLE], row[:, OMEGA])
+
     def step(self, joint_speeds: np.ndarray, q: np.ndarray | None = None) -> None:
         """Drive every joint motor at ``joint_speeds`` (rad/s, ``(W, n_links)``) for one env step.
 
