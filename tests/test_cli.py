@@ -209,11 +209,11 @@ def test_interrupted_run_resumes_to_the_budget(tmp_path, capsys):
     argv = ["train", "--steps", "1536", "--num-envs", "8", "--rollout", "16", "--eval-presets", "0", "--run-dir", run]
     # Without --resume the folder is refused, and nothing in it changes.
     assert main([str(a) for a in argv]) == 2
-    assert "is not empty: pass resume=True (--resume)" in capsys.readouterr().out
+    assert "is not empty: pass resume=True (--resume)" in capsys.readouterr().err
     assert csv_steps(run)[-1] == 1408
     # Resuming with other arguments is refused too.
     assert main([str(a) for a in argv[:2]] + ["2048"] + [str(a) for a in argv[3:]] + ["--resume"]) == 2
-    assert "another config" in capsys.readouterr().out
+    assert "another config (total_steps: 1536 in the folder, 2048 given)" in capsys.readouterr().err
 
     assert main([str(a) for a in argv] + ["--resume"]) == 0
     assert "trained 1536 steps" in capsys.readouterr().out
@@ -229,9 +229,10 @@ def test_interrupted_run_resumes_to_the_budget(tmp_path, capsys):
     [
         (["train", "--bogus"], "unrecognized arguments: --bogus"),
         (["train", "--num-envs", "0"], "must be a positive integer"),
-        (["train", "--steps", "many"], "invalid float value: 'many'"),
+        (["train", "--steps", "many"], "must be a number of env steps, got 'many'"),
         (["train", "--agent", "nobody"], "invalid choice: 'nobody'"),
         (["evaluate", "run", "--presets", "5000"], "there are at most"),
+        (["train", "--steps", "-5"], "must be a whole number of env steps, 1 .. 1e+10, got -5"),
         ([], "the following arguments are required: command"),
     ],
 )
@@ -247,7 +248,6 @@ def test_bad_arguments_give_a_usage_message(argv, message, capsys):
 @pytest.mark.parametrize(
     ("argv", "message"),
     [
-        (["train", "--steps", "-5"], "TrainConfig.total_steps must be at least 1, got -5"),
         (["train", "--robot", "arm9"], "unknown robot preset 'arm9'"),
         (["train", "--agent", "bases"], "agent=bases needs notice_path"),
         (["train", "--agent", "notice", "--bases", "C"], "a notice is trained through fixed bases (A or B)"),
@@ -260,7 +260,7 @@ def test_bad_values_give_a_clear_error(argv, message, tmp_path, capsys, monkeypa
     monkeypatch.chdir(tmp_path)  # nothing may be written outside
     assert main(argv) == 2
     out = capsys.readouterr()
-    assert "error:" in out.out and message in out.out
+    assert out.err.startswith("error:") and message in out.err and out.err.count("\n") == 1
     assert "Traceback" not in out.out + out.err
     assert list(tmp_path.iterdir()) == []
 
@@ -268,7 +268,7 @@ def test_bad_values_give_a_clear_error(argv, message, tmp_path, capsys, monkeypa
 def test_a_notice_into_another_task_is_refused(notice_run, capsys):
     notice = notice_run[0] / "notice.pt"
     assert main(["transfer", str(notice), "--task", "double-catcher", "--robot", "arm3", "arm4"]) == 2
-    out = capsys.readouterr().out
+    out = capsys.readouterr().err
     assert "does not fit this task/robot" in out and "task_id" in out and "n_robots" in out
 
 

@@ -8,15 +8,20 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
+import warnings
 from pathlib import Path
 
 from rich.console import Console
 from rich.table import Table
+from rich.text import Text
 
 from unn.envs import CATCHER_ID, DOUBLE_CATCHER_ID
 from unn.envs.presets import CATCHER_PRESETS
 from unn.evaluation import EvalResult, RandomPolicy, ZeroPolicy, compare, evaluate, record_episode
+from unn.experiments.train import MAX_SEED, MAX_TOTAL_STEPS
+from unn.files import FolderBusy, check_writable_file
 from unn.robots.spec import PRESET_NAMES, resolve_arm
 from unn.ui import progress_bar
 
@@ -25,6 +30,29 @@ POLICIES = ("oracle", "zero", "random")
 
 
 # ---------------------------------------------------------------------- helpers
+USAGE, FAULT, INTERRUPTED = 2, 1, 130
+"""Exit codes: a refused command (bad input; nothing written), a fault while running (a full
+disk, a failed job), Ctrl-C (128 + SIGINT, as shells report it)."""
+
+
+def default_robots(task: str) -> list[str]:
+    return ["arm3"] if task == "catcher" else ["arm3", "arm3"]
+
+
+def print_error(console: Console, message: str, label: str = "error: ") -> None:
+    """One line on stderr, printed as is: the message's brackets (``[nan, nan]``) are not markup."""
+    line = " ".join(str(message).split())  # one line, whatever the message holds
+    text = Text(label, style="red") if label else Text()
+    text.append(line)
+    Console(stderr=True, soft_wrap=True, highlight=False, force_terminal=console.is_terminal).print(text)
+
+
+def os_error(e: OSError) -> str:
+    """``cannot write PATH: No space left on device`` for an OSError from a file operation."""
+    reason = e.strerror or str(e)
+    return f"cannot write {e.filename}: {reason}" if e.filename else reason
+
+
 def make_policy(name: str, task: str, robots: list[str]):
     """A reference controller by name, for the given task and robot(s)."""
     if name == "zero":
@@ -66,27 +94,37 @@ def summary_line(name: str, result: EvalResult) -> str:
 # ---------------------------------------------------------------------- commands
 def cmd_train(args: argparse.Namespace, console: Console) -> int:
     from unn.algorithm.ppo import PPOConfig
-    from unn.experiments.train import TrainConfig, train
+    from unn.experiments.train import TrainConfig, TrainingInterrupted, check_job, train
 
     config = TrainConfig(
         task=args.task,
-        robots=tuple(args.robot or (["arm3"] if args.task == "catcher" else ["arm3", "arm3"])),
+        robots=tuple(args.robot or default_robots(args.task)),
         agent=args.agent,
         bases=tuple(args.bases),
         notice_path=args.notice,
-        total_steps=int(args.steps),
+        total_steps=args.steps,
         num_envs=args.num_envs,
         seed=args.seed,
         eval_presets=args.eval_presets,
         ppo=PPOConfig(num_steps=args.rollout),
     )
     run_dir = Path(args.run_dir or f"runs/{config.task}_{config.agent}_{'-'.join(config.robots)}_s{config.seed}")
+    check_job(config, run_dir, resume=args.resume)  # the whole job, before anything is printed or written
     console.print(
         f"training {config.agent} on {config.task} {list(config.robots)} for {config.total_steps} steps -> {run_dir}"
     )
-    with progress_bar(console) as bar:
-        job = bar.add_task("training", total=config.total_steps)
-        result = train(config, run_dir, resume=args.resume, progress=lambda s, t: bar.update(job, completed=s, total=t))
+    try:
+        with progress_bar(console) as bar:
+            job = bar.add_task("training", total=config.total_steps)
+            result = train(
+                config, run_dir, resume=args.resume, progress=lambda s, t: bar.update(job, completed=s, total=t)
+            )
+    except TrainingInterrupted as stop:
+        print_error(console, str(stop), label="")
+        return INTERRUPTED
+    except OSError as e:
+        print_error(console, f"{os_error(e)}; the run folder keeps its last checkpoint: continue with --resume")
+        return FAULT
     console.print(
         f"trained {result.global_step} steps in {result.seconds:.0f} s "
         f"({result.global_step / max(result.seconds, 1e-9):.0f} steps/s)"
@@ -130,10 +168,12 @@ def cmd_transfer(args: argparse.Namespace, console: Console) -> int:
     from unn.experiments.artifacts import load_policy, transfer_policy
     from unn.experiments.train import task_env_kwargs
 
-    robots = args.robot or (["arm3"] if args.task == "catcher" else ["arm3", "arm3"])
+    robots = args.robot or default_robots(args.task)
     kwargs = task_env_kwargs(args.task, robots)
     arms = [kwargs["robot"]] if args.task == "catcher" else list(kwargs["robots"])
     bases = args.bases * len(arms) if len(args.bases) == 1 else args.bases
+    if len(bases) != len(arms):
+        raise ValueError(f"give one base type (or one for all) per robot: {len(arms)} robot(s), bases {args.bases}")
     policy = transfer_policy(args.notice, args.task, arms, bases)
     result = run_evaluation(console, f"{args.notice} on {robots}", TASKS[args.task], policy, args.presets, **kwargs)
     console.print(summary_line(f"notice {args.notice} -> {robots} ({'/'.join(bases)} bases, zero-shot)", result))
@@ -151,6 +191,8 @@ def cmd_oracle(args: argparse.Namespace, console: Console) -> int:
 
     for robot in args.robots:
         resolve_arm(robot)  # fail early, with the arm's own message
+    if args.gif:
+        check_writable_file(args.gif, "GIF file")  # before the evaluation, not after it
     console.print(f"Evaluating the oracle, zero and random policies on {args.presets} catcher presets ...")
     rows = oracle_table(tuple(args.robots), presets=args.presets, num_envs=args.num_envs)
     table = Table(title=f"catcher: successes on {args.presets} presets (ball held > 450 of 500 steps)")
@@ -182,7 +224,7 @@ def cmd_render(args: argparse.Namespace, console: Console) -> int:
     else:
         from unn.experiments.train import task_env_kwargs
 
-        robots = args.robot or (["arm3"] if args.task == "catcher" else ["arm3", "arm3"])
+        robots = args.robot or default_robots(args.task)
         kwargs = task_env_kwargs(args.task, robots)
         policy, env_id, label = make_policy(args.policy, args.task, robots), TASKS[args.task], f"{args.policy} {robots}"
     out = record_episode(env_id, policy, args.out, preset=args.preset, **kwargs)
@@ -196,14 +238,12 @@ def cmd_render(args: argparse.Namespace, console: Console) -> int:
 def cmd_demo(args: argparse.Namespace, console: Console) -> int:
     from unn.experiments.demo import DemoConfig, run_demo
 
-    run_demo(DemoConfig(out=args.out, steps=int(args.steps), presets=args.presets, seed=args.seed), console)
+    run_demo(DemoConfig(out=args.out, steps=args.steps, presets=args.presets, seed=args.seed), console)
     return 0
 
 
 def cmd_reproduce(args: argparse.Namespace, console: Console) -> int:
     import shlex
-
-    from rich.markup import escape
 
     from unn.experiments.reproduce import JobFailed, reproduce
 
@@ -216,8 +256,8 @@ def cmd_reproduce(args: argparse.Namespace, console: Console) -> int:
     try:
         reproduce(args.target, args.preset, args.out, args.workers, args.ray, command, args.experiments, log)
     except JobFailed as e:
-        console.print(f"[red]error:[/red] {escape(str(e))}")
-        return 1
+        print_error(console, str(e))
+        return FAULT
     return 0
 
 
@@ -228,9 +268,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("demo", help="the main job: notice on arm3, oracle and baseline beside it, transfer, C bases")
     p.add_argument("--out", default="runs/demo", help="folder for the runs, tables and GIF")
-    p.add_argument("--steps", type=float, default=3e6, help="training budget of the notice and the baseline")
+    p.add_argument("--steps", type=_steps, default=3_000_000, help="training budget of the notice and the baseline")
     p.add_argument("--presets", type=_presets, default=CATCHER_PRESETS, help="evaluate on presets 0 .. N-1")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_seed, default=0)
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("train", help="train a notice, a baseline, or C/D bases under a frozen notice")
@@ -239,11 +279,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--agent", choices=("notice", "baseline", "bases"), default="notice")
     p.add_argument("--bases", nargs="+", default=["A"], help="base type per robot: A/B (notice), C/D (bases)")
     p.add_argument("--notice", help="frozen notice file, for --agent bases")
-    p.add_argument("--steps", type=float, default=3e6, help="training budget in env steps")
+    p.add_argument(
+        "--steps", type=_steps, default=3_000_000, help=f"training budget in env steps (at most {MAX_TOTAL_STEPS:.0e})"
+    )
     p.add_argument("--rollout", type=_positive, default=64, help="rollout length per env")
     p.add_argument("--num-envs", type=_positive, default=64)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--eval-presets", type=int, default=CATCHER_PRESETS, help="evaluate on presets 0 .. N-1 at the end")
+    p.add_argument("--seed", type=_seed, default=0, help=f"0 .. {MAX_SEED}")
+    p.add_argument(
+        "--eval-presets",
+        type=_count,
+        help="evaluate on presets 0 .. N-1 at the end (0: skip; default: all, 2000 catcher / 1500 double-catcher)",
+    )
     p.add_argument("--run-dir", help="run folder (default runs/<task>_<agent>_<robots>_s<seed>)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted run from its last checkpoint")
     p.set_defaults(func=cmd_train)
@@ -306,6 +352,37 @@ def _positive(text: str) -> int:
     return value
 
 
+def _count(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a whole number >= 0, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be a whole number >= 0, got {text}")
+    return value
+
+
+def _steps(text: str) -> int:
+    """A training budget: a whole number of env steps, written ``3000000`` or ``3e6``."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number of env steps, got {text!r}") from None
+    if not (math.isfinite(value) and value.is_integer() and 1 <= value <= MAX_TOTAL_STEPS):
+        raise argparse.ArgumentTypeError(f"must be a whole number of env steps, 1 .. {MAX_TOTAL_STEPS:.0e}, got {text}")
+    return int(value)
+
+
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a whole number, got {text!r}") from None
+    if not 0 <= value <= MAX_SEED:
+        raise argparse.ArgumentTypeError(f"must be in 0 .. {MAX_SEED}, got {text}")
+    return value
+
+
 def _presets(text: str) -> int:
     value = _positive(text)
     if value > CATCHER_PRESETS:
@@ -314,17 +391,30 @@ def _presets(text: str) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run one command; returns its exit code (0, or `USAGE`, `FAULT`, `INTERRUPTED`)."""
     parser = build_parser()
     args = parser.parse_args(argv)
     import torch
 
     torch.set_num_threads(1)  # measured: single-threaded torch is fastest for these small networks
     console = Console()
+
+    def show_warning(message, category, filename, lineno, file=None, line=None) -> None:  # noqa: ANN001
+        print_error(console, str(message), label="warning: ")  # one line, not Python's two
+
     try:
-        return args.func(args, console)
-    except ValueError as e:
-        console.print(f"[red]error:[/red] {e}")
-        return 2
+        with warnings.catch_warnings():
+            warnings.showwarning = show_warning
+            return args.func(args, console)
+    except (ValueError, FolderBusy) as e:  # a refused command: nothing was written
+        print_error(console, str(e))
+        return USAGE
+    except OSError as e:
+        print_error(console, os_error(e))
+        return FAULT
+    except KeyboardInterrupt:
+        print_error(console, "interrupted", label="")
+        return INTERRUPTED
 
 
 if __name__ == "__main__":

@@ -275,6 +275,8 @@ class PPO:
             "torch_rng": torch.get_rng_state(),
             "iteration": self.iteration,
             "global_step": self.global_step,
+            "episode_return": torch.from_numpy(self._episode_return.copy()),
+            "episode_length": torch.from_numpy(self._episode_length.copy()),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -285,3 +287,6 @@ class PPO:
         torch.set_rng_state(state["torch_rng"])
         self.iteration = int(state["iteration"])
         self.global_step = int(state["global_step"])
+        if "episode_return" in state:  # absent from checkpoints written before episodes were resumable
+            self._episode_return = state["episode_return"].numpy().copy()
+            self._episode_length = state["episode_length"].numpy().copy()

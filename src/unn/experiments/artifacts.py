@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import gymnasium as gym
@@ -10,7 +9,8 @@ import numpy as np
 
 from unn.bases.files import load_bases, make_bases
 from unn.evaluation import Policy
-from unn.experiments.train import TASK_IDS, TrainConfig, signature_for, task_env_kwargs
+from unn.experiments.run_folder import CONFIG, read_config
+from unn.experiments.train import BASELINE_FORMAT, TASK_IDS, TrainConfig, signature_for, task_env_kwargs
 from unn.files import read_torch_file
 from unn.policy.agents import BaselineAgent, ModularPolicy
 from unn.policy.notice import Notice
@@ -18,10 +18,14 @@ from unn.robots.spec import ArmSpec, resolve_arm
 
 
 def run_config(run_dir: str | Path) -> TrainConfig:
-    path = Path(run_dir) / "config.json"
+    path = Path(run_dir) / CONFIG
     if not path.is_file():
-        raise ValueError(f"{run_dir} is not a run folder (no config.json)")
-    return TrainConfig.from_dict(json.loads(path.read_text()))
+        raise ValueError(f"{run_dir} is not a run folder (no {CONFIG})")
+    data = read_config(path)
+    try:
+        return TrainConfig.from_dict(data)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{path} is not a valid run config: {e}") from None
 
 
 def load_policy(run_dir: str | Path) -> tuple[Policy, TrainConfig]:
@@ -29,11 +33,14 @@ def load_policy(run_dir: str | Path) -> tuple[Policy, TrainConfig]:
     run_dir = Path(run_dir)
     config = run_config(run_dir)
     if config.agent == "baseline":
-        payload = read_torch_file(run_dir / "agent.pt", "baseline agent")
+        payload = read_torch_file(run_dir / "agent.pt", "baseline agent", BASELINE_FORMAT)
         env = _env(config.env_id, config.env_kwargs())
         n_obs = sum(int(np.prod(s.shape)) for s in env.single_observation_space.values())
         agent = BaselineAgent(n_obs, int(np.prod(env.single_action_space.shape)))
-        agent.load_state_dict(payload["state"])
+        try:
+            agent.load_state_dict(payload["state"])
+        except (KeyError, TypeError, RuntimeError) as e:
+            raise ValueError(f"{run_dir / 'agent.pt'} is a damaged baseline agent file: {type(e).__name__}") from None
         return agent, config
     notice = Notice.load(run_dir / "notice.pt")
     inputs, outputs = [], []

@@ -4,7 +4,9 @@ A run folder holds ``config.json`` (the resolved config), ``metrics.csv`` and Te
 events, ``checkpoint.pt`` (written atomically every few iterations) and the final artifacts:
 ``notice.pt`` and ``bases_<k>.pt`` per robot, or ``agent.pt`` for the baseline, plus
 ``eval.json`` and, written last, ``train.json`` (steps and wall time). A run killed at any
-moment continues from its last checkpoint with ``resume=True``.
+moment continues from its last checkpoint with ``resume=True``, computing the same numbers as
+an uninterrupted run (see `unn.experiments.run_folder`). A job is checked whole before anything
+is written (`check_job`): a refused job leaves no folder and no file.
 
 Three kinds of job (``agent``):
 
@@ -15,7 +17,6 @@ Three kinds of job (``agent``):
 
 from __future__ import annotations
 
-import csv
 import io
 import json
 import time
@@ -30,13 +31,34 @@ import torch
 from unn.algorithm.ppo import PPO, PPOConfig
 from unn.bases.files import check_base_type, load_bases, make_bases, save_bases
 from unn.envs import CATCHER_ID, DOUBLE_CATCHER_ID
+from unn.envs.catcher import CatcherTask
+from unn.envs.double_catcher import DoubleCatcherTask
+from unn.envs.physics import MAX_WORLDS
 from unn.evaluation import evaluate
-from unn.files import atomic_torch_save, atomic_write, read_torch_file
+from unn.experiments.run_folder import (
+    CHECKPOINT,
+    CONFIG,
+    MetricsLog,
+    check_run_folder,
+    load_checkpoint,
+    run_lock,
+    save_checkpoint,
+)
+from unn.files import atomic_torch_save, atomic_write, remove_stale_temp_files
 from unn.policy.agents import Agent, BaseAgent, BaselineAgent, NoticeAgent
 from unn.policy.notice import Notice, NoticeSignature
 from unn.robots.spec import resolve_arm
 
 TASK_IDS = {"catcher": CATCHER_ID, "double-catcher": DOUBLE_CATCHER_ID}
+TASK_PRESETS = {"catcher": CatcherTask.n_presets, "double-catcher": DoubleCatcherTask.n_presets}
+"""Evaluation presets of each task: 2000 for the catcher, 1500 for the double-catcher."""
+MAX_TOTAL_STEPS = 10**10
+"""Largest training budget accepted (env steps): 2000 times the paper's longest runs (5M steps).
+A budget beyond it is a typo (``--steps 1e30`` would otherwise train without end)."""
+MAX_SEED = 2**32 - 1
+"""Seeds are 0 .. 2^32 - 1, the range every generator here (numpy, torch, Gymnasium) takes."""
+MAX_BATCH = 2**20
+"""Largest rollout batch (num_envs x rollout steps): its stored inputs take about a gigabyte."""
 
 
 def task_env_kwargs(task: str, robots: list | tuple) -> dict[str, Any]:
@@ -53,6 +75,7 @@ def task_env_kwargs(task: str, robots: list | tuple) -> dict[str, Any]:
 
 
 AGENTS = ("notice", "baseline", "bases")
+BASELINE_FORMAT = "unn-baseline/1"
 
 
 @dataclass
@@ -70,11 +93,12 @@ class TrainConfig:
     notice_path: str | None = None
     """The frozen notice, for agent=bases."""
     total_steps: int = 3_000_000
-    """Training budget in env steps."""
+    """Training budget in env steps: at least one rollout batch, at most `MAX_TOTAL_STEPS`."""
     num_envs: int = 64
     seed: int = 0
-    eval_presets: int = 2000
-    """Evaluate the final agent on presets 0 .. N-1 (0 to skip)."""
+    """0 .. 2^32 - 1."""
+    eval_presets: int | None = None
+    """Evaluate the final agent on presets 0 .. N-1 (0 to skip; None: all of the task's presets)."""
     checkpoint_every: int = 10
     """Iterations between checkpoints."""
     ppo: PPOConfig = field(default_factory=PPOConfig)
@@ -106,11 +130,22 @@ class TrainConfig:
                 raise ValueError("agent=bases needs notice_path: the frozen notice to train bases under")
             if not set(self.bases) & {"C", "D"}:
                 raise ValueError(f"agent=bases trains C or D bases, got {list(self.bases)}")
-        for name in ("total_steps", "num_envs", "checkpoint_every"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"TrainConfig.{name} must be at least 1, got {getattr(self, name)}")
-        if self.eval_presets < 0:
-            raise ValueError(f"TrainConfig.eval_presets must be >= 0, got {self.eval_presets}")
+        n_presets = TASK_PRESETS[self.task]
+        if self.eval_presets is None:
+            self.eval_presets = n_presets
+        self.total_steps = _whole("total_steps", self.total_steps, 1, MAX_TOTAL_STEPS)
+        self.num_envs = _whole("num_envs", self.num_envs, 1, MAX_WORLDS)
+        self.seed = _whole("seed", self.seed, 0, MAX_SEED)
+        self.checkpoint_every = _whole("checkpoint_every", self.checkpoint_every, 1, None)
+        self.eval_presets = _whole("eval_presets", self.eval_presets, 0, n_presets, f"the {self.task}'s presets")
+        batch = self.num_envs * self.ppo.num_steps
+        if batch > MAX_BATCH:
+            raise ValueError(f"a rollout batch of num_envs x rollout = {batch} is more than {MAX_BATCH} transitions")
+        if self.total_steps < batch:
+            raise ValueError(
+                f"TrainConfig.total_steps = {self.total_steps} is less than one rollout batch "
+                f"(num_envs x rollout = {self.num_envs} x {self.ppo.num_steps} = {batch})"
+            )
 
     @property
     def env_id(self) -> str:
@@ -131,6 +166,19 @@ class TrainConfig:
         return cls(**data)
 
 
+def _whole(name: str, value: Any, low: int, high: int | None, what: str = "") -> int:
+    """``value`` as an int in ``low .. high``, or a ValueError naming the field (floats must be whole)."""
+    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
+        raise ValueError(f"TrainConfig.{name} must be a whole number, got {value!r}")
+    if not (np.isfinite(value) and float(value).is_integer()):
+        raise ValueError(f"TrainConfig.{name} must be a whole number, got {value}")
+    number = int(value)
+    if number < low or (high is not None and number > high):
+        limit = f"at least {low}" if high is None else f"in {low} .. {high}" + (f" ({what})" if what else "")
+        raise ValueError(f"TrainConfig.{name} must be {limit}, got {number}")
+    return number
+
+
 @dataclass
 class TrainResult:
     run_dir: Path
@@ -145,8 +193,11 @@ def signature_for(env: gym.vector.VectorEnv, env_id: str) -> NoticeSignature:
     return NoticeSignature(env_id, task.version, len(task.arms) if hasattr(task, "arms") else 1, tuple(task.task_obs))
 
 
-def build_agent(config: TrainConfig, env: gym.vector.VectorEnv, run_dir: Path) -> Agent:
-    """The agent of a job, with its bases built (B fitted, C initialized) and saved to the run folder."""
+def build_agent(config: TrainConfig, env: gym.vector.VectorEnv, run_dir: Path, notice: Notice | None) -> Agent:
+    """The agent of a job, with its bases built (B fitted, C initialized) and saved to the run folder.
+
+    ``notice`` is the frozen notice of an ``agent=bases`` job (`frozen_notice`).
+    """
     arms = [resolve_arm(r) for r in config.robots]
     n_obs = sum(int(np.prod(space.shape)) for space in env.single_observation_space.values())
     if config.agent == "baseline":
@@ -161,48 +212,105 @@ def build_agent(config: TrainConfig, env: gym.vector.VectorEnv, run_dir: Path) -
             save_bases(path, arm, input_base, output_base)
         inputs.append(input_base)
         outputs.append(output_base)
-    signature = signature_for(env, config.env_id)
     if config.agent == "notice":
-        return NoticeAgent(Notice(signature), inputs, outputs, n_obs)
-    notice = Notice.load(config.notice_path, expected=signature)
+        return NoticeAgent(Notice(signature_for(env, config.env_id)), inputs, outputs, n_obs)
     return BaseAgent(notice, inputs, outputs, n_obs)
 
 
-def train(config: TrainConfig, run_dir: str | Path, resume: bool = False, progress: Any = None) -> TrainResult:
-    """Run one training job in ``run_dir``; ``progress(step, total)`` is called after each iteration."""
-    run_dir = Path(run_dir)
-    config_path, checkpoint_path = run_dir / "config.json", run_dir / "checkpoint.pt"
-    if run_dir.exists() and any(run_dir.iterdir()):
-        if not resume:
-            raise ValueError(f"run folder {run_dir} is not empty: pass resume=True (--resume) or pick another folder")
-        if config_path.exists():
-            saved = json.loads(config_path.read_text())
-            if saved != json.loads(json.dumps(config.to_dict())):
-                raise ValueError(f"{run_dir} holds a run with another config; resume with the same arguments")
-    run_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write(config_path, json.dumps(config.to_dict(), indent=2))
+def frozen_notice(config: TrainConfig, env: gym.vector.VectorEnv) -> Notice | None:
+    """The notice an ``agent=bases`` job trains under, checked against the task (None for other jobs)."""
+    if config.agent != "bases":
+        return None
+    return Notice.load(config.notice_path, expected=signature_for(env, config.env_id))
 
-    torch.set_num_threads(1)
-    torch.manual_seed(config.seed)
-    env = gym.make_vec(
+
+def make_train_env(config: TrainConfig) -> gym.vector.VectorEnv:
+    return gym.make_vec(
         config.env_id,
         num_envs=config.num_envs,
         vectorization_mode="vector_entry_point",
         autoreset_mode="SameStep",
         **config.env_kwargs(),
     )
-    agent = build_agent(config, env, run_dir)
-    ppo = PPO(agent, env, config.ppo, config.total_steps, config.seed)
-    metrics = MetricsLog(run_dir)
-    seconds_before = 0.0
-    if resume and checkpoint_path.exists():
-        checkpoint = read_torch_file(checkpoint_path, "checkpoint")
-        ppo.load_state_dict(checkpoint["ppo"])
-        seconds_before = float(checkpoint.get("seconds", 0.0))
-        # The episodes that were in flight are lost; the env restarts from a seed tied to the step.
-        ppo.obs, _ = env.reset(seed=config.seed + ppo.iteration)
-        metrics.truncate(ppo.global_step)
 
+
+def check_job(config: TrainConfig, run_dir: str | Path, resume: bool = False) -> None:
+    """Everything `train` refuses, checked without writing anything: the run folder (writable,
+    empty or a run of this config to resume), the env, and the frozen notice's file and interface."""
+    check_run_folder(Path(run_dir), config.to_dict(), resume)
+    env = make_train_env(config)
+    try:
+        frozen_notice(config, env)
+    finally:
+        env.close()
+
+
+class TrainingInterrupted(KeyboardInterrupt):
+    """Ctrl-C (or any KeyboardInterrupt) stopped `train`; its run folder keeps its last checkpoint."""
+
+    def __init__(self, run_dir: Path, step: int, checkpoint_step: int | None) -> None:
+        self.run_dir, self.step, self.checkpoint_step = run_dir, step, checkpoint_step
+        if checkpoint_step is None:
+            where = " (from the start: there is no checkpoint yet)"
+        elif checkpoint_step != step:
+            where = f" (from its checkpoint at step {checkpoint_step})"
+        else:
+            where = ""
+        super().__init__(f"interrupted at step {step}; continue with --resume{where}")
+
+
+def train(config: TrainConfig, run_dir: str | Path, resume: bool = False, progress: Any = None) -> TrainResult:
+    """Run one training job in ``run_dir``; ``progress(step, total)`` is called after each iteration.
+
+    Raises ValueError (nothing written) for a job `check_job` refuses, `unn.files.FolderBusy`
+    when another process trains in the folder, `TrainingInterrupted` on Ctrl-C, and OSError
+    naming the file when a write fails (a full disk); the last checkpoint survives all of these.
+    """
+    run_dir = Path(run_dir)
+    check_run_folder(run_dir, config.to_dict(), resume)
+    torch.set_num_threads(1)
+    torch.manual_seed(config.seed)
+    env = make_train_env(config)
+    notice = frozen_notice(config, env)
+    ppo = None
+    checkpoint = {"step": None}  # the step of the last checkpoint on disk, kept up to date by the loop
+    try:
+        with run_lock(run_dir):
+            # Checked again under the lock: another process may have written the folder meanwhile.
+            resuming = check_run_folder(run_dir, config.to_dict(), resume)
+            remove_stale_temp_files(run_dir)  # what a writer killed mid-write left
+            checkpoint_path = run_dir / CHECKPOINT
+            atomic_write(run_dir / CONFIG, json.dumps(config.to_dict(), indent=2))
+            agent = build_agent(config, env, run_dir, notice)
+            ppo = PPO(agent, env, config.ppo, config.total_steps, config.seed)
+            seconds_before = 0.0
+            if resuming and checkpoint_path.exists():
+                seconds_before = load_checkpoint(checkpoint_path, ppo, config.seed)
+                checkpoint["step"] = ppo.global_step
+            # Resuming without a checkpoint starts over: the killed run's metrics rows go.
+            metrics = MetricsLog(run_dir, keep_until=ppo.global_step if resuming else None)
+            try:
+                result = _train_loop(config, run_dir, ppo, agent, metrics, seconds_before, progress, checkpoint)
+            finally:
+                metrics.close()
+    except KeyboardInterrupt:
+        raise TrainingInterrupted(run_dir, ppo.global_step if ppo is not None else 0, checkpoint["step"]) from None
+    finally:
+        env.close()
+    return result
+
+
+def _train_loop(
+    config: TrainConfig,
+    run_dir: Path,
+    ppo: PPO,
+    agent: Agent,
+    metrics: MetricsLog,
+    seconds_before: float,
+    progress: Any,
+    checkpoint: dict[str, int | None],
+) -> TrainResult:
+    """The iterations left, checkpointed; then the artifacts and the final evaluation."""
     start = time.perf_counter()
     while ppo.iteration < ppo.iterations:
         stats, log = ppo.iterate()
@@ -216,13 +324,11 @@ def train(config: TrainConfig, run_dir: str | Path, resume: bool = False, progre
         }
         metrics.write(row)
         if ppo.iteration % config.checkpoint_every == 0 or ppo.iteration == ppo.iterations:
-            elapsed = seconds_before + time.perf_counter() - start
-            atomic_torch_save({"ppo": ppo.state_dict(), "seconds": elapsed}, checkpoint_path)
+            save_checkpoint(run_dir / CHECKPOINT, ppo, seconds_before + time.perf_counter() - start)
+            checkpoint["step"] = ppo.global_step
         if progress is not None:
             progress(ppo.global_step, ppo.iterations * ppo.batch_size)
     seconds = seconds_before + time.perf_counter() - start
-    env.close()
-    metrics.close()
 
     save_artifacts(agent, config, run_dir)
     summary = None
@@ -247,38 +353,5 @@ def save_artifacts(agent: Agent, config: TrainConfig, run_dir: Path) -> None:
             save_bases(run_dir / f"bases_{k}.pt", resolve_arm(robot), i, o)
     if isinstance(agent, BaselineAgent):
         atomic_torch_save(
-            {"format": "unn-baseline/1", "config": config.to_dict(), "state": agent.state_dict()}, run_dir / "agent.pt"
+            {"format": BASELINE_FORMAT, "config": config.to_dict(), "state": agent.state_dict()}, run_dir / "agent.pt"
         )
-
-
-class MetricsLog:
-    """metrics.csv, rewritten atomically each iteration, and TensorBoard events if available."""
-
-    def __init__(self, run_dir: Path) -> None:
-        self.path = run_dir / "metrics.csv"
-        self.rows: list[dict[str, float]] = []
-        if self.path.exists():
-            with self.path.open() as f:
-                self.rows = [{k: float(v) for k, v in row.items()} for row in csv.DictReader(f)]
-        try:
-            from torch.utils.tensorboard import SummaryWriter
-
-            self.writer = SummaryWriter(str(run_dir / "tensorboard"))
-        except ImportError:  # tensorboard is optional
-            self.writer = None
-
-    def truncate(self, step: int) -> None:
-        self.rows = [r for r in self.rows if r["step"] <= step]
-
-    def write(self, row: dict[str, float]) -> None:
-        self.rows.append(row)
-        if self.writer is not None:
-            for key, value in row.items():
-                if key != "step":
-                    self.writer.add_scalar(key, value, int(row["step"]))
-        lines = [",".join(row.keys())] + [",".join(repr(float(r.get(k, float("nan")))) for k in row) for r in self.rows]
-        atomic_write(self.path, "\n".join(lines) + "\n")
-
-    def close(self) -> None:
-        if self.writer is not None:
-            self.writer.close()

@@ -132,10 +132,16 @@ def arm_from_dict(data: dict, name: str = "arm") -> ArmSpec:
 def load_arm(path: str | Path) -> ArmSpec:
     """Read an arm from a TOML file whose keys are `ArmSpec` fields (name defaults to the file stem)."""
     path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"arm file {path} is a folder, not a TOML file")
     try:
-        data = tomllib.loads(path.read_text())
+        data = tomllib.loads(path.read_bytes().decode("utf-8"))
     except FileNotFoundError:
         raise ValueError(f"arm file {path} does not exist") from None
+    except OSError as e:
+        raise ValueError(f"arm file {path} cannot be read: {e.strerror or e}") from None
+    except UnicodeDecodeError:
+        raise ValueError(f"arm file {path} is not a TOML file: it is not UTF-8 text (a binary file?)") from None
     except tomllib.TOMLDecodeError as e:
         raise ValueError(f"arm file {path} is not valid TOML: {e}") from None
     try:
