@@ -69,10 +69,21 @@ def make_policy(name: str, task: str, robots: list[str]):
 
 
 def run_evaluation(console: Console, label: str, env_id: str, policy, presets: int, **kwargs) -> EvalResult:
-    with progress_bar(console) as bar:
-        job = bar.add_task(f"evaluating {label}", total=presets)
-        result = evaluate(env_id, policy, presets, progress=lambda done: bar.update(job, completed=done), **kwargs)
-    return result
+    bar = progress_bar(console)
+    job = None
+
+    def update(done: int) -> None:
+        nonlocal job
+        if job is None:  # shown from the first finished batch: a refused evaluation prints nothing
+            bar.start()
+            job = bar.add_task(f"evaluating {label}", total=presets)
+        bar.update(job, completed=done)
+
+    try:
+        return evaluate(env_id, policy, presets, progress=update, **kwargs)
+    finally:
+        if job is not None:
+            bar.stop()
 
 
 def comparison_table(title: str, first: str, second: str, rows: list[tuple[str, dict]]) -> Table:
@@ -153,9 +164,9 @@ def cmd_evaluate(args: argparse.Namespace, console: Console) -> int:
 def cmd_compare(args: argparse.Namespace, console: Console) -> int:
     from unn.experiments.artifacts import load_policy
 
+    loaded = [load_policy(run) for run in (args.first, args.second)]  # both, before the long evaluations
     results = []
-    for run in (args.first, args.second):
-        policy, config = load_policy(run)
+    for run, (policy, config) in zip((args.first, args.second), loaded, strict=True):
         results.append(run_evaluation(console, run, config.env_id, policy, args.presets, **config.env_kwargs()))
     for run, result in zip((args.first, args.second), results, strict=True):
         console.print(summary_line(run, result))

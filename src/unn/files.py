@@ -262,4 +262,7 @@ def check_writable_file(path: str | Path, what: str) -> None:
     path = Path(path)
     if path.is_dir():
         raise ValueError(f"{what} {path} is a folder, not a file")
-    check_writable_folder(path.parent, f"the folder of {what}")
+    try:
+        check_writable_folder(path.parent, "folder")
+    except ValueError as e:
+        raise ValueError(f"{what} {path} cannot be written: {e}") from None

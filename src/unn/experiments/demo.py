@@ -23,6 +23,7 @@ from unn.envs import CATCHER_ID
 from unn.evaluation import EvalResult, compare, evaluate, record_episode
 from unn.experiments.artifacts import load_policy, transfer_policy
 from unn.experiments.train import TrainConfig, train
+from unn.files import check_writable_folder
 from unn.robots.spec import preset_arm
 from unn.ui import progress_bar
 
@@ -53,6 +54,7 @@ def _train(config: TrainConfig, run_dir: Path, console: Console) -> None:
 
 def run_demo(demo: DemoConfig, console: Console) -> dict:
     out = Path(demo.out)
+    check_writable_folder(out, "demo folder")
     ppo = PPOConfig()
     common = {"total_steps": demo.steps, "seed": demo.seed, "eval_presets": 0, "ppo": ppo}
     runs = {

@@ -16,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import json
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -36,16 +37,30 @@ from unn.files import (
 CONFIG, CHECKPOINT, METRICS = "config.json", "checkpoint.pt", "metrics.csv"
 
 
-def check_run_folder(run_dir: Path, config: dict[str, Any], resume: bool) -> bool:
-    """Refuse (ValueError) a run folder this job may not use, writing nothing.
+@dataclass
+class Continuation:
+    """What a resumed run continues from: its checkpoint (None: it starts over) and its metrics up to it."""
 
-    A new job needs an empty or missing folder; ``resume`` continues the run of the same config.
-    Returns whether the folder holds a run to continue.
+    checkpoint: dict[str, Any] | None
+    rows: list[dict[str, float]]
+
+    @property
+    def step(self) -> int:
+        return int(self.checkpoint["ppo"]["global_step"]) if self.checkpoint is not None else 0
+
+
+def check_run_folder(run_dir: Path, config: dict[str, Any], resume: bool) -> Continuation | None:
+    """Refuse (ValueError) a run folder this job may not use, reading it but writing nothing.
+
+    A new job needs an empty or missing folder (None is returned); ``resume`` continues the run
+    of the same config found there: its checkpoint and metrics rows are read and checked here,
+    so that a damaged one is refused before anything is written. A run folder without a
+    checkpoint (killed before its first) starts over, its metrics rows dropped.
     """
     check_writable_folder(run_dir, "run folder")
     content = [p for p in run_dir.iterdir() if not _leftover(p.name)] if run_dir.is_dir() else []
     if not content:
-        return False
+        return None
     if not resume:
         raise ValueError(f"run folder {run_dir} is not empty: pass resume=True (--resume) or pick another folder")
     path = run_dir / CONFIG
@@ -56,7 +71,10 @@ def check_run_folder(run_dir: Path, config: dict[str, Any], resume: bool) -> boo
     if saved != given:
         diff = "; ".join(config_differences(saved, given)[:4])
         raise ValueError(f"{run_dir} holds a run with another config ({diff}); resume with the same arguments")
-    return True
+    checkpoint = read_checkpoint(run_dir / CHECKPOINT) if (run_dir / CHECKPOINT).exists() else None
+    previous = Continuation(checkpoint, [])
+    previous.rows = [row for row in read_metrics(run_dir / METRICS) if row["step"] <= previous.step]
+    return previous
 
 
 def _leftover(name: str) -> bool:
@@ -108,9 +126,17 @@ def save_checkpoint(path: Path, ppo: PPO, seconds: float) -> None:
     atomic_torch_save({"ppo": ppo.state_dict(), "env": _to_torch(state), "seconds": seconds}, path)
 
 
-def load_checkpoint(path: Path, ppo: PPO, seed: int) -> float:
-    """Continue ``ppo`` and its env from a checkpoint; returns the training seconds it had taken."""
+def read_checkpoint(path: Path) -> dict[str, Any]:
+    """A checkpoint's contents, checked (checksum, finite numbers, layout) but not applied."""
     checkpoint = read_torch_file(path, "checkpoint")
+    ppo = checkpoint.get("ppo")
+    if not (isinstance(ppo, dict) and isinstance(ppo.get("global_step"), int) and isinstance(ppo.get("agent"), dict)):
+        raise ValueError(f"{path} is a damaged checkpoint file: it holds no PPO state")
+    return checkpoint
+
+
+def load_checkpoint(checkpoint: dict[str, Any], ppo: PPO, seed: int, path: Path) -> float:
+    """Continue ``ppo`` and its env from `read_checkpoint`'s result; returns the training seconds it had taken."""
     try:
         ppo.load_state_dict(checkpoint["ppo"])
         env = ppo.env.unwrapped
@@ -119,7 +145,7 @@ def load_checkpoint(path: Path, ppo: PPO, seed: int) -> float:
             ppo.obs = env.observe()
         else:  # a checkpoint from before the env state was saved: its episodes in flight are lost
             ppo.obs, _ = env.reset(seed=seed + ppo.iteration)
-    except (KeyError, TypeError, RuntimeError) as e:
+    except (KeyError, TypeError, ValueError, RuntimeError) as e:
         raise ValueError(f"{path} is a damaged checkpoint file: {type(e).__name__}: {e}") from None
     return float(checkpoint.get("seconds", 0.0))
 
@@ -138,28 +164,32 @@ def _to_numpy(value: Any) -> Any:
 
 
 # ---------------------------------------------------------------------- metrics
+def read_metrics(path: Path) -> list[dict[str, float]]:
+    """The rows of a metrics.csv (none if there is no file), or a ValueError naming the file."""
+    if not path.is_file():
+        return []
+    try:
+        with path.open() as f:
+            return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(f)]
+    except (ValueError, TypeError, UnicodeDecodeError) as e:
+        raise ValueError(f"{path} is not a readable metrics log (damaged?): {type(e).__name__}") from None
+
+
 class MetricsLog:
     """metrics.csv, rewritten atomically each iteration, and TensorBoard events if available.
 
-    ``keep_until`` is the step the run continues from: rows past it (logged after the last
-    checkpoint by a run that was killed) are dropped, and TensorBoard is told to hide its events
-    past it; None starts a new log.
+    A resumed run (``previous``) keeps its rows up to its checkpoint, and TensorBoard is told to
+    hide the events the killed run logged past it.
     """
 
-    def __init__(self, run_dir: Path, keep_until: int | None = None) -> None:
+    def __init__(self, run_dir: Path, previous: Continuation | None = None) -> None:
         self.path = run_dir / METRICS
-        self.rows: list[dict[str, float]] = []
-        if keep_until is not None and self.path.is_file():
-            try:
-                with self.path.open() as f:
-                    self.rows = [{k: float(v) for k, v in row.items()} for row in csv.DictReader(f)]
-            except (ValueError, TypeError, UnicodeDecodeError) as e:
-                raise ValueError(f"{self.path} is not a readable metrics log (damaged?): {type(e).__name__}") from None
-            self.rows = [r for r in self.rows if r["step"] <= keep_until]
+        self.rows: list[dict[str, float]] = list(previous.rows) if previous is not None else []
         try:
             from torch.utils.tensorboard import SummaryWriter
 
-            self.writer = SummaryWriter(str(run_dir / "tensorboard"), purge_step=keep_until)
+            purge_step = previous.step if previous is not None else None
+            self.writer = SummaryWriter(str(run_dir / "tensorboard"), purge_step=purge_step)
         except ImportError:  # tensorboard is optional
             self.writer = None
 

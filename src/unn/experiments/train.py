@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import time
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -170,7 +171,7 @@ def _whole(name: str, value: Any, low: int, high: int | None, what: str = "") ->
     """``value`` as an int in ``low .. high``, or a ValueError naming the field (floats must be whole)."""
     if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
         raise ValueError(f"TrainConfig.{name} must be a whole number, got {value!r}")
-    if not (np.isfinite(value) and float(value).is_integer()):
+    if isinstance(value, float | np.floating) and not (math.isfinite(value) and float(value).is_integer()):
         raise ValueError(f"TrainConfig.{name} must be a whole number, got {value}")
     number = int(value)
     if number < low or (high is not None and number > high):
@@ -276,19 +277,17 @@ def train(config: TrainConfig, run_dir: str | Path, resume: bool = False, progre
     checkpoint = {"step": None}  # the step of the last checkpoint on disk, kept up to date by the loop
     try:
         with run_lock(run_dir):
-            # Checked again under the lock: another process may have written the folder meanwhile.
-            resuming = check_run_folder(run_dir, config.to_dict(), resume)
+            # Read again under the lock: another process may have written the folder meanwhile.
+            previous = check_run_folder(run_dir, config.to_dict(), resume)
             remove_stale_temp_files(run_dir)  # what a writer killed mid-write left
-            checkpoint_path = run_dir / CHECKPOINT
             atomic_write(run_dir / CONFIG, json.dumps(config.to_dict(), indent=2))
             agent = build_agent(config, env, run_dir, notice)
             ppo = PPO(agent, env, config.ppo, config.total_steps, config.seed)
             seconds_before = 0.0
-            if resuming and checkpoint_path.exists():
-                seconds_before = load_checkpoint(checkpoint_path, ppo, config.seed)
+            if previous is not None and previous.checkpoint is not None:
+                seconds_before = load_checkpoint(previous.checkpoint, ppo, config.seed, run_dir / CHECKPOINT)
                 checkpoint["step"] = ppo.global_step
-            # Resuming without a checkpoint starts over: the killed run's metrics rows go.
-            metrics = MetricsLog(run_dir, keep_until=ppo.global_step if resuming else None)
+            metrics = MetricsLog(run_dir, previous)
             try:
                 result = _train_loop(config, run_dir, ppo, agent, metrics, seconds_before, progress, checkpoint)
             finally:
