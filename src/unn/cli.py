@@ -11,6 +11,7 @@ import json
 import math
 import sys
 import warnings
+from collections.abc import Callable
 from pathlib import Path
 
 from rich.console import Console
@@ -281,7 +282,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="runs/demo", help="folder for the runs, tables and GIF")
     p.add_argument("--steps", type=_steps, default=3_000_000, help="training budget of the notice and the baseline")
     p.add_argument("--presets", type=_presets, default=CATCHER_PRESETS, help="evaluate on presets 0 .. N-1")
-    p.add_argument("--seed", type=_seed, default=0)
+    p.add_argument("--seed", type=_whole(0, MAX_SEED), default=0)
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("train", help="train a notice, a baseline, or C/D bases under a frozen notice")
@@ -295,10 +296,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--rollout", type=_positive, default=64, help="rollout length per env")
     p.add_argument("--num-envs", type=_positive, default=64)
-    p.add_argument("--seed", type=_seed, default=0, help=f"0 .. {MAX_SEED}")
+    p.add_argument("--seed", type=_whole(0, MAX_SEED), default=0, help=f"0 .. {MAX_SEED}")
     p.add_argument(
         "--eval-presets",
-        type=_count,
+        type=_whole(0),
         help="evaluate on presets 0 .. N-1 at the end (0: skip; default: all, 2000 catcher / 1500 double-catcher)",
     )
     p.add_argument("--run-dir", help="run folder (default runs/<task>_<agent>_<robots>_s<seed>)")
@@ -363,14 +364,20 @@ def _positive(text: str) -> int:
     return value
 
 
-def _count(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a whole number >= 0, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be a whole number >= 0, got {text}")
-    return value
+def _whole(low: int, high: int | None = None) -> Callable[[str], int]:
+    """An argparse type: a whole number in ``low .. high`` (no upper bound when None)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be a whole number, got {text!r}") from None
+        if value < low or (high is not None and value > high):
+            limit = f"a whole number >= {low}" if high is None else f"in {low} .. {high}"
+            raise argparse.ArgumentTypeError(f"must be {limit}, got {text}")
+        return value
+
+    return parse
 
 
 def _steps(text: str) -> int:
@@ -382,16 +389,6 @@ def _steps(text: str) -> int:
     if not (math.isfinite(value) and value.is_integer() and 1 <= value <= MAX_TOTAL_STEPS):
         raise argparse.ArgumentTypeError(f"must be a whole number of env steps, 1 .. {MAX_TOTAL_STEPS:.0e}, got {text}")
     return int(value)
-
-
-def _seed(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a whole number, got {text!r}") from None
-    if not 0 <= value <= MAX_SEED:
-        raise argparse.ArgumentTypeError(f"must be in 0 .. {MAX_SEED}, got {text}")
-    return value
 
 
 def _presets(text: str) -> int:
