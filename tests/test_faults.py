@@ -64,10 +64,10 @@ def _flat(state) -> list[float]:
     return [float(state)] if isinstance(state, int | float) else []
 
 
-def start(run: Path, *extra: str) -> subprocess.Popen:
+def start(run: Path, *extra: str, args: list[str] = ARGS) -> subprocess.Popen:
     """``unn train`` as a child with the default SIGINT handling (a background shell may ignore it)."""
     return subprocess.Popen(
-        [UNN, "train", *ARGS, "--run-dir", str(run), *extra],
+        [UNN, "train", *args, "--run-dir", str(run), *extra],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -152,14 +152,14 @@ def test_stale_temp_files_are_removed_on_start_and_resume(reference, tmp_path):
 
 
 # ---------------------------------------------------------------------- one writer per folder
-def test_a_second_training_of_the_same_folder_is_refused(tmp_path, capfd):
+def test_a_second_training_of_the_same_folder_is_refused(tmp_path):
     run = tmp_path / "run"
-    first = start(run, "--resume")
+    endless = ["--steps", "1e9", *ARGS[2:]]  # the first one may not finish while the second starts
+    first = start(run, "--resume", args=endless)
     try:
         wait_for_rows(run, 1, first)
-        second = subprocess.run(
-            [UNN, "train", *ARGS, "--run-dir", str(run), "--resume"], capture_output=True, text=True
-        )
+        argv = [UNN, "train", *endless, "--run-dir", str(run), "--resume"]
+        second = subprocess.run(argv, capture_output=True, text=True, timeout=120)
         assert second.returncode == 2, second.stderr
         assert second.stderr.count("\n") == 1 and "Traceback" not in second.stderr
         assert f"run folder {run} is in use by another training (pid {first.pid} on " in second.stderr

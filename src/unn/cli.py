@@ -40,12 +40,12 @@ def default_robots(task: str) -> list[str]:
     return ["arm3"] if task == "catcher" else ["arm3", "arm3"]
 
 
-def print_error(console: Console, message: str, label: str = "error: ") -> None:
+def print_error(message: str, label: str = "error: ") -> None:
     """One line on stderr, printed as is: the message's brackets (``[nan, nan]``) are not markup."""
     line = " ".join(str(message).split())  # one line, whatever the message holds
     text = Text(label, style="red") if label else Text()
     text.append(line)
-    Console(stderr=True, soft_wrap=True, highlight=False, force_terminal=console.is_terminal).print(text)
+    Console(stderr=True, soft_wrap=True, highlight=False).print(text)
 
 
 def os_error(e: OSError) -> str:
@@ -132,10 +132,10 @@ def cmd_train(args: argparse.Namespace, console: Console) -> int:
                 config, run_dir, resume=args.resume, progress=lambda s, t: bar.update(job, completed=s, total=t)
             )
     except TrainingInterrupted as stop:
-        print_error(console, str(stop), label="")
+        print_error(str(stop), label="")
         return INTERRUPTED
     except OSError as e:
-        print_error(console, f"{os_error(e)}; the run folder keeps its last checkpoint: continue with --resume")
+        print_error(f"{os_error(e)}; the run folder keeps its last checkpoint: continue with --resume")
         return FAULT
     console.print(
         f"trained {result.global_step} steps in {result.seconds:.0f} s "
@@ -268,7 +268,7 @@ def cmd_reproduce(args: argparse.Namespace, console: Console) -> int:
     try:
         reproduce(args.target, args.preset, args.out, args.workers, args.ray, command, args.experiments, log)
     except JobFailed as e:
-        print_error(console, str(e))
+        print_error(str(e))
         return FAULT
     return 0
 
@@ -408,20 +408,20 @@ def main(argv: list[str] | None = None) -> int:
     console = Console()
 
     def show_warning(message, category, filename, lineno, file=None, line=None) -> None:  # noqa: ANN001
-        print_error(console, str(message), label="warning: ")  # one line, not Python's two
+        print_error(str(message), label="warning: ")  # one line, not Python's two
 
     try:
         with warnings.catch_warnings():
             warnings.showwarning = show_warning
             return args.func(args, console)
     except (ValueError, FolderBusy) as e:  # a refused command: nothing was written
-        print_error(console, str(e))
+        print_error(str(e))
         return USAGE
     except OSError as e:
-        print_error(console, os_error(e))
+        print_error(os_error(e))
         return FAULT
     except KeyboardInterrupt:
-        print_error(console, "interrupted", label="")
+        print_error("interrupted", label="")
         return INTERRUPTED
 
 
