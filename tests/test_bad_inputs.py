@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import shutil
 import subprocess
 import sys
@@ -538,3 +539,29 @@ def test_env_refuses_bad_resets_and_states():
     other = vector(num_envs=2).unwrapped.get_state()
     with pytest.raises(ValueError, match="env state 'done' must be 4 booleans"):
         env.unwrapped.set_state({**state, "done": other["done"]})
+
+
+def test_an_unwritable_run_folder_is_refused(tmp_path):
+    """A folder the user may not write: by permissions, or (for root, whom permissions do not stop)
+    a read-only tmpfs mounted in a user namespace."""
+    target = tmp_path / "ro"
+    target.mkdir()
+    command = [str(console_script()), "train", *TINY, "--run-dir", str(target / "run")]
+    if os.geteuid() != 0:
+        target.chmod(0o555)
+        done = subprocess.run(command, capture_output=True, text=True, timeout=120)
+    else:
+        if shutil.which("unshare") is None:
+            pytest.skip("running as root without unshare: no way to make an unwritable folder")
+        script = f"mount -t tmpfs -o ro,size=64k tmpfs {target} && exec {' '.join(command)}"
+        done = subprocess.run(
+            ["unshare", "--user", "--map-root-user", "--mount", "sh", "-c", script],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        if "mount" in done.stderr and done.returncode != 2:
+            pytest.skip(f"no user namespace with a tmpfs here: {done.stderr.strip()}")
+    assert done.returncode == 2, done.stderr
+    assert done.stderr == f"error: run folder {target}/run cannot be written: no write permission in {target}\n"
+    assert list(target.iterdir()) == []
