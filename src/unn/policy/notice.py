@@ -94,7 +94,7 @@ class Notice(nn.Module):
     @classmethod
     def load(cls, path: str | Path, expected: NoticeSignature | None = None) -> Notice:
         """Read a notice; with ``expected``, refuse one whose interface differs."""
-        payload = read_torch_file(path, "notice")
+        payload = read_torch_file(path, "notice")  # the format is checked below, old ones by name
         if payload.get("format") in OLD_FORMATS:
             raise ValueError(
                 f"{path} is a notice of the old interface {payload['format']} "
