@@ -19,7 +19,7 @@ from unn.control import CatcherOracle
 from unn.envs import CATCHER_ID
 from unn.evaluation import evaluate
 from unn.experiments.artifacts import load_policy, transfer_policy
-from unn.experiments.train import TrainConfig, train
+from unn.experiments.train import EnvConfig, TrainConfig, train
 from unn.robots import preset_arm
 
 
@@ -40,8 +40,8 @@ def main() -> None:
     out, steps = Path(args.out), int(args.steps)
 
     def config(robot: str, agent: str = "notice") -> TrainConfig:
-        bases = ("A",) if agent == "notice" else ()
-        return TrainConfig(robots=(robot,), agent=agent, bases=bases, total_steps=steps, seed=args.seed, eval_presets=0)
+        env = EnvConfig(robots=(robot,))
+        return TrainConfig(agent=agent, env=env, total_steps=steps, seed=args.seed, eval_presets=0)
 
     runs = {f"notice_{r}": trained(out, f"notice_{r}_A", config(r)) for r in ("arm3", "arm4", "arm5", "arm6")}
     runs["baseline_arm3"] = trained(out, "baseline_arm3", config("arm3", "baseline"))

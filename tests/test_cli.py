@@ -8,6 +8,7 @@ import json
 import re
 import subprocess
 import sys
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +21,7 @@ from unn.bases.files import load_bases
 from unn.cli import main
 from unn.evaluation import evaluate
 from unn.experiments.artifacts import load_policy, transfer_policy
-from unn.experiments.train import TrainConfig, train
+from unn.experiments.train import EnvConfig, TrainConfig, train
 from unn.files import read_torch_file
 from unn.policy.notice import Notice
 from unn.robots import preset_arm
@@ -77,12 +78,12 @@ def baseline_run(runs) -> tuple[Path, str]:
 # ---------------------------------------------------------------------- train / evaluate / compare
 def test_train_notice_writes_a_complete_run_folder(notice_run):
     run, out = notice_run
-    for name in ("config.json", "metrics.csv", "checkpoint.pt", "notice.pt", "bases_0.pt", "eval.json"):
+    for name in ("config.toml", "metrics.csv", "checkpoint.pt", "notice.pt", "bases_0.pt", "eval.json"):
         assert (run / name).is_file(), name
     assert not list(run.glob(".*.tmp")) and not list(run.glob("*.tmp"))
-    config = json.loads((run / "config.json").read_text())
-    assert config["agent"] == "notice" and config["robots"] == ["arm3"] and config["bases"] == ["A"]
-    assert config["total_steps"] == 8192 and config["num_envs"] == 16 and config["ppo"]["num_steps"] == 32
+    config = tomllib.loads((run / "config.toml").read_text())
+    assert config["agent"] == "notice" and config["env"]["robots"] == ["arm3"] and config["bases"]["types"] == ["A"]
+    assert config["total_steps"] == 8192 and config["env"]["num_envs"] == 16 and config["ppo"]["num_steps"] == 32
     # 16 iterations of 16 envs x 32 steps.
     assert csv_steps(run) == [512.0 * k for k in range(1, 17)]
     assert read_torch_file(run / "checkpoint.pt", "checkpoint")["ppo"]["global_step"] == 8192
@@ -195,7 +196,7 @@ def test_interrupted_run_resumes_to_the_budget(tmp_path, capsys):
     run = tmp_path / "run"
     # Exactly what `unn train --steps 1536 --num-envs 8 --rollout 16 --eval-presets 0` builds: 12 iterations,
     # a checkpoint after iteration 10.
-    config = TrainConfig(total_steps=1536, num_envs=8, eval_presets=0, ppo=PPOConfig(num_steps=16))
+    config = TrainConfig(total_steps=1536, eval_presets=0, env=EnvConfig(num_envs=8), ppo=PPOConfig(num_steps=16))
 
     def interrupt(step: int, total: int) -> None:
         if step == 11 * 128:
@@ -228,8 +229,9 @@ def test_interrupted_run_resumes_to_the_budget(tmp_path, capsys):
     ("argv", "message"),
     [
         (["train", "--bogus"], "unrecognized arguments: --bogus"),
-        (["train", "--num-envs", "0"], "must be a positive integer"),
-        (["train", "--steps", "many"], "invalid float value: 'many'"),
+        (["train", "--steps", "many"], "expected an integer, got 'many'"),
+        (["train", "--ppo.gamma", "x"], "invalid float value: 'x'"),
+        (["train", "--task", "ping-pong"], "invalid choice: 'ping-pong'"),
         (["train", "--agent", "nobody"], "invalid choice: 'nobody'"),
         (["evaluate", "run", "--presets", "5000"], "there are at most"),
         ([], "the following arguments are required: command"),
@@ -248,6 +250,7 @@ def test_bad_arguments_give_a_usage_message(argv, message, capsys):
     ("argv", "message"),
     [
         (["train", "--steps", "-5"], "TrainConfig.total_steps must be at least 1, got -5"),
+        (["train", "--num-envs", "0"], "EnvConfig.num_envs must be at least 1, got 0"),
         (["train", "--robot", "arm9"], "unknown robot preset 'arm9'"),
         (["train", "--agent", "bases"], "agent=bases needs notice_path"),
         (["train", "--agent", "notice", "--bases", "C"], "a notice is trained through fixed bases (A or B)"),

@@ -1,5 +1,7 @@
 """The ``unn`` command line: evaluate controllers on the presets and render episodes.
 
+unn train [--config FILE.toml] [--ppo.learning-rate 1e-3 ...] [--print-config]
+unn tune --agent notice|baseline [--config FILE.toml] --trials 50 --trial-steps 1e6 [--jobs 2]
 unn oracle [--robots arm3 arm4 arm5 arm6] [--presets 2000] [--gif runs/oracle/catcher.gif]
 unn render --policy oracle --robot arm5 --preset 3 --out episode.gif
 """
@@ -14,9 +16,11 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
+from unn.config import add_options, from_table, merge, option_values, read_toml
 from unn.envs import CATCHER_ID, DOUBLE_CATCHER_ID
 from unn.envs.presets import CATCHER_PRESETS
 from unn.evaluation import EvalResult, RandomPolicy, ZeroPolicy, compare, evaluate, record_episode
+from unn.experiments.train import TrainConfig
 from unn.robots.spec import PRESET_NAMES, resolve_arm
 from unn.ui import progress_bar
 
@@ -64,25 +68,26 @@ def summary_line(name: str, result: EvalResult) -> str:
 
 
 # ---------------------------------------------------------------------- commands
-def cmd_train(args: argparse.Namespace, console: Console) -> int:
-    from unn.algorithm.ppo import PPOConfig
-    from unn.experiments.train import TrainConfig, train
+def train_config(args: argparse.Namespace) -> TrainConfig:
+    """The train config of a command: its ``--config`` file (if any) with the options given on top."""
+    table, overrides = {}, option_values(args, "train")
+    if args.config:
+        table = read_toml(args.config)
+    where = "command line" if not args.config else f"{args.config}" + (" with command-line options" * bool(overrides))
+    return TrainConfig.from_dict(merge(table, overrides), where)
 
-    config = TrainConfig(
-        task=args.task,
-        robots=tuple(args.robot or (["arm3"] if args.task == "catcher" else ["arm3", "arm3"])),
-        agent=args.agent,
-        bases=tuple(args.bases),
-        notice_path=args.notice,
-        total_steps=int(args.steps),
-        num_envs=args.num_envs,
-        seed=args.seed,
-        eval_presets=args.eval_presets,
-        ppo=PPOConfig(num_steps=args.rollout),
-    )
-    run_dir = Path(args.run_dir or f"runs/{config.task}_{config.agent}_{'-'.join(config.robots)}_s{config.seed}")
+
+def cmd_train(args: argparse.Namespace, console: Console) -> int:
+    from unn.experiments.train import train
+
+    config = train_config(args)
+    if args.print_config:
+        print(config.to_toml(), end="")
+        return 0
+    env = config.env
+    run_dir = Path(args.run_dir or f"runs/{env.task}_{config.agent}_{'-'.join(env.robots)}_s{config.seed}")
     console.print(
-        f"training {config.agent} on {config.task} {list(config.robots)} for {config.total_steps} steps -> {run_dir}"
+        f"training {config.agent} on {env.task} {list(env.robots)} for {config.total_steps} steps -> {run_dir}"
     )
     with progress_bar(console) as bar:
         job = bar.add_task("training", total=config.total_steps)
@@ -98,6 +103,28 @@ def cmd_train(args: argparse.Namespace, console: Console) -> int:
             f"mean return {e['mean_return']:.1f}"
         )
     console.print(f"run folder: {run_dir}")
+    return 0
+
+
+def cmd_tune(args: argparse.Namespace, console: Console) -> int:
+    from unn.experiments.tune import StudySpec, TuneConfig, tune
+
+    spec = StudySpec(from_table(TuneConfig, option_values(args, "tune"), "command line"), train_config(args))
+    env = spec.train.env
+    run_dir = Path(args.run_dir or f"runs/tune_{env.task}_{spec.train.agent}_{'-'.join(env.robots)}")
+    console.print(
+        f"tuning {spec.train.agent} on {env.task} {list(env.robots)}: {spec.tune.trials} trials of "
+        f"{spec.tune.trial_steps} steps x {len(spec.tune.seeds)} seed(s) -> {run_dir}"
+    )
+    result = tune(spec, run_dir, args.jobs, args.ray, args.storage, log=lambda m: console.print(m, markup=False))
+    table = Table(title=f"best trial {result.best_trial}: {result.best_value:g} mean successes")
+    table.add_column("parameter")
+    table.add_column("value", justify="right")
+    for name, value in result.best_params.items():
+        table.add_row(name, f"{value:.4g}" if isinstance(value, float) else str(value))
+    console.print(table)
+    console.print(f"{result.finished} trials finished, {result.pruned} pruned; study in {run_dir}")
+    console.print(f"tuned config: {result.tuned_config} (train with: unn train --config {result.tuned_config})")
     return 0
 
 
@@ -233,20 +260,34 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_demo)
 
-    p = sub.add_parser("train", help="train a notice, a baseline, or C/D bases under a frozen notice")
-    p.add_argument("--task", choices=sorted(TASKS), default="catcher")
-    p.add_argument("--robot", nargs="+", help="robot(s): one for catcher, two for double-catcher (default arm3)")
-    p.add_argument("--agent", choices=("notice", "baseline", "bases"), default="notice")
-    p.add_argument("--bases", nargs="+", default=["A"], help="base type per robot: A/B (notice), C/D (bases)")
-    p.add_argument("--notice", help="frozen notice file, for --agent bases")
-    p.add_argument("--steps", type=float, default=3e6, help="training budget in env steps")
-    p.add_argument("--rollout", type=_positive, default=64, help="rollout length per env")
-    p.add_argument("--num-envs", type=_positive, default=64)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--eval-presets", type=int, default=CATCHER_PRESETS, help="evaluate on presets 0 .. N-1 at the end")
+    p = sub.add_parser(
+        "train",
+        help="train a notice, a baseline, or C/D bases under a frozen notice",
+        description="Train one agent. Every field of a train config file is an option here and overrides the file.",
+    )
+    p.add_argument("--config", metavar="FILE", help="a train config TOML file (write one with --print-config)")
+    p.add_argument("--print-config", action="store_true", help="print the resolved config as TOML and exit")
+    add_options(p, TrainConfig, "train", TRAIN_ALIASES)
     p.add_argument("--run-dir", help="run folder (default runs/<task>_<agent>_<robots>_s<seed>)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted run from its last checkpoint")
     p.set_defaults(func=cmd_train)
+
+    from unn.experiments.tune import TuneConfig
+
+    p = sub.add_parser(
+        "tune",
+        help="search PPO and network hyperparameters with Optuna (the same search for notice and baseline)",
+        description="Tune the notice or the baseline: every trial trains the train config (--config and the "
+        "train options) with the trial's hyperparameters; the result is a train config file.",
+    )
+    p.add_argument("--config", metavar="FILE", help="the train config TOML file the trials start from")
+    add_options(p, TrainConfig, "train", TRAIN_ALIASES, exclude=TUNE_SETS)
+    add_options(p, TuneConfig, "tune")
+    p.add_argument("--run-dir", help="study folder (default runs/tune_<task>_<agent>_<robots>); rerun to continue")
+    p.add_argument("--jobs", type=_positive, default=1, help="trials run in parallel, as processes sharing the study")
+    p.add_argument("--ray", metavar="ADDRESS", help="run the --jobs workers as Ray tasks: cluster ADDRESS or 'local'")
+    p.add_argument("--storage", metavar="URL", help="an Optuna storage URL instead of the study folder's SQLite file")
+    p.set_defaults(func=cmd_tune)
 
     p = sub.add_parser("evaluate", help="evaluate a run's agent on the presets")
     p.add_argument("run", help="run folder")
@@ -294,6 +335,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--experiments", help="folder of the target .toml files (default ./experiments)")
     p.set_defaults(func=cmd_reproduce)
     return parser
+
+
+TRAIN_ALIASES = {
+    "env.task": ("--task",),
+    "env.robots": ("--robot",),
+    "env.num_envs": ("--num-envs",),
+    "bases.types": ("--bases",),
+    "notice_path": ("--notice",),
+    "total_steps": ("--steps",),
+    "ppo.num_steps": ("--rollout",),
+}
+"""Short spellings of train-config options (the options of earlier versions)."""
+TUNE_SETS = frozenset({"total_steps", "seed", "eval_presets", "eval_every"})
+"""Train-config fields that `unn tune` sets for every trial (from its own options)."""
 
 
 def _positive(text: str) -> int:

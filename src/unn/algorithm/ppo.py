@@ -31,16 +31,25 @@ class PPOConfig:
     num_steps: int = 64
     """Rollout length per env; a batch is num_envs * num_steps transitions."""
     learning_rate: float = 3e-4
+    """Adam's learning rate (at the start, when annealed)."""
     anneal_lr: bool = True
     """Decay the learning rate linearly to 0 over the training budget."""
     gamma: float = 0.99
+    """Discount factor."""
     gae_lambda: float = 0.95
+    """GAE's lambda: the bias-variance trade-off of the advantage estimates."""
     num_minibatches: int = 4
+    """Minibatches per epoch: the minibatch size is num_envs * num_steps / num_minibatches."""
     update_epochs: int = 5
+    """Passes over each batch."""
     clip_coef: float = 0.2
+    """The surrogate's clipping range: ratios outside 1 +- clip_coef give no gradient."""
     ent_coef: float = 0.0
+    """Weight of the entropy bonus."""
     vf_coef: float = 0.5
+    """Weight of the value loss."""
     max_grad_norm: float = 0.5
+    """Global gradient-norm clipping."""
     scale_rewards: bool = True
     """Divide rewards by the running std of the discounted return."""
 
@@ -54,6 +63,9 @@ class PPOConfig:
         for name in ("learning_rate", "clip_coef", "max_grad_norm"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"PPOConfig.{name} must be positive, got {getattr(self, name)}")
+        for name in ("ent_coef", "vf_coef"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"PPOConfig.{name} must be >= 0, got {getattr(self, name)}")
 
 
 def gae(

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from unn.bases.analytical import AnalyticalInputBase, AnalyticalOutputBase
@@ -21,21 +21,54 @@ def check_base_type(kind: str) -> str:
     return kind
 
 
-def make_bases(arm: ArmSpec, kind: str, seed: int = 0, fit_steps: int = 4000) -> tuple[InputBase, OutputBase]:
-    """New bases of type ``kind`` for ``arm``; B is fitted and C initialized here (takes seconds)."""
+@dataclass
+class BasesConfig:
+    """The robots' bases: their types and what building them costs (the ``[bases]`` table of a train config)."""
+
+    types: tuple[str, ...] = ("A",)
+    """Base type per robot (one type for all robots): A or B for agent=notice; C or D (A or B for robots whose
+    bases stay fixed) for agent=bases. The baseline has no bases."""
+    fit_steps: int = 4000
+    """Type B: supervised fitting steps of each of a robot's two networks (minibatches of 1024)."""
+    fit_samples: int = 200_000
+    """Type B: samples drawn uniformly over the joint ranges and speeds to fit on."""
+    init_steps: int = 2000
+    """Type C: fitting steps of the output base's initialization (a Jacobian-transpose controller)."""
+    init_samples: int = 100_000
+    """Type C: samples of that initialization."""
+
+    def __post_init__(self) -> None:
+        self.types = tuple(self.types)
+        for kind in self.types:
+            check_base_type(kind)
+        for name in ("fit_steps", "fit_samples", "init_steps", "init_samples"):
+            if not 1 <= getattr(self, name) <= 10_000_000:
+                raise ValueError(f"BasesConfig.{name} must be in 1 .. 10,000,000, got {getattr(self, name)}")
+
+
+def make_bases(
+    arm: ArmSpec, kind: str, seed: int = 0, config: BasesConfig | None = None, log_std: float = -0.5
+) -> tuple[InputBase, OutputBase]:
+    """New bases of type ``kind`` for ``arm``; B is fitted and C initialized here (takes seconds).
+
+    ``config`` sets the fitting budgets; ``log_std`` is a C/D output base's initial log-std.
+    """
     check_base_type(kind)
+    config = config or BasesConfig()
     if kind == "A":
         return AnalyticalInputBase(arm), AnalyticalOutputBase(arm)
     if kind == "B":
         forward, inverse = LearnedInputBase(arm), LearnedOutputBase(arm)
-        forward.fit(steps=fit_steps, seed=seed)
-        inverse.fit(steps=fit_steps, seed=seed + 1)
+        forward.fit(samples=config.fit_samples, steps=config.fit_steps, seed=seed)
+        inverse.fit(samples=config.fit_samples, steps=config.fit_steps, seed=seed + 1)
         return forward, inverse
     # C and D: the forward model is known (analytical); the inverse model is retrieved by RL.
     forward = AnalyticalInputBase(arm)
-    inverse = RLOutputBase(arm, kind)
+    inverse = RLOutputBase(arm, kind, log_std=log_std)
     if kind == "C":
-        inverse.initialize_from_forward_model(forward.features, seed=seed)
+        inverse.initialize_from_forward_model(
+            forward.features, samples=config.init_samples, steps=config.init_steps, seed=seed
+        )
     return forward, inverse
 
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import gymnasium as gym
@@ -10,7 +9,7 @@ import numpy as np
 
 from unn.bases.files import load_bases, make_bases
 from unn.evaluation import Policy
-from unn.experiments.train import TASK_IDS, TrainConfig, signature_for, task_env_kwargs
+from unn.experiments.train import CONFIG_FILE, TASK_IDS, TrainConfig, read_run_config, signature_for, task_env_kwargs
 from unn.files import read_torch_file
 from unn.policy.agents import BaselineAgent, ModularPolicy
 from unn.policy.notice import Notice
@@ -18,10 +17,10 @@ from unn.robots.spec import ArmSpec, resolve_arm
 
 
 def run_config(run_dir: str | Path) -> TrainConfig:
-    path = Path(run_dir) / "config.json"
-    if not path.is_file():
-        raise ValueError(f"{run_dir} is not a run folder (no config.json)")
-    return TrainConfig.from_dict(json.loads(path.read_text()))
+    config = read_run_config(run_dir)
+    if config is None:
+        raise ValueError(f"{run_dir} is not a run folder (no {CONFIG_FILE})")
+    return config
 
 
 def load_policy(run_dir: str | Path) -> tuple[Policy, TrainConfig]:
@@ -32,12 +31,14 @@ def load_policy(run_dir: str | Path) -> tuple[Policy, TrainConfig]:
         payload = read_torch_file(run_dir / "agent.pt", "baseline agent")
         env = _env(config.env_id, config.env_kwargs())
         n_obs = sum(int(np.prod(s.shape)) for s in env.single_observation_space.values())
-        agent = BaselineAgent(n_obs, int(np.prod(env.single_action_space.shape)))
+        net = config.network
+        n_actions = int(np.prod(env.single_action_space.shape))
+        agent = BaselineAgent(n_obs, n_actions, net.hidden, net.log_std, net.critic_hidden)
         agent.load_state_dict(payload["state"])
         return agent, config
     notice = Notice.load(run_dir / "notice.pt")
     inputs, outputs = [], []
-    for k, robot in enumerate(config.robots):
+    for k, robot in enumerate(config.env.robots):
         _, i, o = load_bases(run_dir / f"bases_{k}.pt", resolve_arm(robot))
         inputs.append(i)
         outputs.append(o)

@@ -19,10 +19,11 @@ from rich.console import Console
 from rich.table import Table
 
 from unn.algorithm.ppo import PPOConfig
+from unn.bases.files import BasesConfig
 from unn.envs import CATCHER_ID
 from unn.evaluation import EvalResult, compare, evaluate, record_episode
 from unn.experiments.artifacts import load_policy, transfer_policy
-from unn.experiments.train import TrainConfig, train
+from unn.experiments.train import EnvConfig, TrainConfig, train
 from unn.robots.spec import preset_arm
 from unn.ui import progress_bar
 
@@ -42,7 +43,7 @@ def _train(config: TrainConfig, run_dir: Path, console: Console) -> None:
         return
     resume = run_dir.exists()
     console.print(
-        f"  training {config.agent} {list(config.robots)} {list(config.bases)} "
+        f"  training {config.agent} {list(config.env.robots)} {list(config.bases.types)} "
         f"({config.total_steps} steps) -> {run_dir}"
     )
     with progress_bar(console) as bar:
@@ -56,17 +57,17 @@ def run_demo(demo: DemoConfig, console: Console) -> dict:
     ppo = PPOConfig()
     common = {"total_steps": demo.steps, "seed": demo.seed, "eval_presets": 0, "ppo": ppo}
     runs = {
-        "notice": (TrainConfig(robots=("arm3",), agent="notice", bases=("A",), **common), out / "notice_arm3_A"),
-        "baseline": (TrainConfig(robots=("arm3",), agent="baseline", **common), out / "baseline_arm3"),
+        "notice": (TrainConfig(agent="notice", env=EnvConfig(robots=("arm3",)), **common), out / "notice_arm3_A"),
+        "baseline": (TrainConfig(agent="baseline", env=EnvConfig(robots=("arm3",)), **common), out / "baseline_arm3"),
     }
     console.rule("1. training on arm3")
     for config, run_dir in runs.values():
         _train(config, run_dir, console)
     notice_file = runs["notice"][1] / "notice.pt"
     c_config = TrainConfig(
-        robots=("arm5",),
         agent="bases",
-        bases=("C",),
+        env=EnvConfig(robots=("arm5",)),
+        bases=BasesConfig(types=("C",)),
         notice_path=str(notice_file),
         total_steps=max(demo.steps // 6, 64 * ppo.num_steps),
         seed=demo.seed,

@@ -48,7 +48,9 @@ file and the field)::
     num_envs = 32                # training and evaluation batch
     eval_presets = 200           # tables: evaluate on presets 0 .. N-1
     estimated_runtime = "..."    # documentation only
-    ppo = { num_steps = 64 }     # PPOConfig overrides
+    ppo = { num_steps = 64 }     # the [ppo], [network] and [bases] tables of a train config
+    network = { hidden = [64, 64] }  #   (unn train --config; see unn train --help), checked alike;
+    bases = { fit_steps = 4000 }     #   bases.types comes from the rows
 
     [[rows]]                     # versus: name, robot
     name = "3 joints"            # transfer: name, source, target, bases (source notice with A bases)
@@ -83,11 +85,10 @@ import platform
 import shlex
 import subprocess
 import time
-import tomllib
 import warnings
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from dataclasses import dataclass, field, fields
+from dataclasses import asdict, dataclass, field, replace
 from datetime import UTC, datetime
 from multiprocessing import get_context
 from pathlib import Path
@@ -101,10 +102,12 @@ except ImportError:  # pragma: no cover
     fcntl = None
 
 from unn.algorithm.ppo import PPOConfig
-from unn.bases.files import check_base_type
+from unn.bases.files import BasesConfig, check_base_type
+from unn.config import from_table, read_toml
 from unn.evaluation import EvalResult, compare
-from unn.experiments.train import TASK_IDS, TrainConfig, task_env_kwargs
+from unn.experiments.train import TASK_IDS, EnvConfig, TrainConfig, task_env_kwargs
 from unn.files import atomic_write
+from unn.policy.networks import NetworkConfig
 from unn.robots.spec import resolve_arm
 
 TARGETS = ("table1", "table2", "table3", "table4", "fig5", "fig6", "fig8")
@@ -134,11 +137,12 @@ class Budget:
     """Envs stepped together, in training and evaluation."""
     estimated_runtime: str = ""
     """Documentation only: the measured or estimated wall time on the reference machine."""
-    ppo: dict[str, Any] = field(default_factory=dict)
-    """Overrides of `unn.algorithm.ppo.PPOConfig` fields."""
-
-    def ppo_config(self) -> PPOConfig:
-        return PPOConfig(**self.ppo)
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    """PPO hyperparameters: the ``[ppo]`` table of a train config (``unn train --config``)."""
+    network: NetworkConfig = field(default_factory=NetworkConfig)
+    """Network sizes: the ``[network]`` table of a train config."""
+    bases: BasesConfig = field(default_factory=BasesConfig)
+    """Bases' fitting budgets: the ``[bases]`` table of a train config, without ``types`` (the rows give them)."""
 
 
 @dataclass(frozen=True)
@@ -249,11 +253,7 @@ def target_path(target: str | Path, directory: str | Path | None = None) -> Path
 def load_target(target: str | Path, directory: str | Path | None = None) -> Target:
     """Read and validate one target's TOML file (by name or path); errors name the file and field."""
     path = target_path(target, directory)
-    try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as e:
-        raise ValueError(f"{path}: not valid TOML: {e}") from None
-    return parse_target(data, path)
+    return parse_target(read_toml(path, "experiment"), path)
 
 
 def parse_target(data: dict[str, Any], path: Path) -> Target:
@@ -312,9 +312,13 @@ def _check_fields(data: Any, spec: dict[str, Any], where: str) -> None:
             raise ValueError(f"{where}: field {key!r} has the wrong type ({type(value).__name__}): {value!r}")
 
 
+SECTIONS = {"ppo": PPOConfig, "network": NetworkConfig, "bases": BasesConfig}
+"""The train-config tables a preset may hold (``[presets.full.ppo]`` ...), in the schema of ``unn train --config``."""
+
+
 def _parse_budget(data: Any, where: str, kind: str) -> Budget:
     types = {"seeds": list, "total_steps": int, "eval_presets": int, "bases_steps": int, "num_envs": int}
-    _check_fields(data, {**types, "estimated_runtime": str, "ppo": dict}, where)
+    _check_fields(data, {**types, "estimated_runtime": str, **dict.fromkeys(SECTIONS, dict)}, where)
     for key in ("seeds", "total_steps") + (("eval_presets",) if kind != "curves" else ()):
         if key not in data:
             raise ValueError(f"{where}: missing field {key!r}")
@@ -328,13 +332,11 @@ def _parse_budget(data: Any, where: str, kind: str) -> Budget:
     for key in ("total_steps", "eval_presets", "bases_steps", "num_envs"):
         if key in data and data[key] < 1:
             raise ValueError(f"{where}: {key} must be at least 1, got {data[key]}")
-    ppo = dict(data.get("ppo", {}))
-    known = {f.name for f in fields(PPOConfig)}
-    if set(ppo) - known:
-        raise ValueError(f"{where}: unknown ppo field(s) {sorted(set(ppo) - known)}; known fields are {sorted(known)}")
-    budget = Budget(**{**data, "seeds": seeds, "ppo": ppo})
-    budget.ppo_config()  # PPOConfig's own checks, with its message
-    return budget
+    if "types" in data.get("bases", {}):
+        raise ValueError(f"{where}: bases.types: the rows give each policy's base types")
+    # The sections of a train config, read and checked by the same code as `unn train --config`.
+    sections = {name: from_table(cls, data.get(name, {}), where, name) for name, cls in SECTIONS.items()}
+    return Budget(**{**data, "seeds": seeds, **sections})
 
 
 def _robots(value: Any, where: str, n: int, allow_empty: bool = False) -> tuple[str, ...]:
@@ -471,37 +473,31 @@ class Planner:
     def train_job(self, target: Target, budget: Budget, spec: PolicySpec, seed: int) -> str:
         """The training run behind ``spec`` (the notice's, the baseline's or the C/D bases')."""
         seed = seed + spec.seed_offset
-        common = {
-            "task": target.task,
-            "num_envs": budget.num_envs,
-            "seed": seed,
-            "eval_presets": 0,
-            "ppo": budget.ppo_config(),
-        }
+
+        def config(agent: str, robots: tuple[str, ...], types: tuple[str, ...], **kwargs: Any) -> TrainConfig:
+            return TrainConfig(
+                agent=agent,
+                seed=seed,
+                eval_presets=0,
+                env=EnvConfig(target.task, robots, budget.num_envs),
+                bases=replace(budget.bases, types=types),
+                network=budget.network,
+                ppo=budget.ppo,
+                **kwargs,
+            )
+
         if spec.role == "baseline":
-            config = TrainConfig(robots=spec.robots, agent="baseline", total_steps=budget.total_steps, **common)
-            return self._train(config, None, f"baseline {_short(spec.robots)} s{seed}")
-        notice_config = TrainConfig(
-            robots=spec.notice_robots,
-            agent="notice",
-            bases=spec.notice_bases,
-            total_steps=budget.total_steps,
-            **common,
-        )
+            baseline = config("baseline", spec.robots, budget.bases.types, total_steps=budget.total_steps)
+            return self._train(baseline, None, f"baseline {_short(spec.robots)} s{seed}")
+        notice_config = config("notice", spec.notice_robots, spec.notice_bases, total_steps=budget.total_steps)
         notice = self._train(notice_config, None, f"notice {_short(spec.notice_robots, spec.notice_bases)} s{seed}")
         if spec.role == "notice":
             return notice
         if spec.role == "transfer":
             raise ValueError(f"a zero-shot transfer ({_name(spec)}) has no training run")
-        config = TrainConfig(
-            robots=spec.robots,
-            agent="bases",
-            bases=spec.bases,
-            notice_path=f"job:{notice}",
-            total_steps=budget.bases_steps or budget.total_steps,
-            **common,
-        )
-        return self._train(config, notice, f"bases {_name(spec)} s{seed}")
+        steps = budget.bases_steps or budget.total_steps
+        bases = config("bases", spec.robots, spec.bases, notice_path=f"job:{notice}", total_steps=steps)
+        return self._train(bases, notice, f"bases {_name(spec)} s{seed}")
 
     def _train(self, config: TrainConfig, notice: str | None, label: str) -> str:
         return self.add(Job("train", {"config": config.to_dict()}, label, (notice,) if notice else ()))
@@ -621,8 +617,9 @@ class JobBusy(RuntimeError):
 
 
 @contextlib.contextmanager
-def job_lock(folder: Path) -> Iterator[None]:
-    """Hold an exclusive lock on a job folder while its job runs.
+def job_lock(folder: Path, wait: bool = False) -> Iterator[None]:
+    """Hold an exclusive lock on a job folder while its job runs (``wait``: until the holder lets go,
+    instead of raising `JobBusy`).
 
     Two reproductions writing into the same ``--out`` (or a pool worker that outlived a killed
     parent) would otherwise run one job twice into one folder, mixing its checkpoints. The
@@ -634,7 +631,7 @@ def job_lock(folder: Path) -> Iterator[None]:
     """
     folder.mkdir(parents=True, exist_ok=True)
     with open(folder / ".lock", "a+") as handle:
-        locked = _try_lock(handle, folder)
+        locked = _try_lock(handle, folder, wait)
         if locked:
             handle.seek(0)
             handle.truncate()
@@ -647,12 +644,12 @@ def job_lock(folder: Path) -> Iterator[None]:
                 fcntl.flock(handle, fcntl.LOCK_UN)
 
 
-def _try_lock(handle: Any, folder: Path) -> bool:
+def _try_lock(handle: Any, folder: Path, wait: bool = False) -> bool:
     """Take the lock (True), find no locking here (False), or raise `JobBusy`."""
     if fcntl is None:
         return False
     try:
-        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        fcntl.flock(handle, fcntl.LOCK_EX if wait else fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
         handle.seek(0)
         holder = handle.read().strip() or "unknown"
@@ -841,20 +838,8 @@ class _RayBackend:
     """
 
     def __init__(self, address: str, workers: int) -> None:
-        try:
-            import ray
-        except ImportError:
-            raise ValueError(
-                "--ray needs the optional Ray dependency: pip install 'unn[ray]' (or pip install 'ray>=2.9')"
-            ) from None
-        self.ray = ray
-        if ray.is_initialized():  # a driver that connected already (e.g. a test) is reused
-            pass
-        elif address == "local":  # a throwaway single-node instance with `workers` CPUs
-            ray.init(num_cpus=workers, include_dashboard=False)
-        else:
-            ray.init(address=address)
-        self.remote = ray.remote(num_cpus=1, max_retries=0)(run_job)
+        self.ray = connect_ray(address, workers)
+        self.remote = self.ray.remote(num_cpus=1, max_retries=0)(run_job)
 
     def submit(self, job: Job, root: Path) -> Any:
         return self.remote.remote(job.kind, job.spec, job.hash, str(root.resolve()))
@@ -872,6 +857,23 @@ class _RayBackend:
 
     def close(self) -> None:
         pass  # the cluster belongs to whoever started it
+
+
+def connect_ray(address: str, workers: int) -> Any:
+    """The ``ray`` module connected to the cluster at ``address`` ("local": a private one with ``workers`` CPUs)."""
+    try:
+        import ray
+    except ImportError:
+        raise ValueError(
+            "--ray needs the optional Ray dependency: pip install 'unn[ray]' (or pip install 'ray>=2.9')"
+        ) from None
+    if ray.is_initialized():  # a driver that connected already (e.g. a test) is reused
+        pass
+    elif address == "local":  # a throwaway single-node instance with `workers` CPUs
+        ray.init(num_cpus=workers, include_dashboard=False)
+    else:
+        ray.init(address=address)
+    return ray
 
 
 def _describe(error: BaseException) -> str:
@@ -952,7 +954,7 @@ def with_dependencies(hashes: Iterable[str], jobs: dict[str, Job]) -> set[str]:
 
 
 def _budget_dict(budget: Budget) -> dict[str, Any]:
-    return {f.name: list(v) if isinstance(v := getattr(budget, f.name), tuple) else v for f in fields(budget)}
+    return json.loads(json.dumps(asdict(budget)))  # tuples as lists, sections as tables
 
 
 def git_commit(cwd: Path = REPO_ROOT) -> str:

@@ -83,13 +83,20 @@ class Agent(nn.Module):
 class NoticeAgent(Agent):
     """Trains a notice through fixed input and output bases (one pair per robot)."""
 
-    def __init__(self, notice: Notice, inputs: list[InputBase], outputs: list[OutputBase], n_obs: int) -> None:
+    def __init__(
+        self,
+        notice: Notice,
+        inputs: list[InputBase],
+        outputs: list[OutputBase],
+        n_obs: int,
+        critic_hidden: tuple[int, ...] = (64, 64),
+    ) -> None:
         super().__init__()
         check_bases(notice, inputs, outputs)
         self.notice = notice
         self.inputs = inputs
         self.outputs = outputs
-        self.critic = Critic(n_obs)
+        self.critic = Critic(n_obs, critic_hidden)
 
     def actor_inputs(self, obs: dict[str, np.ndarray]) -> torch.Tensor:
         return torch.as_tensor(notice_inputs(self.inputs, obs), dtype=torch.float32)
@@ -109,7 +116,14 @@ class NoticeAgent(Agent):
 class BaseAgent(Agent):
     """Trains type C/D output bases under a frozen notice; other robots keep their fixed bases."""
 
-    def __init__(self, notice: Notice, inputs: list[InputBase], outputs: list[OutputBase], n_obs: int) -> None:
+    def __init__(
+        self,
+        notice: Notice,
+        inputs: list[InputBase],
+        outputs: list[OutputBase],
+        n_obs: int,
+        critic_hidden: tuple[int, ...] = (64, 64),
+    ) -> None:
         super().__init__()
         check_bases(notice, inputs, outputs)
         self.notice = notice.requires_grad_(False)
@@ -118,7 +132,7 @@ class BaseAgent(Agent):
         self.trained = nn.ModuleList([b for b in outputs if isinstance(b, RLOutputBase)])
         if not len(self.trained):
             raise ValueError("no output base of type C or D to train")
-        self.critic = Critic(n_obs)
+        self.critic = Critic(n_obs, critic_hidden)
 
     @torch.no_grad()
     def instructions(self, obs: dict[str, np.ndarray]) -> list[np.ndarray]:
@@ -167,12 +181,19 @@ class BaseAgent(Agent):
 class BaselineAgent(Agent):
     """The paper's R_j: an MLP from the whole observation to joint velocities, no bases."""
 
-    def __init__(self, n_obs: int, n_actions: int, hidden: tuple[int, ...] = (64, 64), log_std: float = -0.5) -> None:
+    def __init__(
+        self,
+        n_obs: int,
+        n_actions: int,
+        hidden: tuple[int, ...] = (64, 64),
+        log_std: float = -0.5,
+        critic_hidden: tuple[int, ...] = (64, 64),
+    ) -> None:
         super().__init__()
         self.norm = RunningNorm(n_obs)
         self.net = mlp(n_obs, hidden, n_actions, out_gain=0.01)
         self.log_std = nn.Parameter(torch.full((n_actions,), log_std))
-        self.critic = Critic(n_obs)
+        self.critic = Critic(n_obs, critic_hidden)
 
     def actor_inputs(self, obs: dict[str, np.ndarray]) -> torch.Tensor:
         return torch.as_tensor(flat_obs(obs), dtype=torch.float32)

@@ -1,12 +1,36 @@
-"""Small building blocks: MLPs with the orthogonal initialization PPO relies on."""
+"""Small building blocks: MLPs with the orthogonal initialization PPO relies on, and their sizes."""
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import torch
 from torch import nn
 from torch.nn import functional as F
+
+
+@dataclass
+class NetworkConfig:
+    """Network sizes and the trained Gaussian's initial spread (the ``[network]`` table of a train config)."""
+
+    hidden: tuple[int, ...] = (64, 64)
+    """Hidden layer widths of the trained policy network: the notice, or the baseline's actor. C/D bases keep the
+    paper's one layer of 64 units."""
+    critic_hidden: tuple[int, ...] = (64, 64)
+    """Hidden layer widths of the critic (used in training only)."""
+    log_std: float = -0.5
+    """Initial log standard deviation of the trained Gaussian: on the notice's instructions, or on the baseline's
+    or the C/D bases' joint actions."""
+
+    def __post_init__(self) -> None:
+        self.hidden, self.critic_hidden = tuple(self.hidden), tuple(self.critic_hidden)
+        for name in ("hidden", "critic_hidden"):
+            widths = getattr(self, name)
+            if not all(isinstance(w, int) and 1 <= w <= 4096 for w in widths):
+                raise ValueError(f"NetworkConfig.{name} must be layer widths in 1 .. 4096, got {list(widths)}")
+        if not -5.0 <= self.log_std <= 2.0:
+            raise ValueError(f"NetworkConfig.log_std must be in [-5, 2], got {self.log_std}")
 
 
 def layer(n_in: int, n_out: int, gain: float = math.sqrt(2)) -> nn.Linear:
