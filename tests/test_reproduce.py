@@ -143,7 +143,7 @@ def test_unknown_target_is_a_value_error_naming_it():
         ('kind = "versus"', 'kind = "versus"\ncolour = "red"', r"unknown field\(s\) \['colour'\]"),
         ('robot = "arm3"', 'robot = "arm3"\njoints = 3', r"unknown field\(s\) \['joints'\]"),
         ("num_envs = 8", "num_envs = 8\nepochs = 2", r"unknown field\(s\) \['epochs'\]"),
-        ("update_epochs = 1", "update_epoch = 1", r"unknown field\(s\) \['update_epoch'\] at the \[ppo\]"),
+        ("update_epochs = 1", "update_epoch = 1", r"unknown field\(s\) \['update_epoch'\] in \[ppo\]"),
         ("update_epochs = 1", "update_epochs = 0", r"\[ppo\]: PPOConfig.update_epochs must be at least 1"),
         ("num_envs = 8", "num_envs = 8\nnetwork = { hidden = [0] }", "NetworkConfig.hidden must be layer widths"),
         ("num_envs = 8", "num_envs = 8\nbases = { types = ['B'] }", "bases.types: the rows give"),

@@ -378,7 +378,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return args.func(args, console)
     except ValueError as e:
-        console.print(f"[red]error:[/red] {e}")
+        from rich.markup import escape
+
+        console.print(f"[red]error:[/red] {escape(str(e))}")  # messages name [sections] and hold [lists]
         return 2
 
 

@@ -127,13 +127,13 @@ def from_table(cls: type[T], data: Any, where: str, section: str = "") -> T:
     Missing fields take their defaults. ``where`` (a file name, or "command line") and the
     dotted field name start every error message.
     """
-    label = f"[{section}]" if section else "top level"
     if not isinstance(data, dict):
         raise ValueError(f"{where}: {section or 'config'}: expected a table, got {data!r}")
     names = [f.name for f in _fields(cls)]
     unknown = sorted(set(data) - set(names))
     if unknown:
-        raise ValueError(f"{where}: unknown field(s) {unknown} at the {label}; known fields are {names}")
+        place = f"[{section}]" if section else "the top level"
+        raise ValueError(f"{where}: unknown field(s) {unknown} in {place}; known fields are {names}")
     values = {}
     for name, value in data.items():
         tp, path = _hints(cls)[name], f"{section}.{name}" if section else name
@@ -141,7 +141,7 @@ def from_table(cls: type[T], data: Any, where: str, section: str = "") -> T:
     try:
         return cls(**values)
     except ValueError as e:  # the dataclass's own range and consistency checks
-        raise ValueError(f"{where}: {label}: {e}") from None
+        raise ValueError(f"{where}: [{section}]: {e}" if section else f"{where}: {e}") from None
 
 
 def read_toml(path: str | Path, what: str = "config") -> dict[str, Any]:
@@ -185,7 +185,7 @@ def to_toml(config: Any, header: str = "") -> str:
 
     Fields that are None are left out (absent means None when read back).
     """
-    lines = [f"# {line}" if line else "#" for line in header.splitlines()]
+    lines = [f"# {line}" if line else "#" for line in header.splitlines()] + [""] * bool(header)
     _table_lines(config, "", lines)
     return "\n".join(lines).strip("\n") + "\n"
 

@@ -218,8 +218,10 @@ def tune(
     saved_path = run_dir / SPEC_FILE
     if saved_path.is_file():
         saved = from_table(StudySpec, read_toml(saved_path), str(saved_path))
-        if json.loads(json.dumps(_spec_dict(saved))) != json.loads(json.dumps(_spec_dict(spec))):
-            raise ValueError(f"{run_dir} holds a study with another config; rerun with the same arguments")
+        if _identity(saved) != _identity(spec):
+            raise ValueError(
+                f"{run_dir} holds a study with another config; rerun with the same arguments (only --trials may change)"
+            )
     elif run_dir.exists() and any(run_dir.iterdir()):
         raise ValueError(f"{run_dir} is not empty and holds no study ({SPEC_FILE}): pick another folder")
     if ray_address:
@@ -242,8 +244,14 @@ def tune(
     return write_tuned_config(spec, run_dir, url)
 
 
-def _spec_dict(spec: StudySpec) -> dict[str, Any]:
-    return {"tune": vars(spec.tune), "train": spec.train.to_dict()}
+def _identity(spec: StudySpec) -> dict[str, Any]:
+    """What makes two studies the same: everything but the trial count (a study can be extended)."""
+    search = {k: v for k, v in vars(spec.tune).items() if k != "trials"}
+    return json.loads(json.dumps({"tune": search, "train": spec.train.to_dict()}))
+
+
+def _short(params: dict[str, Any]) -> str:
+    return " ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in params.items())
 
 
 def write_tuned_config(spec: StudySpec, run_dir: Path, url: str) -> TuneResult:
@@ -262,7 +270,8 @@ def write_tuned_config(spec: StudySpec, run_dir: Path, url: str) -> TuneResult:
         f"unn tune: the best of {finished} finished trials ({pruned} pruned) in {run_dir}: trial {best.number},\n"
         f"mean successes {best.value:g} on presets 0 .. {t.eval_presets - 1} over seeds {list(t.seeds)} after "
         f"{t.trial_steps} env steps.\n"
-        f"Searched: {', '.join(p.name for p in SEARCH_SPACE)}. Train with: unn train --config FILE"
+        f"Searched: {', '.join(p.name for p in SEARCH_SPACE)}.\n"
+        "Train with: unn train --config FILE\n"
     )
     path = atomic_write(run_dir / TUNED_FILE, to_toml(tuned, header))
     return TuneResult(run_dir, dict(best.params), float(best.value), best.number, finished, pruned, path)
@@ -304,13 +313,14 @@ def run_worker(run_dir: str, url: str, log: Callable[[str], None] = print) -> in
                 value = run_trial(trial, spec, root / "trials" / folder, study)
             except optuna.TrialPruned as pruned:
                 study.tell(trial, state=optuna.trial.TrialState.PRUNED)
-                log(f"trial {trial.number}: pruned ({pruned}) {trial.params}")
+                log(f"trial {trial.number}: pruned ({pruned}): {_short(trial.params)}")
             except Exception:
                 study.tell(trial, state=optuna.trial.TrialState.FAIL)
                 raise
             else:
                 study.tell(trial, value)
-                log(f"trial {trial.number}: {value:g} successes in {time.perf_counter() - start:.0f} s {trial.params}")
+                seconds = time.perf_counter() - start
+                log(f"trial {trial.number}: {value:g} successes ({seconds:.0f} s): {_short(trial.params)}")
             ran += 1
 
 

@@ -1,0 +1,232 @@
+"""Train configs as TOML files and command-line options: round trips, overrides, help text, and bad files."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from unn.algorithm.ppo import PPOConfig
+from unn.bases.files import BasesConfig
+from unn.cli import main
+from unn.config import field_docs, from_table, to_toml
+from unn.experiments.artifacts import load_policy
+from unn.experiments.reproduce import Planner, load_target, plan_target
+from unn.experiments.train import EnvConfig, TrainConfig, read_run_config
+from unn.policy.networks import NetworkConfig
+
+
+def run_cli(argv: list) -> tuple[int, str]:
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        code = main([str(a) for a in argv])
+    return code, out.getvalue()
+
+
+def printed_config(argv: list) -> dict:
+    code, out = run_cli(["train", *argv, "--print-config"])
+    assert code == 0, out
+    return tomllib.loads(out)
+
+
+def test_field_docstrings_are_read_from_the_source():
+    docs = field_docs(PPOConfig)
+    assert docs["gamma"] == "Discount factor."
+    assert docs["num_minibatches"].startswith("Minibatches per epoch: the minibatch size is num_envs * num_steps")
+    assert field_docs(NetworkConfig)["critic_hidden"] == "Hidden layer widths of the critic (used in training only)."
+
+
+def test_a_config_survives_toml_and_back():
+    config = TrainConfig(
+        agent="bases",
+        notice_path="some/notice.pt",
+        total_steps=123_456,
+        env=EnvConfig("double-catcher", ("arm3", "arm4"), 7),
+        bases=BasesConfig(types=("A", "C"), init_steps=17),
+        network=NetworkConfig(hidden=(128, 32, 8), log_std=-1.25),
+        ppo=PPOConfig(learning_rate=1e-5, gamma=0.999, anneal_lr=False, ent_coef=3.3e-7),
+    )
+    text = config.to_toml()
+    again = TrainConfig.from_dict(tomllib.loads(text))
+    assert again == config
+    assert to_toml(again) == to_toml(config)
+    assert "learning_rate = 1e-05" in text and 'robots = ["arm3", "arm4"]' in text
+    assert "# Discount factor.\ngamma = 0.999" in text  # the docstrings travel as comments
+    # None is absent in TOML: the default config has no notice_path line and reads back as None.
+    assert "notice_path" not in TrainConfig().to_toml()
+    assert TrainConfig.from_dict(tomllib.loads(TrainConfig().to_toml())) == TrainConfig()
+
+
+def test_command_line_options_override_the_file_field_by_field(tmp_path):
+    path = tmp_path / "mine.toml"
+    path.write_text("total_steps = 2e5\n[ppo]\ngamma = 0.9\nclip_coef = 0.3\n[network]\nhidden = [32]\n")
+    config = printed_config(["--config", path, "--ppo.gamma", "0.8", "--no-ppo.anneal-lr", "--robot", "arm5"])
+    assert config["total_steps"] == 200_000  # 2e5 is accepted for an integer
+    assert config["ppo"]["gamma"] == 0.8 and config["ppo"]["clip_coef"] == 0.3 and config["ppo"]["anneal_lr"] is False
+    assert config["network"]["hidden"] == [32] and config["env"]["robots"] == ["arm5"]
+    assert config["ppo"]["learning_rate"] == 3e-4  # untouched fields keep their defaults
+    # The printed file is itself a config file that resolves to the same config.
+    again = tmp_path / "again.toml"
+    again.write_text(run_cli(["train", "--config", path, "--no-ppo.anneal-lr", "--robot", "arm5", "--print-config"])[1])
+    assert printed_config(["--config", again, "--ppo.gamma", "0.8"]) == config
+
+
+def test_double_catcher_defaults_to_two_arm3(tmp_path):
+    config = printed_config(["--task", "double-catcher"])
+    assert config["env"]["robots"] == ["arm3", "arm3"] and config["bases"]["types"] == ["A", "A"]
+
+
+def test_help_is_generated_from_the_docstrings():
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out), pytest.raises(SystemExit):
+        main(["train", "--help"])
+    text = " ".join(out.getvalue().split())
+    assert "--ppo.gae-lambda FLOAT GAE's lambda: the bias-variance trade-off of the advantage estimates." in text
+    assert "--network.log-std FLOAT Initial log standard deviation" in text
+    assert "--env.num-envs INT, --num-envs INT Episodes simulated together" in text
+    assert "--ppo.anneal-lr, --no-ppo.anneal-lr" in text
+
+
+BAD_FILES = [
+    ("colour = 'red'\n", "unknown field(s) ['colour'] in the top level"),
+    ("[ppo]\nlearning_rat = 0.1\n", "unknown field(s) ['learning_rat'] in [ppo]"),
+    ("[optimizer]\nlr = 0.1\n", "unknown field(s) ['optimizer'] in the top level"),
+    ("ppo = 3\n", "ppo: expected a table, got 3"),
+    ("total_steps = 'many'\n", "total_steps: expected an integer, got 'many'"),
+    ("total_steps = 1.5\n", "total_steps: expected an integer, got 1.5"),
+    ("seed = true\n", "seed: expected an integer, got True"),
+    ("[ppo]\nanneal_lr = 1\n", "ppo.anneal_lr: expected true or false, got 1"),
+    ("[ppo]\nlearning_rate = nan\n", "ppo.learning_rate: expected a finite number, got nan"),
+    ("[ppo]\nent_coef = inf\n", "ppo.ent_coef: expected a finite number, got inf"),
+    ("[ppo]\ngamma = 2.0\n", "[ppo]: PPOConfig.gamma must be in [0, 1], got 2.0"),
+    ("[ppo]\nvf_coef = -1\n", "[ppo]: PPOConfig.vf_coef must be >= 0, got -1.0"),
+    ("[network]\nhidden = [64, 0]\n", "[network]: NetworkConfig.hidden must be layer widths in 1 .. 4096"),
+    ("[network]\nhidden = 64\n", "network.hidden: expected an array, got 64"),
+    ("[network]\nhidden = ['wide']\n", "network.hidden[0]: expected an integer, got 'wide'"),
+    ("[network]\nlog_std = 9\n", "[network]: NetworkConfig.log_std must be in [-5, 2], got 9.0"),
+    ("[bases]\nfit_steps = 0\n", "[bases]: BasesConfig.fit_steps must be in 1 .. 10,000,000, got 0"),
+    ("[bases]\ntypes = ['E']\n", "[bases]: unknown base type 'E'"),
+    ("[env]\ntask = 'ping-pong'\n", "env.task: must be one of ['catcher', 'double-catcher'], got 'ping-pong'"),
+    ("[env]\nrobots = ['arm3', 'arm4']\n", "the catcher takes 1 robot(s), got ['arm3', 'arm4']"),
+    ("[env]\nnum_envs = 0\n", "[env]: EnvConfig.num_envs must be at least 1, got 0"),
+    ("agent = 'bases'\n[bases]\ntypes = ['C']\n", "agent=bases needs notice_path"),
+    ("eval_every = 1000\neval_presets = 0\n", "eval_every needs eval_presets >= 1"),
+    ("[ppo\nnum_steps = 8\n", "not valid TOML"),
+    ("total_steps = \n", "not valid TOML"),
+]
+
+
+@pytest.mark.parametrize(("text", "message"), BAD_FILES)
+def test_a_bad_config_file_is_refused_naming_file_and_field_and_nothing_is_written(text, message, tmp_path, capsys):
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    run = tmp_path / "run"
+    assert main(["train", "--config", str(path), "--run-dir", str(run)]) == 2
+    out = " ".join(capsys.readouterr().out.split())  # rich wraps long lines
+    assert "error:" in out and str(path) in out and message in out, out
+    assert not run.exists()
+
+
+@pytest.mark.parametrize(
+    ("content", "message"),
+    [
+        (bytes(range(256)), "not a TOML file (not UTF-8 text)"),
+        (b"\x00\x01binary\x02" * 10, "not valid TOML"),
+        (b"\x89PNG\r\n\x1a\n" + bytes(40), "not a TOML file (not UTF-8 text)"),
+    ],
+)
+def test_a_binary_config_file_is_refused_naming_it(content, message, tmp_path, capsys):
+    path = tmp_path / "binary.toml"
+    path.write_bytes(content)
+    assert main(["train", "--config", str(path), "--run-dir", str(tmp_path / "run")]) == 2
+    out = " ".join(capsys.readouterr().out.split())
+    assert str(path) in out and message in out and "Traceback" not in out
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_missing_or_folder_config_file_is_refused(tmp_path, capsys):
+    assert main(["train", "--config", str(tmp_path / "none.toml")]) == 2
+    assert f"config file {tmp_path / 'none.toml'} does not exist" in " ".join(capsys.readouterr().out.split())
+    assert main(["train", "--config", str(tmp_path)]) == 2
+    assert "is not a file" in capsys.readouterr().out
+
+
+def test_a_bad_override_names_the_command_line(tmp_path, capsys):
+    path = tmp_path / "ok.toml"
+    path.write_text("[ppo]\ngamma = 0.9\n")
+    assert main(["train", "--config", str(path), "--ppo.clip-coef", "-1", "--run-dir", str(tmp_path / "r")]) == 2
+    out = " ".join(capsys.readouterr().out.split())
+    assert f"{path} with command-line options: [ppo]: PPOConfig.clip_coef must be positive, got -1.0" in out
+    assert not (tmp_path / "r").exists()
+
+
+def test_a_run_folder_of_the_older_flat_config_json_still_loads(tmp_path):
+    run = tmp_path / "old"
+    code, _ = run_cli(
+        ["train", "--steps", 512, "--num-envs", 8, "--rollout", 16, "--eval-presets", 4, "--run-dir", run]
+    )
+    assert code == 0
+    new = read_run_config(run)
+    # What the previous version wrote: task, robots and num_envs at the top, bases a list of types.
+    flat = {
+        "task": "catcher",
+        "robots": ["arm3"],
+        "agent": "notice",
+        "bases": ["A"],
+        "notice_path": None,
+        "total_steps": 512,
+        "num_envs": 8,
+        "seed": 0,
+        "eval_presets": 4,
+        "checkpoint_every": 10,
+        "ppo": {**json.loads(json.dumps(new.ppo.__dict__))},
+    }
+    (run / "config.toml").unlink()
+    (run / "config.json").write_text(json.dumps(flat))
+    assert read_run_config(run) == new
+    _, config = load_policy(run)
+    assert config == new
+    code, out = run_cli(["evaluate", run, "--presets", 4, "--json"])
+    at_training = json.loads((run / "eval.json").read_text())
+    # Another evaluation batch size rounds torch's matrix products differently in the last bits (README).
+    assert code == 0 and json.loads(out.splitlines()[-1]) == pytest.approx(
+        {k: v for k, v in at_training.items() if k not in ("train_seconds", "train_steps")}, rel=1e-6
+    )
+    (run / "config.json").write_text("{broken")
+    with pytest.raises(ValueError, match=r"config.json: not a readable config file \(broken JSON\)"):
+        read_run_config(run)
+
+
+def test_experiment_presets_take_the_train_config_sections(tmp_path: Path):
+    text = """
+target = "t"
+kind = "versus"
+task = "catcher"
+bases = "B"
+[presets.quick]
+seeds = [0]
+total_steps = 256
+num_envs = 8
+eval_presets = 4
+ppo = { num_steps = 16, gamma = 0.95 }
+network = { hidden = [32], log_std = -1.0 }
+bases = { fit_steps = 10 }
+[[rows]]
+name = "3 joints"
+robot = "arm3"
+"""
+    (tmp_path / "t.toml").write_text(text)
+    planner = Planner()
+    plan = plan_target(planner, load_target(tmp_path / "t.toml"), "quick")
+    configs = {
+        c["agent"]: c for c in (planner.jobs[h].spec["config"] for h in planner.jobs if planner.jobs[h].kind == "train")
+    }
+    notice, baseline = (from_table(TrainConfig, configs[a], "job") for a in ("notice", "baseline"))
+    assert notice.network == baseline.network == NetworkConfig(hidden=(32,), log_std=-1.0)
+    assert notice.ppo == baseline.ppo == PPOConfig(num_steps=16, gamma=0.95)
+    assert notice.bases == BasesConfig(types=("B",), fit_steps=10)
+    assert plan.budget.network.hidden == (32,)
