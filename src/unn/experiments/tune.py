@@ -152,7 +152,7 @@ class StudySpec:
         presets = CATCHER_PRESETS if self.train.env.task == "catcher" else DOUBLE_CATCHER_PRESETS
         if self.tune.eval_presets > presets:
             raise ValueError(
-                f"TuneConfig.eval_presets {self.tune.eval_presets} > the {self.train.env.task}'s {presets}"
+                f"TuneConfig.eval_presets {self.tune.eval_presets} > the {self.train.env.task}'s {presets} presets"
             )
         self.trial_config(self.tune.seeds[0])  # a trial's config must be valid before any folder is made
 

@@ -1,0 +1,177 @@
+"""``unn tune`` on tiny budgets: a real Optuna study, killed mid-trial and resumed, pruning, parallel trials."""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import io
+import signal
+import subprocess
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+import optuna
+import pytest
+import torch
+from optuna.trial import TrialState
+
+from unn.algorithm.ppo import PPOConfig
+from unn.cli import main
+from unn.experiments.train import EnvConfig, TrainConfig
+from unn.experiments.tune import SEARCH_SPACE, StudySpec, TuneConfig, tune
+
+# 2 trials of 1024 steps (4 iterations of 8 envs x 32 steps), evaluated on 2 presets at 512 steps and at the end.
+TINY = ["--trials", 2, "--trial-steps", 1024, "--eval-presets", 2, "--eval-every", 512]
+TINY += ["--num-envs", 8, "--rollout", 32, "--checkpoint-every", 1]
+
+
+def run_cli(argv: list) -> tuple[int, str]:
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        code = main([str(a) for a in argv])
+    return code, " ".join(out.getvalue().split())
+
+
+def load_study(run: Path) -> optuna.Study:
+    return optuna.load_study(study_name=run.name, storage=f"sqlite:///{run / 'study.db'}")
+
+
+def csv_steps(run: Path) -> list[float]:
+    with (run / "metrics.csv").open() as f:
+        return [float(row["step"]) for row in csv.DictReader(f)]
+
+
+def test_a_study_killed_mid_trial_resumes_and_writes_a_train_config(tmp_path):
+    run = tmp_path / "study"
+    argv = ["tune", "--agent", "notice", *TINY, "--run-dir", run]
+    unn = Path(sys.executable).with_name("unn")
+    proc = subprocess.Popen([str(unn), *map(str, argv)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    checkpoint = run / "trials" / "1" / "seed0" / "checkpoint.pt"
+    deadline = time.monotonic() + 300
+    while not checkpoint.exists():  # trial 0 finished, trial 1 under way
+        assert proc.poll() is None, proc.stderr.read().decode()
+        assert time.monotonic() < deadline, "the study did not reach its second trial"
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=60)
+    proc.stderr.close()
+    study = load_study(run)
+    assert [t.state for t in study.trials] == [TrialState.COMPLETE, TrialState.RUNNING]
+    killed_params = study.trials[1].params
+    assert set(killed_params) == {p.name for p in SEARCH_SPACE}
+
+    # The same command again: the dead trial is failed and rerun with its parameters, from its checkpoint.
+    code, out = run_cli(argv)
+    assert code == 0, out
+    study = load_study(run)
+    assert [t.state for t in study.trials] == [TrialState.COMPLETE, TrialState.FAIL, TrialState.COMPLETE]
+    retry = study.trials[2]
+    assert retry.user_attrs == {"folder": "1", "resumes": 1} and retry.params == killed_params
+    assert sorted(retry.intermediate_values) == [512, 1024]
+    assert sorted(p.name for p in (run / "trials").iterdir() if p.is_dir()) == ["0", "1"]
+    # The resumed run has every step once, as an uninterrupted one.
+    for folder in ("0", "1"):
+        assert csv_steps(run / "trials" / folder / "seed0") == [256.0 * k for k in range(1, 5)]
+    assert "2 trials finished, 0 pruned" in out
+
+    # tuned.toml: the best trial's parameters in the schema of `unn train --config`.
+    tuned = run / "tuned.toml"
+    assert f"tuned config: {tuned}" in out
+    best = study.best_trial
+    code, printed = run_cli(["train", "--config", tuned, "--print-config"])
+    assert code == 0
+    config = tomllib.loads(tuned.read_text())
+    width = best.params["network.width"]
+    assert config["network"]["hidden"] == config["network"]["critic_hidden"] == [width, width]
+    assert config["network"]["log_std"] == best.params["network.log_std"]
+    for name in ("learning_rate", "update_epochs", "num_minibatches", "clip_coef", "ent_coef", "gae_lambda", "gamma"):
+        assert config["ppo"][name] == best.params[f"ppo.{name}"]
+    assert config["ppo"]["num_steps"] == 32 and config["env"]["num_envs"] == 8  # the options the study was given
+    assert config["total_steps"] == 3_000_000 and config["eval_every"] == 0  # the train budget, not a trial's
+    code, out = run_cli(["train", "--config", tuned, "--steps", 512, "--eval-presets", 0, "--run-dir", tmp_path / "t"])
+    assert code == 0 and "trained 512 steps" in out
+    state = torch.load(tmp_path / "t" / "notice.pt", weights_only=True)["state"]
+    assert state["net.0.weight"].shape[0] == width
+
+    # A third run has nothing left to do; another trial budget in the same folder is refused.
+    assert run_cli(argv)[0] == 0 and len(load_study(run).trials) == 3
+    code, out = run_cli([a if a != 1024 else 2048 for a in argv])
+    assert code == 2 and "holds a study with another config" in out and len(load_study(run).trials) == 3
+
+
+def test_notice_and_baseline_search_the_same_space_and_trials_run_in_parallel(tmp_path):
+    notice, baseline = tmp_path / "notice", tmp_path / "baseline"
+    assert run_cli(["tune", "--agent", "notice", *TINY[:1], 1, *TINY[2:], "--run-dir", notice])[0] == 0
+    code, out = run_cli(["tune", "--agent", "baseline", *TINY[:1], 2, *TINY[2:], "--jobs", 2, "--run-dir", baseline])
+    assert code == 0, out
+    trials = load_study(notice).trials + load_study(baseline).trials
+    assert [t.state for t in trials] == [TrialState.COMPLETE] * 3
+    assert all(t.distributions == trials[0].distributions for t in trials)
+    assert set(trials[0].distributions) == {p.name for p in SEARCH_SPACE}
+    spec = tomllib.loads((baseline / "tune.toml").read_text())
+    assert spec["train"]["agent"] == "baseline" and spec["tune"]["trial_steps"] == 1024
+    assert tomllib.loads((baseline / "tuned.toml").read_text())["agent"] == "baseline"
+
+
+def test_a_trial_worse_than_the_median_is_pruned_at_its_first_evaluation(tmp_path):
+    # Two earlier trials that held both presets at 2048 steps: a fresh tiny notice holds none, so
+    # the MedianPruner stops it at its first evaluation, through train()'s callback.
+    run, url = tmp_path / "study", f"sqlite:///{tmp_path / 'elsewhere.db'}"
+    study = optuna.create_study(storage=url, study_name=run.name, direction="maximize")
+    for _ in range(2):
+        study.add_trial(optuna.trial.create_trial(value=2.0, intermediate_values={2048: 2.0, 4096: 2.0}))
+    spec = StudySpec(
+        TuneConfig(
+            trials=3, trial_steps=4096, eval_presets=2, eval_every=2048, prune_after_trials=1, prune_warmup_steps=0
+        ),
+        TrainConfig(env=EnvConfig(num_envs=8), ppo=PPOConfig(num_steps=32)),
+    )
+    lines: list[str] = []
+    result = tune(spec, run, storage=url, log=lines.append)
+    trial = optuna.load_study(study_name=run.name, storage=url).trials[2]
+    assert trial.state == TrialState.PRUNED and trial.intermediate_values == {2048: 0.0}
+    assert lines == [f"trial 2: pruned (0 successes at step 2048): {lines[0].split(': ', 2)[2]}"]
+    seed_run = run / "trials" / "2" / "seed0"
+    assert csv_steps(seed_run)[-1] == 2048 and not (seed_run / "train.json").exists()  # stopped there
+    assert (result.finished, result.pruned, result.best_value) == (2, 1, 2.0)
+    assert not (run / "study.db").exists()  # the study lives in the storage given
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--agent", "bases", "--bases", "C", "--notice", "n.pt"], "unn tune tunes agent notice or baseline"),
+        (["--eval-presets", 5000], "TuneConfig.eval_presets 5000 > the catcher's 2000 presets"),
+        (["--task", "double-catcher", "--eval-presets", 1600], "the double-catcher's 1500 presets"),
+        (["--seeds", 0, 0], "TuneConfig.seeds must be distinct integers >= 0, got [0, 0]"),
+        (["--trials", 0], "TuneConfig.trials must be at least 1, got 0"),
+        (["--ppo.gamma", 3], "[ppo]: PPOConfig.gamma must be in [0, 1], got 3.0"),
+        (["--network.hidden", 0], "NetworkConfig.hidden must be layer widths"),
+        (["--config", "missing.toml"], "config file missing.toml does not exist"),
+    ],
+)
+def test_bad_tune_arguments_are_refused_and_nothing_is_written(argv, message, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    assert main(["tune", *map(str, argv)]) == 2
+    out = " ".join(capsys.readouterr().out.split())
+    assert "error:" in out and message in out, out
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_tune_sets_the_trial_budget_itself(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["tune", "--steps", "100"])
+    assert exit_info.value.code == 2 and "unrecognized arguments: --steps" in capsys.readouterr().err
+
+
+def test_a_study_folder_that_is_a_file_or_holds_something_else_is_refused(tmp_path, capsys):
+    (tmp_path / "file").write_text("x")
+    assert main(["tune", "--run-dir", str(tmp_path / "file")]) == 2
+    assert "is a file" in capsys.readouterr().out
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "notes.txt").write_text("mine")
+    assert main(["tune", "--run-dir", str(tmp_path / "other")]) == 2
+    assert "holds no study" in " ".join(capsys.readouterr().out.split())
+    assert sorted(p.name for p in (tmp_path / "other").iterdir()) == ["notes.txt"]
