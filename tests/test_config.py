@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import re
 import tomllib
 from pathlib import Path
 
@@ -230,3 +231,48 @@ robot = "arm3"
     assert notice.ppo == baseline.ppo == PPOConfig(num_steps=16, gamma=0.95)
     assert notice.bases == BasesConfig(types=("B",), fit_steps=10)
     assert plan.budget.network.hidden == (32,)
+
+
+def _train_jobs(planner: Planner) -> dict[str, TrainConfig]:
+    specs = [job.spec["config"] for job in planner.jobs.values() if job.kind == "train"]
+    return {spec["agent"]: from_table(TrainConfig, spec, "job") for spec in specs}
+
+
+def test_experiment_presets_can_take_each_roles_hyperparameters_from_a_train_config_file(tmp_path: Path):
+    tuned = tmp_path / "tuned"
+    tuned.mkdir()
+    notice = run_cli(["train", "--num-envs", 8, "--ppo.gamma", 0.97, "--network.hidden", 32, "--print-config"])[1]
+    (tuned / "notice.toml").write_text(notice)
+    baseline = run_cli(["train", "--agent", "baseline", "--num-envs", 8, "--ppo.update-epochs", 7, "--print-config"])
+    (tuned / "baseline.toml").write_text(baseline[1])
+    text = """
+target = "t"
+kind = "versus"
+task = "catcher"
+bases = "A"
+[presets.quick]
+seeds = [0]
+total_steps = 256
+num_envs = 8
+eval_presets = 4
+ppo = { num_steps = 16 }
+hyperparameters = { notice = "tuned/notice.toml", baseline = "tuned/baseline.toml" }
+[[rows]]
+name = "3 joints"
+robot = "arm3"
+"""
+    (tmp_path / "t.toml").write_text(text)
+    plan_target(planner := Planner(), load_target(tmp_path / "t.toml"), "quick")
+    jobs = _train_jobs(planner)
+    assert jobs["notice"].ppo == PPOConfig(gamma=0.97) and jobs["notice"].network.hidden == (32,)
+    assert jobs["baseline"].ppo == PPOConfig(update_epochs=7) and jobs["baseline"].network == NetworkConfig()
+    assert jobs["notice"].total_steps == jobs["baseline"].total_steps == 256  # the target's budget, not the file's
+    for old, new, message in [
+        ("baseline.toml", "notice.toml", "is a config of agent 'notice'"),
+        ("num_envs = 8", "num_envs = 16", "was made for env.num_envs = 8, the preset runs 16"),
+        ('"tuned/notice.toml"', '"tuned/none.toml"', "hyperparameters.notice file"),
+        ("notice = ", "bases = ", "unknown field(s) ['bases']"),
+    ]:
+        (tmp_path / "bad.toml").write_text(text.replace(old, new, 1))
+        with pytest.raises(ValueError, match="presets.quick.*" + re.escape(message)):
+            load_target(tmp_path / "bad.toml")

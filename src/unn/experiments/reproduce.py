@@ -51,6 +51,10 @@ file and the field)::
     ppo = { num_steps = 64 }     # the [ppo], [network] and [bases] tables of a train config
     network = { hidden = [64, 64] }  #   (unn train --config; see unn train --help), checked alike;
     bases = { fit_steps = 4000 }     #   bases.types comes from the rows
+    hyperparameters = { notice = "tuned/notice.toml", baseline = "tuned/baseline.toml" }
+                                 # optional, per role: a train config file (unn tune's tuned.toml,
+                                 #   path relative to this file) whose [ppo], [network] and [bases]
+                                 #   that role's runs use instead (C/D bases runs: the preset's)
 
     [[rows]]                     # versus: name, robot
     name = "3 joints"            # transfer: name, source, target, bases (source notice with A bases)
@@ -88,7 +92,7 @@ import time
 import warnings
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from datetime import UTC, datetime
 from multiprocessing import get_context
 from pathlib import Path
@@ -143,6 +147,17 @@ class Budget:
     """Network sizes: the ``[network]`` table of a train config."""
     bases: BasesConfig = field(default_factory=BasesConfig)
     """Bases' fitting budgets: the ``[bases]`` table of a train config, without ``types`` (the rows give them)."""
+    hyperparameters: dict[str, str] = field(default_factory=dict)
+    """Per role (``notice``, ``baseline``), a train config file (such as ``unn tune``'s tuned.toml), relative
+    to the experiment file, whose [ppo], [network] and [bases] tables that role's runs use instead of the
+    preset's; the target gives everything else (budget, seeds, robots)."""
+    tuned: dict[str, TrainConfig] = field(default_factory=dict, compare=False, repr=False)
+    """Those files, read and checked."""
+
+    def sections(self, role: str) -> dict[str, Any]:
+        """The [ppo], [network] and [bases] of a role's training runs."""
+        source = self.tuned.get(role, self)
+        return {name: getattr(source, name) for name in SECTIONS}
 
 
 @dataclass(frozen=True)
@@ -267,7 +282,10 @@ def parse_target(data: dict[str, Any], path: Path) -> Target:
         raise ValueError(f"{where}: unknown kind {kind!r}; kinds are {list(KINDS)}")
     if task not in TASK_IDS:
         raise ValueError(f"{where}: unknown task {task!r}; tasks are {sorted(TASK_IDS)}")
-    presets = {key: _parse_budget(value, f"{where} [presets.{key}]", kind) for key, value in data["presets"].items()}
+    presets = {
+        key: _parse_budget(value, f"{where} [presets.{key}]", kind, path.parent)
+        for key, value in data["presets"].items()
+    }
     if not presets:
         raise ValueError(f"{where}: [presets] defines no preset")
     n_robots = 1 if task == "catcher" else 2
@@ -316,9 +334,10 @@ SECTIONS = {"ppo": PPOConfig, "network": NetworkConfig, "bases": BasesConfig}
 """The train-config tables a preset may hold (``[presets.full.ppo]`` ...), in the schema of ``unn train --config``."""
 
 
-def _parse_budget(data: Any, where: str, kind: str) -> Budget:
+def _parse_budget(data: Any, where: str, kind: str, folder: Path) -> Budget:
     types = {"seeds": list, "total_steps": int, "eval_presets": int, "bases_steps": int, "num_envs": int}
-    _check_fields(data, {**types, "estimated_runtime": str, **dict.fromkeys(SECTIONS, dict)}, where)
+    types |= {"estimated_runtime": str, "hyperparameters": dict, **dict.fromkeys(SECTIONS, dict)}
+    _check_fields(data, types, where)
     for key in ("seeds", "total_steps") + (("eval_presets",) if kind != "curves" else ()):
         if key not in data:
             raise ValueError(f"{where}: missing field {key!r}")
@@ -336,7 +355,25 @@ def _parse_budget(data: Any, where: str, kind: str) -> Budget:
         raise ValueError(f"{where}: bases.types: the rows give each policy's base types")
     # The sections of a train config, read and checked by the same code as `unn train --config`.
     sections = {name: from_table(cls, data.get(name, {}), where, name) for name, cls in SECTIONS.items()}
-    return Budget(**{**data, "seeds": seeds, **sections})
+    tuned = _tuned_configs(data.get("hyperparameters", {}), data.get("num_envs", 64), where, folder)
+    return Budget(**{**data, "seeds": seeds, **sections, "tuned": tuned})
+
+
+def _tuned_configs(files: dict[str, Any], num_envs: int, where: str, folder: Path) -> dict[str, TrainConfig]:
+    _check_fields(files, {"notice": str, "baseline": str}, f"{where} hyperparameters")
+    tuned = {}
+    for role, name in files.items():
+        path = folder / name
+        config = TrainConfig.from_dict(read_toml(path, f"{where} hyperparameters.{role}"), str(path))
+        if config.agent != role:
+            raise ValueError(f"{where} hyperparameters.{role}: {path} is a config of agent {config.agent!r}")
+        if config.env.num_envs != num_envs:  # the minibatch size, tuned, is a share of num_envs * num_steps
+            raise ValueError(
+                f"{where} hyperparameters.{role}: {path} was made for env.num_envs = {config.env.num_envs}, "
+                f"the preset runs {num_envs}"
+            )
+        tuned[role] = config
+    return tuned
 
 
 def _robots(value: Any, where: str, n: int, allow_empty: bool = False) -> tuple[str, ...]:
@@ -475,14 +512,13 @@ class Planner:
         seed = seed + spec.seed_offset
 
         def config(agent: str, robots: tuple[str, ...], types: tuple[str, ...], **kwargs: Any) -> TrainConfig:
+            sections = budget.sections(agent)
             return TrainConfig(
                 agent=agent,
                 seed=seed,
                 eval_presets=0,
                 env=EnvConfig(target.task, robots, budget.num_envs),
-                bases=replace(budget.bases, types=types),
-                network=budget.network,
-                ppo=budget.ppo,
+                **{**sections, "bases": replace(sections["bases"], types=types)},
                 **kwargs,
             )
 
@@ -954,7 +990,8 @@ def with_dependencies(hashes: Iterable[str], jobs: dict[str, Job]) -> set[str]:
 
 
 def _budget_dict(budget: Budget) -> dict[str, Any]:
-    return json.loads(json.dumps(asdict(budget)))  # tuples as lists, sections as tables
+    data = {f.name: getattr(budget, f.name) for f in fields(budget) if f.name != "tuned"}  # files by name
+    return json.loads(json.dumps(data, default=asdict))  # tuples as lists, sections as tables
 
 
 def git_commit(cwd: Path = REPO_ROOT) -> str:
