@@ -150,6 +150,7 @@ def test_a_trial_worse_than_the_median_is_pruned_at_its_first_evaluation(tmp_pat
         (["--ppo.gamma", 3], "[ppo]: PPOConfig.gamma must be in [0, 1], got 3.0"),
         (["--network.hidden", 0], "NetworkConfig.hidden must be layer widths"),
         (["--config", "missing.toml"], "config file missing.toml does not exist"),
+        (["--storage", "nosuchdb://x"], "cannot open the study storage nosuchdb://x"),
     ],
 )
 def test_bad_tune_arguments_are_refused_and_nothing_is_written(argv, message, tmp_path, monkeypatch, capsys):

@@ -116,7 +116,11 @@ def cmd_tune(args: argparse.Namespace, console: Console) -> int:
         f"tuning {spec.train.agent} on {env.task} {list(env.robots)}: {spec.tune.trials} trials of "
         f"{spec.tune.trial_steps} steps x {len(spec.tune.seeds)} seed(s) -> {run_dir}"
     )
-    result = tune(spec, run_dir, args.jobs, args.ray, args.storage, log=lambda m: console.print(m, markup=False))
+    try:
+        result = tune(spec, run_dir, args.jobs, args.ray, args.storage, log=lambda m: console.print(m, markup=False))
+    except KeyboardInterrupt:
+        console.print(f"interrupted; rerun the same command to continue the study in {run_dir}", markup=False)
+        return 130
     table = Table(title=f"best trial {result.best_trial}: {result.best_value:g} mean successes")
     table.add_column("parameter")
     table.add_column("value", justify="right")

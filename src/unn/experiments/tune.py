@@ -189,15 +189,19 @@ def storage_url(run_dir: Path, storage: str | None) -> str:
 
 
 def open_study(url: str, name: str, config: TuneConfig) -> Any:
+    """The study ``name`` in the storage at ``url``, created if new; a storage that cannot be opened is a ValueError."""
     optuna = _optuna()
     engine = {"connect_args": {"timeout": 120}} if url.startswith("sqlite") else None  # processes share the file
-    storage = optuna.storages.RDBStorage(url, engine_kwargs=engine)
     pruner = optuna.pruners.MedianPruner(
         n_startup_trials=config.prune_after_trials, n_warmup_steps=config.prune_warmup_steps
     )
-    return optuna.create_study(
-        storage=storage, study_name=name, direction="maximize", pruner=pruner, load_if_exists=True
-    )
+    try:
+        storage = optuna.storages.RDBStorage(url, engine_kwargs=engine)
+        return optuna.create_study(
+            storage=storage, study_name=name, direction="maximize", pruner=pruner, load_if_exists=True
+        )
+    except Exception as e:  # SQLAlchemy's many kinds: a bad URL, a missing driver, a server not reachable
+        raise ValueError(f"cannot open the study storage {url}: {type(e).__name__}: {e}") from None
 
 
 def tune(
@@ -224,12 +228,14 @@ def tune(
             )
     elif run_dir.exists() and any(run_dir.iterdir()):
         raise ValueError(f"{run_dir} is not empty and holds no study ({SPEC_FILE}): pick another folder")
+    url, name = storage_url(run_dir, storage), run_dir.resolve().name
+    if storage:
+        open_study(url, name, spec.tune)  # a storage given must open before anything is written
     if ray_address:
         ray = connect_ray(ray_address, jobs)
     run_dir.mkdir(parents=True, exist_ok=True)
     atomic_write(saved_path, to_toml(spec, "unn tune study: the search and the train config its trials start from"))
-    url = storage_url(run_dir, storage)
-    open_study(url, run_dir.resolve().name, spec.tune)  # created once, before workers race to it
+    open_study(url, name, spec.tune)  # created once, before workers race to it
 
     worker_args = (str(run_dir.resolve()), url)
     if ray_address:
