@@ -125,7 +125,7 @@ class TuneConfig:
     prune_warmup_steps: int = 500_000
     """MedianPruner: env steps of a trial's first seed before it can be pruned."""
     sampler_seed: int = 0
-    """Seed of the sampler (each trial draws from ``sampler_seed + its number``)."""
+    """Seed of the sampler (trial k draws its parameters with seed sampler_seed + k)."""
 
     def __post_init__(self) -> None:
         self.seeds = tuple(self.seeds)
