@@ -8,7 +8,6 @@ or simulation, so each takes milliseconds; a few also run as real subprocesses.
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import shutil
@@ -97,21 +96,26 @@ def inputs(tmp_path_factory) -> Path:
     # A small finished run, and damaged copies of it.
     run = root / "run"
     assert main(["train", *RESUMABLE, "--run-dir", str(run)]) == 0
+    config_text = (run / "config.toml").read_text()
+    assert "\ntotal_steps = 256\n" in config_text
     for name, damage in {
-        "run_broken_config": lambda r: (r / "config.json").write_text("{not json"),
-        "run_binary_config": lambda r: (r / "config.json").write_bytes(b"\xff\xfe\x00" * 50),
-        "run_list_config": lambda r: (r / "config.json").write_text("[1, 2]"),
-        "run_unknown_field": lambda r: (r / "config.json").write_text(
-            json.dumps({**json.loads((run / "config.json").read_text()), "colour": "red"})
+        "run_broken_config": lambda r: (r / "config.toml").write_text("[ppo\n"),
+        "run_binary_config": lambda r: (r / "config.toml").write_bytes(b"\xff\xfe\x00" * 50),
+        "run_wrong_type": lambda r: (r / "config.toml").write_text(
+            config_text.replace("\ntotal_steps = 256\n", '\ntotal_steps = "many"\n')
         ),
-        "run_other_config": lambda r: (r / "config.json").write_text(
-            json.dumps({**json.loads((run / "config.json").read_text()), "total_steps": 8192})
+        "run_unknown_field": lambda r: (r / "config.toml").write_text('colour = "red"\n' + config_text),
+        "run_other_config": lambda r: (r / "config.toml").write_text(
+            config_text.replace("\ntotal_steps = 256\n", "\ntotal_steps = 8192\n")
         ),
+        # A folder of an older version: config.json, flat (task, robots, num_envs at the top).
+        "run_broken_legacy_config": lambda r: ((r / "config.toml").unlink(), (r / "config.json").write_text("{no")),
+        "run_list_legacy_config": lambda r: ((r / "config.toml").unlink(), (r / "config.json").write_text("[1, 2]")),
         "run_flipped_checkpoint": lambda r: flip_tensor_bytes(run / "checkpoint.pt", r / "checkpoint.pt"),
         "run_bad_metrics": lambda r: (r / "metrics.csv").write_text("step,return_mean\n64,abc\n"),
         "run_flipped_notice": lambda r: flip_tensor_bytes(run / "notice.pt", r / "notice.pt"),
         "run_nan_notice": lambda r: shutil.copy(root / "nan_notice.pt", r / "notice.pt"),
-        "run_no_config": lambda r: (r / "config.json").unlink(),
+        "run_no_config": lambda r: (r / "config.toml").unlink(),
     }.items():
         shutil.copytree(run, root / name)
         damage(root / name)
@@ -121,8 +125,8 @@ def inputs(tmp_path_factory) -> Path:
     # A double-catcher run folder (1500 presets), made without training.
     double = root / "run_double"
     double.mkdir()
-    config = TrainConfig(task="double-catcher", robots=("arm3", "arm3"), num_envs=4, ppo={"num_steps": 16})
-    (double / "config.json").write_text(json.dumps(config.to_dict()))
+    config = TrainConfig(env={"task": "double-catcher", "num_envs": 4}, ppo={"num_steps": 16})
+    (double / "config.toml").write_text(config.to_toml())
     double_notice().save(double / "notice.pt")
     for k in range(2):
         save_bases(double / f"bases_{k}.pt", preset_arm("arm3"), *make_bases(preset_arm("arm3"), "A"))
@@ -150,7 +154,11 @@ CLI_CASES = [
     ("double-one-robot", ["train", "--task", "double-catcher", "--robot", "arm3"], "takes 2 robot(s)"),
     ("catcher-two-robots", ["train", "--robot", "arm3", "arm4"], "takes 1 robot(s)"),
     # train: budgets and seeds
-    ("steps-inf", ["train", "--steps", "inf"], "argument --steps: must be a whole number of env steps, 1 .. 1e+10"),
+    (
+        "steps-inf",
+        ["train", "--steps", "inf"],
+        "argument --total-steps/--steps: must be a whole number of env steps, 1 .. 1e+10",
+    ),
     ("steps-nan", ["train", "--steps", "nan"], "got nan"),
     ("steps-1e30", ["train", "--steps", "1e30"], "1 .. 1e+10, got 1e30"),
     ("steps-zero", ["train", "--steps", "0"], "1 .. 1e+10, got 0"),
@@ -161,7 +169,7 @@ CLI_CASES = [
     ("seed-negative", ["train", "--seed", "-1"], "argument --seed: must be in 0 .. 4294967295, got -1"),
     ("seed-2**70", ["train", "--seed", str(2**70)], f"got {2**70}"),
     ("seed-fraction", ["train", "--seed", "1.5"], "must be a whole number, got '1.5'"),
-    ("num-envs-huge", ["train", *TINY[:2], "--num-envs", "100000"], "TrainConfig.num_envs must be in 1 .. 6400"),
+    ("num-envs-huge", ["train", *TINY[:2], "--num-envs", "100000"], "EnvConfig.num_envs must be in 1 .. 6400"),
     ("num-envs-zero", ["train", "--num-envs", "0"], "must be a positive integer"),
     ("rollout-huge", ["train", "--num-envs", "4", "--rollout", "1000000"], "is more than 1048576 transitions"),
     # train: evaluation presets
@@ -176,21 +184,31 @@ CLI_CASES = [
     ("run-dir-file", ["train", *TINY, "--run-dir", "{I}/afile"], "run folder {I}/afile is a file, not a folder"),
     ("run-dir-below-file", ["train", *TINY, "--run-dir", "{I}/afile/run"], "{I}/afile is a file, not a folder"),
     ("run-dir-not-empty", ["train", *RESUMABLE, "--run-dir", "{I}/run"], "is not empty: pass resume=True (--resume)"),
-    ("resume-not-a-run", ["train", *TINY, "--resume", "--run-dir", "{I}/not_a_run"], "holds files but no config.json"),
-    ("resume-no-config", ["train", *RESUMABLE, "--resume", "--run-dir", "{I}/run_no_config"], "no config.json"),
+    ("resume-not-a-run", ["train", *TINY, "--resume", "--run-dir", "{I}/not_a_run"], "holds files but no config.toml"),
+    ("resume-no-config", ["train", *RESUMABLE, "--resume", "--run-dir", "{I}/run_no_config"], "no config.toml"),
     (
         "resume-broken-config",
         ["train", *RESUMABLE, "--resume", "--run-dir", "{I}/run_broken_config"],
-        "{I}/run_broken_config/config.json is not a readable run config (damaged?): JSONDecodeError",
+        "{I}/run_broken_config/config.toml is not a readable run config (damaged?): TOMLDecodeError",
     ),
     (
         "resume-binary-config",
         ["train", *RESUMABLE, "--resume", "--run-dir", "{I}/run_binary_config"],
-        "{I}/run_binary_config/config.json is not a readable run config (damaged?): UnicodeDecodeError",
+        "{I}/run_binary_config/config.toml is not a readable run config (damaged?): UnicodeDecodeError",
     ),
     (
-        "resume-list-config",
-        ["train", *RESUMABLE, "--resume", "--run-dir", "{I}/run_list_config"],
+        "resume-wrong-type",
+        ["train", *RESUMABLE, "--resume", "--run-dir", "{I}/run_wrong_type"],
+        "{I}/run_wrong_type/config.toml: total_steps: expected an integer, got 'many'",
+    ),
+    (
+        "resume-broken-legacy-config",
+        ["train", *RESUMABLE, "--resume", "--run-dir", "{I}/run_broken_legacy_config"],
+        "{I}/run_broken_legacy_config/config.json is not a readable run config (damaged?): JSONDecodeError",
+    ),
+    (
+        "resume-list-legacy-config",
+        ["train", *RESUMABLE, "--resume", "--run-dir", "{I}/run_list_legacy_config"],
         "config.json is not a run config: it holds a list",
     ),
     (
@@ -238,7 +256,7 @@ CLI_CASES = [
     (
         "bases-file-as-notice",
         ["train", *TINY, "--agent", "bases", "--bases", "C", "--notice", "{I}/bases_arm4.pt"],
-        "is not a notice file (format 'unn-bases/1', expected unn-notice/1)",
+        "is not a notice file (format 'unn-bases/1', expected unn-notice/2)",
     ),
     ("bases-not-c-or-d", ["train", "--agent", "bases", "--bases", "A", "--notice", "{I}/notice.pt"], "trains C or D"),
     ("notice-through-c", ["train", "--agent", "notice", "--bases", "C"], "fixed bases (A or B)"),
@@ -248,9 +266,9 @@ CLI_CASES = [
     ("option-unknown", ["train", "--bogus"], "unrecognized arguments: --bogus"),
     ("task-unknown", ["train", "--task", "juggler"], "invalid choice: 'juggler'"),
     # evaluate / compare
-    ("evaluate-nowhere", ["evaluate", "{I}/nowhere"], "{I}/nowhere is not a run folder (no config.json)"),
-    ("evaluate-broken-config", ["evaluate", "{I}/run_broken_config"], "config.json is not a readable run config"),
-    ("evaluate-unknown-field", ["evaluate", "{I}/run_unknown_field"], "unknown config field(s) ['colour']"),
+    ("evaluate-nowhere", ["evaluate", "{I}/nowhere"], "{I}/nowhere is not a run folder (no config.toml"),
+    ("evaluate-broken-config", ["evaluate", "{I}/run_broken_config"], "config.toml is not a readable run config"),
+    ("evaluate-unknown-field", ["evaluate", "{I}/run_unknown_field"], "unknown field(s) ['colour'] in the top level"),
     ("evaluate-flipped-notice", ["evaluate", "{I}/run_flipped_notice"], "do not match its checksum"),
     ("evaluate-nan-notice", ["evaluate", "{I}/run_nan_notice"], "holds NaN or infinite values"),
     (
@@ -333,12 +351,13 @@ def test_rich_does_not_eat_brackets_in_a_real_terminal(inputs, workdir, capsys, 
 
 def test_double_catcher_default_eval_presets_follow_the_task():
     """`unn train --task double-catcher` used to evaluate 2000 of its 1500 presets after training."""
-    assert TrainConfig(task="double-catcher", robots=("arm3", "arm3")).eval_presets == 1500
+    assert TrainConfig(env={"task": "double-catcher"}).eval_presets == 1500
     assert TrainConfig().eval_presets == 2000
     from unn.cli import build_parser
+    from unn.config import option_values
 
     args = build_parser().parse_args(["train", "--task", "double-catcher"])
-    assert args.eval_presets is None  # resolved by TrainConfig, per task
+    assert "eval_presets" not in option_values(args, "train")  # resolved by TrainConfig, per task
 
 
 def console_script() -> Path:
@@ -349,7 +368,10 @@ def console_script() -> Path:
     ("argv", "message"),
     [
         (["train", "--steps", "1e30"], "1 .. 1e+10, got 1e30"),
-        (["train", "--robot", "[nan, nan]", "--steps", "4096"], "error: unknown robot preset '[nan, nan]'"),
+        (
+            ["train", "--robot", "[nan, nan]", "--steps", "4096"],
+            "error: command line: [env]: unknown robot preset '[nan, nan]'",
+        ),
         (["render", "--out", "{I}/afile/x.gif"], "cannot be written: folder {I}/afile is a file, not a folder"),
         (["train", *TINY, "--agent", "bases", "--bases", "D", "--notice", "{I}/flipped.pt"], "its checksum"),
     ],
@@ -428,7 +450,7 @@ def test_a_file_without_a_checksum_loads_with_a_warning_naming_its_format(tmp_pa
         k: v for k, v in torch.load(notice.save(tmp_path / "n.pt"), weights_only=True).items() if k != "checksum"
     }
     torch.save(payload, tmp_path / "old.pt")
-    with pytest.warns(UserWarning, match=r"old.pt \(notice file, format 'unn-notice/1'\) has no checksum"):
+    with pytest.warns(UserWarning, match=r"old.pt \(notice file, format 'unn-notice/2'\) has no checksum"):
         old = Notice.load(tmp_path / "old.pt")
     for (name, a), (_, b) in zip(old.state_dict().items(), notice.state_dict().items(), strict=True):
         assert torch.equal(a, b), name
@@ -445,8 +467,8 @@ def test_a_file_without_a_checksum_loads_with_a_warning_naming_its_format(tmp_pa
         ({"total_steps": 1e30}, r"TrainConfig.total_steps must be in 1 .. 10000000000"),
         ({"total_steps": 4096.5}, r"must be a whole number, got 4096.5"),
         ({"total_steps": "4096"}, r"TrainConfig.total_steps must be a whole number, got '4096'"),
-        ({"num_envs": True}, r"TrainConfig.num_envs must be a whole number, got True"),
-        ({"task": "double-catcher", "robots": ("arm3", "arm3"), "eval_presets": 1600}, r"in 0 .. 1500"),
+        ({"env": {"num_envs": True}}, r"env.num_envs: expected an integer, got True"),
+        ({"env": {"task": "double-catcher"}, "eval_presets": 1600}, r"in 0 .. 1500"),
         ({"checkpoint_every": 0}, r"TrainConfig.checkpoint_every must be at least 1, got 0"),
     ],
 )
@@ -458,7 +480,12 @@ def test_train_config_refuses(kwargs, message):
 def test_train_refuses_before_creating_the_folder(tmp_path):
     missing = str(tmp_path / "missing.pt")
     config = TrainConfig(
-        agent="bases", bases=("C",), notice_path=missing, total_steps=256, num_envs=4, ppo={"num_steps": 16}
+        agent="bases",
+        notice_path=missing,
+        total_steps=256,
+        env={"num_envs": 4},
+        bases={"types": ("C",)},
+        ppo={"num_steps": 16},
     )
     with pytest.raises(ValueError, match="missing.pt does not exist"):
         train(config, tmp_path / "run")

@@ -145,9 +145,9 @@ def test_stale_temp_files_are_removed_on_start_and_resume(reference, tmp_path):
     fresh = tmp_path / "fresh"
     fresh.mkdir()
     (fresh / ".lock").write_text("pid 1 on elsewhere\n")
-    (fresh / ".config.json.zz.tmp").write_text("{")
+    (fresh / ".config.toml.zz.tmp").write_text("[")
     assert main(["train", *ARGS, "--run-dir", str(fresh)]) == 0
-    assert not (fresh / ".config.json.zz.tmp").exists()
+    assert not (fresh / ".config.toml.zz.tmp").exists()
     assert_same_run(fresh, reference)
 
 
@@ -197,7 +197,7 @@ def test_ctrl_c_prints_one_line_exits_130_and_keeps_the_checkpoint(reference, tm
 
 
 def test_interrupted_train_raises_training_interrupted(tmp_path):
-    config = TrainConfig(total_steps=768, num_envs=8, eval_presets=0, ppo=PPOConfig(num_steps=16))
+    config = TrainConfig(total_steps=768, eval_presets=0, env={"num_envs": 8}, ppo=PPOConfig(num_steps=16))
 
     def stop(step: int, total: int) -> None:
         if step == 3 * 128:
@@ -254,15 +254,13 @@ def test_a_full_disk_gives_one_line_keeps_the_checkpoint_and_resumes(reference, 
 @pytest.mark.parametrize(
     "kwargs",
     [
-        {"task": "catcher", "robots": ("arm4",), "agent": "baseline"},
-        {"task": "double-catcher", "robots": ("arm3", "arm4"), "agent": "notice", "bases": ("A", "A")},
+        {"agent": "baseline", "env": {"task": "catcher", "robots": ("arm4",), "num_envs": 4}},
+        {"agent": "notice", "env": {"task": "double-catcher", "robots": ("arm3", "arm4"), "num_envs": 4}},
     ],
     ids=["catcher-baseline", "double-catcher-notice"],
 )
 def test_a_resumed_run_equals_the_uninterrupted_one(tmp_path, kwargs):
-    config = TrainConfig(
-        **kwargs, total_steps=9 * 64, num_envs=4, eval_presets=4, checkpoint_every=3, ppo=PPOConfig(num_steps=16)
-    )
+    config = TrainConfig(**kwargs, total_steps=9 * 64, eval_presets=4, checkpoint_every=3, ppo=PPOConfig(num_steps=16))
     train(config, tmp_path / "a")
 
     def stop(step: int, total: int) -> None:
@@ -282,7 +280,9 @@ def test_a_resumed_run_equals_the_uninterrupted_one(tmp_path, kwargs):
 
 def test_a_checkpoint_without_env_state_still_resumes(tmp_path):
     """Checkpoints written before the env state was saved resume as they did: new episodes, each step once."""
-    config = TrainConfig(total_steps=12 * 64, num_envs=4, eval_presets=0, checkpoint_every=5, ppo={"num_steps": 16})
+    config = TrainConfig(
+        total_steps=12 * 64, eval_presets=0, checkpoint_every=5, env={"num_envs": 4}, ppo={"num_steps": 16}
+    )
 
     def stop(step: int, total: int) -> None:
         if step == 7 * 64:

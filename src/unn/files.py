@@ -192,20 +192,23 @@ class FolderBusy(RuntimeError):
 
 
 @contextlib.contextmanager
-def folder_lock(folder: str | Path, busy: Callable[[str], Exception] | None = None) -> Iterator[bool]:
+def folder_lock(
+    folder: str | Path, busy: Callable[[str], Exception] | None = None, wait: bool = False
+) -> Iterator[bool]:
     """Hold an exclusive lock on ``folder`` (created if missing) while the block runs.
 
     The lock is an advisory ``flock`` on ``folder/.lock``: the operating system drops it when its
     holder exits, however it exits (even killed), so there is no stale lock to clean up. When
     another process holds it, ``busy(holder)`` is raised (default: `FolderBusy`), ``holder``
-    being what that process wrote in the lock file (``pid N on HOST``). Without ``flock`` (on
-    Windows, and on file systems that refuse it: some network mounts; NFS may also grant it per
-    node only) the block runs unlocked, with a warning; the context value says whether it is locked.
+    being what that process wrote in the lock file (``pid N on HOST``); with ``wait``, the lock
+    is waited for instead. Without ``flock`` (on Windows, and on file systems that refuse it:
+    some network mounts; NFS may also grant it per node only) the block runs unlocked, with a
+    warning; the context value says whether it is locked.
     """
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     with open(folder / ".lock", "a+") as handle:
-        locked = _try_lock(handle, folder, busy)
+        locked = _try_lock(handle, folder, busy, wait)
         if locked:
             handle.seek(0)
             handle.truncate()
@@ -218,12 +221,12 @@ def folder_lock(folder: str | Path, busy: Callable[[str], Exception] | None = No
                 fcntl.flock(handle, fcntl.LOCK_UN)
 
 
-def _try_lock(handle: Any, folder: Path, busy: Callable[[str], Exception] | None) -> bool:
+def _try_lock(handle: Any, folder: Path, busy: Callable[[str], Exception] | None, wait: bool = False) -> bool:
     """Take the lock (True), find no locking here (False), or raise ``busy(holder)``."""
     if fcntl is None:
         return False
     try:
-        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        fcntl.flock(handle, fcntl.LOCK_EX if wait else fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
         handle.seek(0)
         holder = handle.read().strip() or "unknown"

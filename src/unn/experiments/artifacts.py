@@ -9,7 +9,7 @@ import numpy as np
 
 from unn.bases.files import load_bases, make_bases
 from unn.evaluation import Policy
-from unn.experiments.run_folder import CONFIG, read_config
+from unn.experiments.run_folder import CONFIG, LEGACY_CONFIG, read_run_config
 from unn.experiments.train import BASELINE_FORMAT, TASK_IDS, TrainConfig, signature_for, task_env_kwargs
 from unn.files import read_torch_file
 from unn.policy.agents import BaselineAgent, ModularPolicy
@@ -18,14 +18,10 @@ from unn.robots.spec import ArmSpec, resolve_arm
 
 
 def run_config(run_dir: str | Path) -> TrainConfig:
-    path = Path(run_dir) / CONFIG
-    if not path.is_file():
-        raise ValueError(f"{run_dir} is not a run folder (no {CONFIG})")
-    data = read_config(path)
-    try:
-        return TrainConfig.from_dict(data)
-    except (TypeError, ValueError) as e:
-        raise ValueError(f"{path} is not a valid run config: {e}") from None
+    config = read_run_config(run_dir)
+    if config is None:
+        raise ValueError(f"{run_dir} is not a run folder (no {CONFIG}, nor the {LEGACY_CONFIG} of older versions)")
+    return config
 
 
 def load_policy(run_dir: str | Path) -> tuple[Policy, TrainConfig]:
@@ -36,7 +32,9 @@ def load_policy(run_dir: str | Path) -> tuple[Policy, TrainConfig]:
         payload = read_torch_file(run_dir / "agent.pt", "baseline agent", BASELINE_FORMAT)
         env = _env(config.env_id, config.env_kwargs())
         n_obs = sum(int(np.prod(s.shape)) for s in env.single_observation_space.values())
-        agent = BaselineAgent(n_obs, int(np.prod(env.single_action_space.shape)))
+        net = config.network
+        n_actions = int(np.prod(env.single_action_space.shape))
+        agent = BaselineAgent(n_obs, n_actions, net.hidden, critic_hidden=net.critic_hidden)
         try:
             agent.load_state_dict(payload["state"])
         except (KeyError, TypeError, RuntimeError) as e:
@@ -44,7 +42,7 @@ def load_policy(run_dir: str | Path) -> tuple[Policy, TrainConfig]:
         return agent, config
     notice = Notice.load(run_dir / "notice.pt")
     inputs, outputs = [], []
-    for k, robot in enumerate(config.robots):
+    for k, robot in enumerate(config.env.robots):
         _, i, o = load_bases(run_dir / f"bases_{k}.pt", resolve_arm(robot))
         inputs.append(i)
         outputs.append(o)

@@ -48,7 +48,13 @@ file and the field)::
     num_envs = 32                # training and evaluation batch
     eval_presets = 200           # tables: evaluate on presets 0 .. N-1
     estimated_runtime = "..."    # documentation only
-    ppo = { num_steps = 64 }     # PPOConfig overrides
+    ppo = { num_steps = 64 }     # the [ppo], [network] and [bases] tables of a train config
+    network = { hidden = [64, 64] }  #   (unn train --config; see unn train --help), checked alike;
+    bases = { fit_steps = 4000 }     #   bases.types comes from the rows
+    hyperparameters = { notice = "tuned/notice.toml", baseline = "tuned/baseline.toml" }
+                                 # optional, per role: a train config file (unn tune's tuned.toml,
+                                 #   path relative to this file) whose [ppo], [network] and [bases]
+                                 #   that role's runs use instead (C/D bases runs: the preset's)
 
     [[rows]]                     # versus: name, robot
     name = "3 joints"            # transfer: name, source, target, bases (source notice with A bases)
@@ -81,10 +87,9 @@ import platform
 import shlex
 import subprocess
 import time
-import tomllib
 from collections.abc import Callable, Iterable
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from dataclasses import dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from datetime import UTC, datetime
 from multiprocessing import get_context
 from pathlib import Path
@@ -93,10 +98,12 @@ from typing import Any
 import numpy as np
 
 from unn.algorithm.ppo import PPOConfig
-from unn.bases.files import check_base_type
+from unn.bases.files import BasesConfig, check_base_type
+from unn.config import from_table, read_toml
 from unn.evaluation import EvalResult, compare
-from unn.experiments.train import TASK_IDS, TrainConfig, task_env_kwargs
+from unn.experiments.train import TASK_IDS, EnvConfig, TrainConfig, task_env_kwargs
 from unn.files import FolderBusy, atomic_write, folder_lock
+from unn.policy.networks import NetworkConfig
 from unn.robots.spec import resolve_arm
 
 TARGETS = ("table1", "table2", "table3", "table4", "fig5", "fig6", "fig8")
@@ -126,11 +133,23 @@ class Budget:
     """Envs stepped together, in training and evaluation."""
     estimated_runtime: str = ""
     """Documentation only: the measured or estimated wall time on the reference machine."""
-    ppo: dict[str, Any] = field(default_factory=dict)
-    """Overrides of `unn.algorithm.ppo.PPOConfig` fields."""
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    """PPO hyperparameters: the ``[ppo]`` table of a train config (``unn train --config``)."""
+    network: NetworkConfig = field(default_factory=NetworkConfig)
+    """Network sizes: the ``[network]`` table of a train config."""
+    bases: BasesConfig = field(default_factory=BasesConfig)
+    """Bases' fitting budgets: the ``[bases]`` table of a train config, without ``types`` (the rows give them)."""
+    hyperparameters: dict[str, str] = field(default_factory=dict)
+    """Per role (``notice``, ``baseline``), a train config file (such as ``unn tune``'s tuned.toml), relative
+    to the experiment file, whose [ppo], [network] and [bases] tables that role's runs use instead of the
+    preset's; the target gives everything else (budget, seeds, robots)."""
+    tuned: dict[str, TrainConfig] = field(default_factory=dict, compare=False, repr=False)
+    """Those files, read and checked."""
 
-    def ppo_config(self) -> PPOConfig:
-        return PPOConfig(**self.ppo)
+    def sections(self, role: str) -> dict[str, Any]:
+        """The [ppo], [network] and [bases] of a role's training runs."""
+        source = self.tuned.get(role, self)
+        return {name: getattr(source, name) for name in SECTIONS}
 
 
 @dataclass(frozen=True)
@@ -241,11 +260,7 @@ def target_path(target: str | Path, directory: str | Path | None = None) -> Path
 def load_target(target: str | Path, directory: str | Path | None = None) -> Target:
     """Read and validate one target's TOML file (by name or path); errors name the file and field."""
     path = target_path(target, directory)
-    try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as e:
-        raise ValueError(f"{path}: not valid TOML: {e}") from None
-    return parse_target(data, path)
+    return parse_target(read_toml(path, "experiment"), path)
 
 
 def parse_target(data: dict[str, Any], path: Path) -> Target:
@@ -259,7 +274,10 @@ def parse_target(data: dict[str, Any], path: Path) -> Target:
         raise ValueError(f"{where}: unknown kind {kind!r}; kinds are {list(KINDS)}")
     if task not in TASK_IDS:
         raise ValueError(f"{where}: unknown task {task!r}; tasks are {sorted(TASK_IDS)}")
-    presets = {key: _parse_budget(value, f"{where} [presets.{key}]", kind) for key, value in data["presets"].items()}
+    presets = {
+        key: _parse_budget(value, f"{where} [presets.{key}]", kind, path.parent)
+        for key, value in data["presets"].items()
+    }
     if not presets:
         raise ValueError(f"{where}: [presets] defines no preset")
     n_robots = 1 if task == "catcher" else 2
@@ -304,9 +322,14 @@ def _check_fields(data: Any, spec: dict[str, Any], where: str) -> None:
             raise ValueError(f"{where}: field {key!r} has the wrong type ({type(value).__name__}): {value!r}")
 
 
-def _parse_budget(data: Any, where: str, kind: str) -> Budget:
+SECTIONS = {"ppo": PPOConfig, "network": NetworkConfig, "bases": BasesConfig}
+"""The train-config tables a preset may hold (``[presets.full.ppo]`` ...), in the schema of ``unn train --config``."""
+
+
+def _parse_budget(data: Any, where: str, kind: str, folder: Path) -> Budget:
     types = {"seeds": list, "total_steps": int, "eval_presets": int, "bases_steps": int, "num_envs": int}
-    _check_fields(data, {**types, "estimated_runtime": str, "ppo": dict}, where)
+    types |= {"estimated_runtime": str, "hyperparameters": dict, **dict.fromkeys(SECTIONS, dict)}
+    _check_fields(data, types, where)
     for key in ("seeds", "total_steps") + (("eval_presets",) if kind != "curves" else ()):
         if key not in data:
             raise ValueError(f"{where}: missing field {key!r}")
@@ -320,13 +343,29 @@ def _parse_budget(data: Any, where: str, kind: str) -> Budget:
     for key in ("total_steps", "eval_presets", "bases_steps", "num_envs"):
         if key in data and data[key] < 1:
             raise ValueError(f"{where}: {key} must be at least 1, got {data[key]}")
-    ppo = dict(data.get("ppo", {}))
-    known = {f.name for f in fields(PPOConfig)}
-    if set(ppo) - known:
-        raise ValueError(f"{where}: unknown ppo field(s) {sorted(set(ppo) - known)}; known fields are {sorted(known)}")
-    budget = Budget(**{**data, "seeds": seeds, "ppo": ppo})
-    budget.ppo_config()  # PPOConfig's own checks, with its message
-    return budget
+    if "types" in data.get("bases", {}):
+        raise ValueError(f"{where}: bases.types: the rows give each policy's base types")
+    # The sections of a train config, read and checked by the same code as `unn train --config`.
+    sections = {name: from_table(cls, data.get(name, {}), where, name) for name, cls in SECTIONS.items()}
+    tuned = _tuned_configs(data.get("hyperparameters", {}), data.get("num_envs", 64), where, folder)
+    return Budget(**{**data, "seeds": seeds, **sections, "tuned": tuned})
+
+
+def _tuned_configs(files: dict[str, Any], num_envs: int, where: str, folder: Path) -> dict[str, TrainConfig]:
+    _check_fields(files, {"notice": str, "baseline": str}, f"{where} hyperparameters")
+    tuned = {}
+    for role, name in files.items():
+        path = folder / name
+        config = TrainConfig.from_dict(read_toml(path, f"{where} hyperparameters.{role}"), str(path))
+        if config.agent != role:
+            raise ValueError(f"{where} hyperparameters.{role}: {path} is a config of agent {config.agent!r}")
+        if config.env.num_envs != num_envs:  # the minibatch size, tuned, is a share of num_envs * num_steps
+            raise ValueError(
+                f"{where} hyperparameters.{role}: {path} was made for env.num_envs = {config.env.num_envs}, "
+                f"the preset runs {num_envs}"
+            )
+        tuned[role] = config
+    return tuned
 
 
 def _robots(value: Any, where: str, n: int, allow_empty: bool = False) -> tuple[str, ...]:
@@ -463,37 +502,30 @@ class Planner:
     def train_job(self, target: Target, budget: Budget, spec: PolicySpec, seed: int) -> str:
         """The training run behind ``spec`` (the notice's, the baseline's or the C/D bases')."""
         seed = seed + spec.seed_offset
-        common = {
-            "task": target.task,
-            "num_envs": budget.num_envs,
-            "seed": seed,
-            "eval_presets": 0,
-            "ppo": budget.ppo_config(),
-        }
+
+        def config(agent: str, robots: tuple[str, ...], types: tuple[str, ...], **kwargs: Any) -> TrainConfig:
+            sections = budget.sections(agent)
+            return TrainConfig(
+                agent=agent,
+                seed=seed,
+                eval_presets=0,
+                env=EnvConfig(target.task, robots, budget.num_envs),
+                **{**sections, "bases": replace(sections["bases"], types=types)},
+                **kwargs,
+            )
+
         if spec.role == "baseline":
-            config = TrainConfig(robots=spec.robots, agent="baseline", total_steps=budget.total_steps, **common)
-            return self._train(config, None, f"baseline {_short(spec.robots)} s{seed}")
-        notice_config = TrainConfig(
-            robots=spec.notice_robots,
-            agent="notice",
-            bases=spec.notice_bases,
-            total_steps=budget.total_steps,
-            **common,
-        )
+            baseline = config("baseline", spec.robots, budget.bases.types, total_steps=budget.total_steps)
+            return self._train(baseline, None, f"baseline {_short(spec.robots)} s{seed}")
+        notice_config = config("notice", spec.notice_robots, spec.notice_bases, total_steps=budget.total_steps)
         notice = self._train(notice_config, None, f"notice {_short(spec.notice_robots, spec.notice_bases)} s{seed}")
         if spec.role == "notice":
             return notice
         if spec.role == "transfer":
             raise ValueError(f"a zero-shot transfer ({_name(spec)}) has no training run")
-        config = TrainConfig(
-            robots=spec.robots,
-            agent="bases",
-            bases=spec.bases,
-            notice_path=f"job:{notice}",
-            total_steps=budget.bases_steps or budget.total_steps,
-            **common,
-        )
-        return self._train(config, notice, f"bases {_name(spec)} s{seed}")
+        steps = budget.bases_steps or budget.total_steps
+        bases = config("bases", spec.robots, spec.bases, notice_path=f"job:{notice}", total_steps=steps)
+        return self._train(bases, notice, f"bases {_name(spec)} s{seed}")
 
     def _train(self, config: TrainConfig, notice: str | None, label: str) -> str:
         return self.add(Job("train", {"config": config.to_dict()}, label, (notice,) if notice else ()))
@@ -612,8 +644,9 @@ class JobBusy(FolderBusy):
     """Another process is running this job (in the same jobs folder) right now."""
 
 
-def job_lock(folder: Path) -> contextlib.AbstractContextManager[bool]:
-    """Hold an exclusive lock on a job folder while its job runs (`unn.files.folder_lock`).
+def job_lock(folder: Path, wait: bool = False) -> contextlib.AbstractContextManager[bool]:
+    """Hold an exclusive lock on a job folder while its job runs (`unn.files.folder_lock`; ``wait``:
+    until the holder lets go, instead of raising `JobBusy`).
 
     Two reproductions writing into the same ``--out`` (or a pool worker that outlived a killed
     parent) would otherwise run one job twice into one folder, mixing its checkpoints.
@@ -625,7 +658,7 @@ def job_lock(folder: Path) -> contextlib.AbstractContextManager[bool]:
             "same --out? Let it finish (or stop it), then rerun; finished jobs are skipped."
         )
 
-    return folder_lock(folder, busy)
+    return folder_lock(folder, busy, wait)
 
 
 def _finished_result(folder: Path, job_hash: str) -> dict[str, Any] | None:
@@ -801,20 +834,8 @@ class _RayBackend:
     """
 
     def __init__(self, address: str, workers: int) -> None:
-        try:
-            import ray
-        except ImportError:
-            raise ValueError(
-                "--ray needs the optional Ray dependency: pip install 'unn[ray]' (or pip install 'ray>=2.9')"
-            ) from None
-        self.ray = ray
-        if ray.is_initialized():  # a driver that connected already (e.g. a test) is reused
-            pass
-        elif address == "local":  # a throwaway single-node instance with `workers` CPUs
-            ray.init(num_cpus=workers, include_dashboard=False)
-        else:
-            ray.init(address=address)
-        self.remote = ray.remote(num_cpus=1, max_retries=0)(run_job)
+        self.ray = connect_ray(address, workers)
+        self.remote = self.ray.remote(num_cpus=1, max_retries=0)(run_job)
 
     def submit(self, job: Job, root: Path) -> Any:
         return self.remote.remote(job.kind, job.spec, job.hash, str(root.resolve()))
@@ -832,6 +853,23 @@ class _RayBackend:
 
     def close(self) -> None:
         pass  # the cluster belongs to whoever started it
+
+
+def connect_ray(address: str, workers: int) -> Any:
+    """The ``ray`` module connected to the cluster at ``address`` ("local": a private one with ``workers`` CPUs)."""
+    try:
+        import ray
+    except ImportError:
+        raise ValueError(
+            "--ray needs the optional Ray dependency: pip install 'unn[ray]' (or pip install 'ray>=2.9')"
+        ) from None
+    if ray.is_initialized():  # a driver that connected already (e.g. a test) is reused
+        pass
+    elif address == "local":  # a throwaway single-node instance with `workers` CPUs
+        ray.init(num_cpus=workers, include_dashboard=False)
+    else:
+        ray.init(address=address)
+    return ray
 
 
 def _describe(error: BaseException) -> str:
@@ -912,7 +950,8 @@ def with_dependencies(hashes: Iterable[str], jobs: dict[str, Job]) -> set[str]:
 
 
 def _budget_dict(budget: Budget) -> dict[str, Any]:
-    return {f.name: list(v) if isinstance(v := getattr(budget, f.name), tuple) else v for f in fields(budget)}
+    data = {f.name: getattr(budget, f.name) for f in fields(budget) if f.name != "tuned"}  # files by name
+    return json.loads(json.dumps(data, default=asdict))  # tuples as lists, sections as tables
 
 
 def git_commit(cwd: Path = REPO_ROOT) -> str:

@@ -16,9 +16,10 @@ from __future__ import annotations
 import contextlib
 import csv
 import json
+import tomllib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -34,7 +35,12 @@ from unn.files import (
     read_torch_file,
 )
 
-CONFIG, CHECKPOINT, METRICS = "config.json", "checkpoint.pt", "metrics.csv"
+if TYPE_CHECKING:
+    from unn.experiments.train import TrainConfig
+
+CONFIG, CHECKPOINT, METRICS = "config.toml", "checkpoint.pt", "metrics.csv"
+LEGACY_CONFIG = "config.json"
+"""The config file of run folders written before config files were TOML (flat: no [env] and [bases] tables)."""
 
 
 @dataclass
@@ -49,7 +55,7 @@ class Continuation:
         return int(self.checkpoint["ppo"]["global_step"]) if self.checkpoint is not None else 0
 
 
-def check_run_folder(run_dir: Path, config: dict[str, Any], resume: bool) -> Continuation | None:
+def check_run_folder(run_dir: Path, config: TrainConfig, resume: bool) -> Continuation | None:
     """Refuse (ValueError) a run folder this job may not use, reading it but writing nothing.
 
     A new job needs an empty or missing folder (None is returned); ``resume`` continues the run
@@ -63,13 +69,11 @@ def check_run_folder(run_dir: Path, config: dict[str, Any], resume: bool) -> Con
         return None
     if not resume:
         raise ValueError(f"run folder {run_dir} is not empty: pass resume=True (--resume) or pick another folder")
-    path = run_dir / CONFIG
-    if not path.is_file():
+    saved = read_run_config(run_dir)
+    if saved is None:
         raise ValueError(f"{run_dir} holds files but no {CONFIG}: it is not a run folder, refusing to write into it")
-    saved = read_config(path)
-    given = json.loads(json.dumps(config))
-    if saved != given:
-        diff = "; ".join(config_differences(saved, given)[:4])
+    if saved != config:
+        diff = "; ".join(config_differences(saved.to_dict(), config.to_dict())[:4])
         raise ValueError(f"{run_dir} holds a run with another config ({diff}); resume with the same arguments")
     checkpoint = read_checkpoint(run_dir / CHECKPOINT) if (run_dir / CHECKPOINT).exists() else None
     previous = Continuation(checkpoint, [])
@@ -82,15 +86,39 @@ def _leftover(name: str) -> bool:
     return name == ".lock" or (name.startswith(".") and name.endswith(TEMP_SUFFIX))
 
 
+def read_run_config(run_dir: str | Path) -> TrainConfig | None:
+    """The config a run folder was made with (None when it has none), checked as ``unn train --config`` checks
+    a file; a ValueError names the file and the field."""
+    from unn.experiments.train import TrainConfig  # train imports this module
+
+    path, legacy = Path(run_dir) / CONFIG, Path(run_dir) / LEGACY_CONFIG
+    if path.is_file():
+        return TrainConfig.from_dict(read_config(path), str(path))
+    if legacy.is_file():
+        return TrainConfig.from_dict(_from_flat_layout(read_config(legacy)), str(legacy))
+    return None
+
+
 def read_config(path: Path) -> dict[str, Any]:
-    """A run's ``config.json``, or a ValueError naming the file."""
+    """A run's config table (``config.toml``, or an older folder's ``config.json``), or a ValueError naming the file."""
     try:
-        data = json.loads(path.read_bytes().decode("utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        text = path.read_bytes().decode("utf-8")
+        data = tomllib.loads(text) if path.suffix == ".toml" else json.loads(text)
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, tomllib.TOMLDecodeError) as e:
         raise ValueError(f"{path} is not a readable run config (damaged?): {type(e).__name__}") from None
     if not isinstance(data, dict):
         raise ValueError(f"{path} is not a run config: it holds a {type(data).__name__}, not a table of fields")
     return data
+
+
+def _from_flat_layout(data: dict[str, Any]) -> dict[str, Any]:
+    """The layout of run folders written before the [env] and [bases] sections (task, robots and
+    num_envs at the top, ``bases`` a list of types), in today's layout."""
+    out = {k: v for k, v in data.items() if k not in ("task", "robots", "num_envs", "bases")}
+    out["env"] = {k: data[k] for k in ("task", "robots", "num_envs") if k in data}
+    if "bases" in data:
+        out["bases"] = {"types": data["bases"]}
+    return out
 
 
 def config_differences(saved: dict[str, Any], given: dict[str, Any], prefix: str = "") -> list[str]:

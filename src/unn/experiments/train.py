@@ -1,6 +1,7 @@
 """``train(config) -> TrainResult``: one training job and its run folder.
 
-A run folder holds ``config.json`` (the resolved config), ``metrics.csv`` and TensorBoard
+A run folder holds ``config.toml`` (the resolved config, a valid ``unn train --config`` file;
+folders of older versions hold ``config.json``, still read), ``metrics.csv`` and TensorBoard
 events, ``checkpoint.pt`` (written atomically every few iterations) and the final artifacts:
 ``notice.pt`` and ``bases_<k>.pt`` per robot, or ``agent.pt`` for the baseline, plus
 ``eval.json`` and, written last, ``train.json`` (steps and wall time). A run killed at any
@@ -21,16 +22,18 @@ import io
 import json
 import math
 import time
-from dataclasses import asdict, dataclass, field, fields
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import gymnasium as gym
 import numpy as np
 import torch
 
 from unn.algorithm.ppo import PPO, PPOConfig
-from unn.bases.files import check_base_type, load_bases, make_bases, save_bases
+from unn.bases.files import BasesConfig, load_bases, make_bases, save_bases
+from unn.config import from_table, to_toml
 from unn.envs import CATCHER_ID, DOUBLE_CATCHER_ID
 from unn.envs.catcher import CatcherTask
 from unn.envs.double_catcher import DoubleCatcherTask
@@ -47,6 +50,7 @@ from unn.experiments.run_folder import (
 )
 from unn.files import atomic_torch_save, atomic_write, remove_stale_temp_files
 from unn.policy.agents import Agent, BaseAgent, BaselineAgent, NoticeAgent
+from unn.policy.networks import NetworkConfig
 from unn.policy.notice import Notice, NoticeSignature
 from unn.robots.spec import resolve_arm
 
@@ -80,73 +84,26 @@ BASELINE_FORMAT = "unn-baseline/1"
 
 
 @dataclass
-class TrainConfig:
-    """One training job."""
+class EnvConfig:
+    """The task and its robots (the ``[env]`` table of a train config)."""
 
-    task: str = "catcher"
+    task: Literal["catcher", "double-catcher"] = "catcher"
     """catcher or double-catcher."""
-    robots: tuple[str, ...] = ("arm3",)
-    """Robot presets or .toml arm files: one for catcher, two for double-catcher."""
-    agent: str = "notice"
-    """notice (bases A/B), baseline (no bases) or bases (train C/D under a frozen notice)."""
-    bases: tuple[str, ...] = ("A",)
-    """Base type per robot: A or B for agent=notice; C, D (or A, B for fixed robots) for agent=bases."""
-    notice_path: str | None = None
-    """The frozen notice, for agent=bases."""
-    total_steps: int = 3_000_000
-    """Training budget in env steps: at least one rollout batch, at most `MAX_TOTAL_STEPS`."""
+    robots: tuple[str, ...] = ()
+    """Robot presets or .toml arm files: one for the catcher, two for the double-catcher (default: arm3 for each)."""
     num_envs: int = 64
-    seed: int = 0
-    """0 .. 2^32 - 1."""
-    eval_presets: int | None = None
-    """Evaluate the final agent on presets 0 .. N-1 (0 to skip; None: all of the task's presets)."""
-    checkpoint_every: int = 10
-    """Iterations between checkpoints."""
-    ppo: PPOConfig = field(default_factory=PPOConfig)
+    """Episodes simulated together, in training and in evaluation."""
 
     def __post_init__(self) -> None:
-        if isinstance(self.ppo, dict):
-            self.ppo = PPOConfig(**self.ppo)
-        self.robots, self.bases = tuple(self.robots), tuple(self.bases)
         if self.task not in TASK_IDS:
             raise ValueError(f"unknown task {self.task!r}; tasks are {sorted(TASK_IDS)}")
-        if self.agent not in AGENTS:
-            raise ValueError(f"unknown agent {self.agent!r}; agents are {list(AGENTS)}")
         expected = 1 if self.task == "catcher" else 2
+        self.robots = tuple(self.robots) or ("arm3",) * expected
         if len(self.robots) != expected:
             raise ValueError(f"the {self.task} takes {expected} robot(s), got {list(self.robots)}")
         for robot in self.robots:
             resolve_arm(robot)
-        if self.agent != "baseline":
-            if len(self.bases) == 1 and expected == 2:
-                self.bases = self.bases * 2
-            if len(self.bases) != expected:
-                raise ValueError(f"give one base type per robot ({expected}), got {list(self.bases)}")
-            for kind in self.bases:
-                check_base_type(kind)
-        if self.agent == "notice" and not set(self.bases) <= {"A", "B"}:
-            raise ValueError(f"a notice is trained through fixed bases (A or B), got {list(self.bases)}")
-        if self.agent == "bases":
-            if self.notice_path is None:
-                raise ValueError("agent=bases needs notice_path: the frozen notice to train bases under")
-            if not set(self.bases) & {"C", "D"}:
-                raise ValueError(f"agent=bases trains C or D bases, got {list(self.bases)}")
-        n_presets = TASK_PRESETS[self.task]
-        if self.eval_presets is None:
-            self.eval_presets = n_presets
-        self.total_steps = _whole("total_steps", self.total_steps, 1, MAX_TOTAL_STEPS)
-        self.num_envs = _whole("num_envs", self.num_envs, 1, MAX_WORLDS)
-        self.seed = _whole("seed", self.seed, 0, MAX_SEED)
-        self.checkpoint_every = _whole("checkpoint_every", self.checkpoint_every, 1, None)
-        self.eval_presets = _whole("eval_presets", self.eval_presets, 0, n_presets, f"the {self.task}'s presets")
-        batch = self.num_envs * self.ppo.num_steps
-        if batch > MAX_BATCH:
-            raise ValueError(f"a rollout batch of num_envs x rollout = {batch} is more than {MAX_BATCH} transitions")
-        if self.total_steps < batch:
-            raise ValueError(
-                f"TrainConfig.total_steps = {self.total_steps} is less than one rollout batch "
-                f"(num_envs x rollout = {self.num_envs} x {self.ppo.num_steps} = {batch})"
-            )
+        self.num_envs = _whole("EnvConfig.num_envs", self.num_envs, 1, MAX_WORLDS)
 
     @property
     def env_id(self) -> str:
@@ -155,28 +112,109 @@ class TrainConfig:
     def env_kwargs(self) -> dict[str, Any]:
         return task_env_kwargs(self.task, self.robots)
 
+
+@dataclass
+class TrainConfig:
+    """One training job. In a ``unn train --config`` file: these fields at the top, then one table per section."""
+
+    agent: Literal["notice", "baseline", "bases"] = "notice"
+    """notice (trained through A/B bases), baseline (plain PPO, no bases) or bases (C/D under a frozen notice)."""
+    notice_path: str | None = None
+    """The frozen notice file, for agent=bases."""
+    total_steps: int = 3_000_000
+    """Training budget in env steps: at least one rollout batch, at most 1e10."""
+    seed: int = 0
+    """Seed of the networks' initialization, the env episodes and the minibatch order: 0 .. 2^32 - 1."""
+    eval_presets: int | None = None
+    """Evaluate the final agent on presets 0 .. N-1 (0 to skip; default: all of the task's presets, 2000 for the
+    catcher, 1500 for the double-catcher)."""
+    eval_every: int = 0
+    """Also evaluate on those presets every this many env steps while training (0: only at the end); the results
+    go to metrics.csv and to the train() callback."""
+    checkpoint_every: int = 10
+    """PPO iterations between checkpoints."""
+    env: EnvConfig = field(default_factory=EnvConfig)
+    bases: BasesConfig = field(default_factory=BasesConfig)
+    network: NetworkConfig = field(default_factory=NetworkConfig)
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+
+    def __post_init__(self) -> None:
+        for f in fields(self):  # sections given as plain tables from Python are validated alike
+            if isinstance(value := getattr(self, f.name), dict):
+                setattr(self, f.name, from_table(type(f.default_factory()), value, "TrainConfig", f.name))
+        if self.agent not in AGENTS:
+            raise ValueError(f"unknown agent {self.agent!r}; agents are {list(AGENTS)}")
+        expected = len(self.env.robots)
+        if self.agent != "baseline":
+            types = self.bases.types
+            if len(types) == 1 and expected == 2:
+                self.bases = replace(self.bases, types=types * 2)
+            if len(self.bases.types) != expected:
+                raise ValueError(f"give one base type per robot ({expected}), got {list(types)}")
+        if self.agent == "notice" and not set(self.bases.types) <= {"A", "B"}:
+            raise ValueError(f"a notice is trained through fixed bases (A or B), got {list(self.bases.types)}")
+        if self.agent == "bases":
+            if self.notice_path is None:
+                raise ValueError("agent=bases needs notice_path: the frozen notice to train bases under")
+            if not set(self.bases.types) & {"C", "D"}:
+                raise ValueError(f"agent=bases trains C or D bases, got {list(self.bases.types)}")
+        n_presets = TASK_PRESETS[self.env.task]
+        if self.eval_presets is None:
+            self.eval_presets = n_presets
+        self.total_steps = _whole("TrainConfig.total_steps", self.total_steps, 1, MAX_TOTAL_STEPS)
+        self.seed = _whole("TrainConfig.seed", self.seed, 0, MAX_SEED)
+        self.checkpoint_every = _whole("TrainConfig.checkpoint_every", self.checkpoint_every, 1, None)
+        what = f"the {self.env.task}'s presets"
+        self.eval_presets = _whole("TrainConfig.eval_presets", self.eval_presets, 0, n_presets, what)
+        self.eval_every = _whole("TrainConfig.eval_every", self.eval_every, 0, None)
+        if self.eval_every and not self.eval_presets:
+            raise ValueError("TrainConfig.eval_every needs eval_presets >= 1: the presets to evaluate on")
+        num_envs, rollout = self.env.num_envs, self.ppo.num_steps
+        batch = num_envs * rollout
+        if batch > MAX_BATCH:
+            raise ValueError(f"a rollout batch of num_envs x rollout = {batch} is more than {MAX_BATCH} transitions")
+        if self.total_steps < batch:
+            raise ValueError(
+                f"TrainConfig.total_steps = {self.total_steps} is less than one rollout batch "
+                f"(num_envs x rollout = {num_envs} x {rollout} = {batch})"
+            )
+
+    @property
+    def env_id(self) -> str:
+        return self.env.env_id
+
+    def env_kwargs(self) -> dict[str, Any]:
+        return self.env.env_kwargs()
+
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
+    def to_toml(self) -> str:
+        return to_toml(self, "unn train config (resolved). Train with it: unn train --config FILE")
+
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ValueError(f"unknown config field(s) {unknown}; known fields are {sorted(known)}")
-        return cls(**data)
+    def from_dict(cls, data: dict[str, Any], where: str = "config") -> TrainConfig:
+        """A config from its table (a TOML file's); errors name ``where`` and the field."""
+        return from_table(cls, data, where)
+
+
+TrainCallback = Callable[[int, "Agent", dict[str, float]], bool | None]
+"""``callback(step, agent, metrics)`` after every PPO iteration: the env steps so far, the agent and the
+iteration's metrics row (with ``eval_successes``, ``eval_success_rate`` and ``eval_mean_return`` when
+``eval_every`` is set: NaN where no evaluation ran). Return True to stop early (the run is then finished
+as at the end of its budget); an exception it raises propagates and leaves the run folder resumable."""
 
 
 def _whole(name: str, value: Any, low: int, high: int | None, what: str = "") -> int:
-    """``value`` as an int in ``low .. high``, or a ValueError naming the field (floats must be whole)."""
+    """``value`` as an int in ``low .. high``, or a ValueError naming the field ``name`` (floats must be whole)."""
     if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
-        raise ValueError(f"TrainConfig.{name} must be a whole number, got {value!r}")
+        raise ValueError(f"{name} must be a whole number, got {value!r}")
     if isinstance(value, float | np.floating) and not (math.isfinite(value) and float(value).is_integer()):
-        raise ValueError(f"TrainConfig.{name} must be a whole number, got {value}")
+        raise ValueError(f"{name} must be a whole number, got {value}")
     number = int(value)
     if number < low or (high is not None and number > high):
         limit = f"at least {low}" if high is None else f"in {low} .. {high}" + (f" ({what})" if what else "")
-        raise ValueError(f"TrainConfig.{name} must be {limit}, got {number}")
+        raise ValueError(f"{name} must be {limit}, got {number}")
     return number
 
 
@@ -187,6 +225,8 @@ class TrainResult:
     seconds: float
     eval: dict[str, Any] | None
     curve: list[dict[str, float]]
+    stopped_early: bool = False
+    """The callback stopped training before the budget."""
 
 
 def signature_for(env: gym.vector.VectorEnv, env_id: str) -> NoticeSignature:
@@ -199,23 +239,27 @@ def build_agent(config: TrainConfig, env: gym.vector.VectorEnv, run_dir: Path, n
 
     ``notice`` is the frozen notice of an ``agent=bases`` job (`frozen_notice`).
     """
-    arms = [resolve_arm(r) for r in config.robots]
+    arms = [resolve_arm(r) for r in config.env.robots]
+    net = config.network
     n_obs = sum(int(np.prod(space.shape)) for space in env.single_observation_space.values())
     if config.agent == "baseline":
-        return BaselineAgent(n_obs, int(np.prod(env.single_action_space.shape)))
+        n_actions = int(np.prod(env.single_action_space.shape))
+        return BaselineAgent(n_obs, n_actions, net.hidden, critic_hidden=net.critic_hidden, **net.log_std_kwargs())
     inputs, outputs = [], []
-    for k, (arm, kind) in enumerate(zip(arms, config.bases, strict=True)):
+    for k, (arm, kind) in enumerate(zip(arms, config.bases.types, strict=True)):
         path = run_dir / f"bases_{k}.pt"
         if path.exists():  # resuming: the bases were built (and B fitted) before
             _, input_base, output_base = load_bases(path, arm)
         else:
-            input_base, output_base = make_bases(arm, kind, seed=config.seed + 17 * k)
+            seed = config.seed + 17 * k
+            input_base, output_base = make_bases(arm, kind, seed, config.bases, **net.log_std_kwargs())
             save_bases(path, arm, input_base, output_base)
         inputs.append(input_base)
         outputs.append(output_base)
     if config.agent == "notice":
-        return NoticeAgent(Notice(signature_for(env, config.env_id)), inputs, outputs, n_obs)
-    return BaseAgent(notice, inputs, outputs, n_obs)
+        notice = Notice(signature_for(env, config.env_id), net.hidden, **net.log_std_kwargs())
+        return NoticeAgent(notice, inputs, outputs, n_obs, net.critic_hidden)
+    return BaseAgent(notice, inputs, outputs, n_obs, net.critic_hidden)
 
 
 def frozen_notice(config: TrainConfig, env: gym.vector.VectorEnv) -> Notice | None:
@@ -228,7 +272,7 @@ def frozen_notice(config: TrainConfig, env: gym.vector.VectorEnv) -> Notice | No
 def make_train_env(config: TrainConfig) -> gym.vector.VectorEnv:
     return gym.make_vec(
         config.env_id,
-        num_envs=config.num_envs,
+        num_envs=config.env.num_envs,
         vectorization_mode="vector_entry_point",
         autoreset_mode="SameStep",
         **config.env_kwargs(),
@@ -238,12 +282,16 @@ def make_train_env(config: TrainConfig) -> gym.vector.VectorEnv:
 def check_job(config: TrainConfig, run_dir: str | Path, resume: bool = False) -> None:
     """Everything `train` refuses, checked without writing anything: the run folder (writable,
     empty or a run of this config to resume), the env, and the frozen notice's file and interface."""
-    check_run_folder(Path(run_dir), config.to_dict(), resume)
+    check_run_folder(Path(run_dir), config, resume)
     env = make_train_env(config)
     try:
         frozen_notice(config, env)
     finally:
         env.close()
+
+
+EVAL_KEYS = ("eval_successes", "eval_success_rate", "eval_mean_return")
+"""The metrics of an evaluation during training (``eval_every``)."""
 
 
 class TrainingInterrupted(KeyboardInterrupt):
@@ -260,15 +308,24 @@ class TrainingInterrupted(KeyboardInterrupt):
         super().__init__(f"interrupted at step {step}; continue with --resume{where}")
 
 
-def train(config: TrainConfig, run_dir: str | Path, resume: bool = False, progress: Any = None) -> TrainResult:
-    """Run one training job in ``run_dir``; ``progress(step, total)`` is called after each iteration.
+def train(
+    config: TrainConfig,
+    run_dir: str | Path,
+    resume: bool = False,
+    progress: Any = None,
+    callback: TrainCallback | None = None,
+) -> TrainResult:
+    """Run one training job in ``run_dir``.
+
+    ``progress(step, total)`` is called after each iteration, then ``callback`` (`TrainCallback`),
+    which can stop training early (the run is then finished, its checkpoint at the step it stopped).
 
     Raises ValueError (nothing written) for a job `check_job` refuses, `unn.files.FolderBusy`
     when another process trains in the folder, `TrainingInterrupted` on Ctrl-C, and OSError
     naming the file when a write fails (a full disk); the last checkpoint survives all of these.
     """
     run_dir = Path(run_dir)
-    check_run_folder(run_dir, config.to_dict(), resume)
+    check_run_folder(run_dir, config, resume)
     torch.set_num_threads(1)
     torch.manual_seed(config.seed)
     env = make_train_env(config)
@@ -278,9 +335,9 @@ def train(config: TrainConfig, run_dir: str | Path, resume: bool = False, progre
     try:
         with run_lock(run_dir):
             # Read again under the lock: another process may have written the folder meanwhile.
-            previous = check_run_folder(run_dir, config.to_dict(), resume)
+            previous = check_run_folder(run_dir, config, resume)
             remove_stale_temp_files(run_dir)  # what a writer killed mid-write left
-            atomic_write(run_dir / CONFIG, json.dumps(config.to_dict(), indent=2))
+            atomic_write(run_dir / CONFIG, config.to_toml())
             agent = build_agent(config, env, run_dir, notice)
             ppo = PPO(agent, env, config.ppo, config.total_steps, config.seed)
             seconds_before = 0.0
@@ -289,7 +346,9 @@ def train(config: TrainConfig, run_dir: str | Path, resume: bool = False, progre
                 checkpoint["step"] = ppo.global_step
             metrics = MetricsLog(run_dir, previous)
             try:
-                result = _train_loop(config, run_dir, ppo, agent, metrics, seconds_before, progress, checkpoint)
+                result = _train_loop(
+                    config, run_dir, ppo, agent, metrics, seconds_before, progress, callback, checkpoint
+                )
             finally:
                 metrics.close()
     except KeyboardInterrupt:
@@ -307,11 +366,18 @@ def _train_loop(
     metrics: MetricsLog,
     seconds_before: float,
     progress: Any,
+    callback: TrainCallback | None,
     checkpoint: dict[str, int | None],
 ) -> TrainResult:
     """The iterations left, checkpointed; then the artifacts and the final evaluation."""
     start = time.perf_counter()
-    while ppo.iteration < ppo.iterations:
+
+    def save() -> None:
+        save_checkpoint(run_dir / CHECKPOINT, ppo, seconds_before + time.perf_counter() - start)
+        checkpoint["step"] = ppo.global_step
+
+    stop = False
+    while ppo.iteration < ppo.iterations and not stop:
         stats, log = ppo.iterate()
         row = {
             "step": ppo.global_step,
@@ -321,26 +387,44 @@ def _train_loop(
             "success_rate": float(np.mean(log.successes)) if log.successes else float("nan"),
             **stats,
         }
+        if config.eval_every:
+            row.update(_evaluation_during_training(config, agent, ppo))
         metrics.write(row)
         if ppo.iteration % config.checkpoint_every == 0 or ppo.iteration == ppo.iterations:
-            save_checkpoint(run_dir / CHECKPOINT, ppo, seconds_before + time.perf_counter() - start)
-            checkpoint["step"] = ppo.global_step
+            save()
         if progress is not None:
             progress(ppo.global_step, ppo.iterations * ppo.batch_size)
+        if callback is not None and callback(ppo.global_step, agent, row):
+            stop = True
+            save()  # the run ends here; its checkpoint says where
     seconds = seconds_before + time.perf_counter() - start
 
     save_artifacts(agent, config, run_dir)
     summary = None
     if config.eval_presets:
-        result = evaluate(config.env_id, agent, config.eval_presets, num_envs=config.num_envs, **config.env_kwargs())
+        kwargs = config.env_kwargs()
+        result = evaluate(config.env_id, agent, config.eval_presets, num_envs=config.env.num_envs, **kwargs)
         summary = {**result.summary(), "train_seconds": seconds, "train_steps": ppo.global_step}
         buffer = io.BytesIO()
         np.savez(buffer, presets=result.presets, returns=result.returns, success=result.success)
         atomic_write(run_dir / "eval_presets.npz", buffer.getvalue())
         atomic_write(run_dir / "eval.json", json.dumps(summary, indent=2))
     # Written last: its presence says the run is complete.
-    atomic_write(run_dir / "train.json", json.dumps({"steps": ppo.global_step, "seconds": seconds}, indent=2))
-    return TrainResult(run_dir, ppo.global_step, seconds, summary, metrics.rows)
+    done = {"steps": ppo.global_step, "seconds": seconds, "stopped_early": stop}
+    atomic_write(run_dir / "train.json", json.dumps(done, indent=2))
+    return TrainResult(run_dir, ppo.global_step, seconds, summary, metrics.rows, stop)
+
+
+def _evaluation_during_training(config: TrainConfig, agent: Agent, ppo: PPO) -> dict[str, float]:
+    """The ``eval_*`` entries of an iteration's metrics: an evaluation when a multiple of eval_every
+    was crossed (not at the last iteration, which the final evaluation covers), else NaN."""
+    due = ppo.global_step // config.eval_every > (ppo.global_step - ppo.batch_size) // config.eval_every
+    if not due or ppo.iteration == ppo.iterations:
+        return dict.fromkeys(EVAL_KEYS, float("nan"))
+    # The deterministic policy on fixed presets: no sampling, so training's random streams are untouched.
+    result = evaluate(config.env_id, agent, config.eval_presets, num_envs=config.env.num_envs, **config.env_kwargs())
+    s = result.summary()
+    return dict(zip(EVAL_KEYS, (float(s["successes"]), float(s["success_rate"]), float(s["mean_return"])), strict=True))
 
 
 def save_artifacts(agent: Agent, config: TrainConfig, run_dir: Path) -> None:
@@ -348,7 +432,7 @@ def save_artifacts(agent: Agent, config: TrainConfig, run_dir: Path) -> None:
     if isinstance(agent, (NoticeAgent, BaseAgent)):  # a bases run keeps a copy of its frozen notice
         agent.notice.save(run_dir / "notice.pt")
     if isinstance(agent, (NoticeAgent, BaseAgent)):
-        for k, (robot, i, o) in enumerate(zip(config.robots, agent.inputs, agent.outputs, strict=True)):
+        for k, (robot, i, o) in enumerate(zip(config.env.robots, agent.inputs, agent.outputs, strict=True)):
             save_bases(run_dir / f"bases_{k}.pt", resolve_arm(robot), i, o)
     if isinstance(agent, BaselineAgent):
         atomic_torch_save(
