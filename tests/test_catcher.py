@@ -141,7 +141,7 @@ def compare_vector_with_singles(robot: str, num: int = 16) -> int:
     """Presets 0..num-1 in one vector env and in ``num`` single envs, with the same actions:
     observations, rewards and episode ends must agree bit for bit. Returns the steps compared."""
     vec = make_vec(robot, num_envs=num, autoreset_mode="Disabled")
-    singles = [make(robot) for _ in range(num)]
+    singles = [gym.make(CATCHER_ID, robot=robot) for _ in range(num)]  # with the spec's TimeLimit (500)
     n = preset_arm(robot).n_joints
     actions = np.random.default_rng(0).uniform(-1, 1, (500, num, n)).astype(np.float32)
     obs, _ = vec.reset(options={"preset": list(range(num))})
@@ -157,7 +157,9 @@ def compare_vector_with_singles(robot: str, num: int = 16) -> int:
             o, r, term, trunc, _ = singles[w].step(actions[t, w])
             for key in o:
                 np.testing.assert_array_equal(obs[key][w], o[key])
-            assert (reward[w], terminated[w], truncated[w]) == (r, term, trunc)
+            # TimeLimit also flags a step that terminates on the limit truncated; the vector env
+            # (and SB3's TimeLimit.truncated) only one that did not terminate.
+            assert (reward[w], terminated[w], truncated[w]) == (r, term, trunc and not term)
             compared += 1
             alive[w] = not (term or trunc)
         if not alive.any():

@@ -15,6 +15,11 @@ import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+MAX_EPISODE_STEPS = 500
+"""Both tasks' episode length (the paper's): 500 control steps of 0.02 s. Registered as the env
+specs' ``max_episode_steps``: `gym.make` applies it as a `TimeLimit` and `gym.make_vec` passes it to
+the native vector env."""
+
 
 class BatchedTask(ABC):
     """``n_worlds`` episodes of one task, stepped together.
@@ -28,7 +33,8 @@ class BatchedTask(ABC):
     action_space: gym.spaces.Box
     n_presets: int
     n_worlds: int
-    max_episode_steps: int
+    max_episode_steps: int | None
+    """Truncate after this many steps; None leaves the time limit to a `TimeLimit` wrapper."""
 
     @abstractmethod
     def reset_worlds(self, worlds: np.ndarray, presets: list[int | None], rng: np.random.Generator) -> None:
@@ -72,7 +78,10 @@ class BatchedTask(ABC):
         self.physics_error |= blown_up
         reward = np.where(self.physics_error, 0.0, reward)
         terminated = fallen | self.physics_error
-        truncated = (self.steps >= self.max_episode_steps) & ~terminated
+        if self.max_episode_steps is None:
+            truncated = np.zeros_like(terminated)
+        else:
+            truncated = (self.steps >= self.max_episode_steps) & ~terminated
         return reward, terminated, truncated
 
     def check_actions(self, actions: Any) -> np.ndarray:
@@ -105,8 +114,20 @@ def _index(info: dict[str, np.ndarray], k: int) -> dict[str, Any]:
     return {key: value[k].item() if value.ndim == 1 else value[k] for key, value in info.items()}
 
 
+def check_max_episode_steps(value: int | None) -> int | None:
+    """A task's time limit: None (no limit of its own) or a positive integer."""
+    if value is not None and (isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1):
+        raise ValueError(f"max_episode_steps must be a positive integer or None, got {value!r}")
+    return None if value is None else int(value)
+
+
 class TaskEnv(gym.Env):
-    """A `BatchedTask` with one world, as an ordinary `gymnasium.Env`."""
+    """A `BatchedTask` with one world, as an ordinary `gymnasium.Env`.
+
+    Like Gymnasium's own envs, the single env has no time limit of its own by default: `gym.make`
+    wraps it in a `TimeLimit` of the registered ``max_episode_steps`` (500), or of the
+    ``max_episode_steps`` given to `gym.make`, so the limit is truncated once, in one place.
+    """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 50}
 

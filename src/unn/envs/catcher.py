@@ -9,7 +9,7 @@ import numpy as np
 import pymunk
 
 from unn.envs import presets as P
-from unn.envs.base import BatchedTask, TaskEnv, TaskVectorEnv
+from unn.envs.base import MAX_EPISODE_STEPS, BatchedTask, TaskEnv, TaskVectorEnv, check_max_episode_steps
 from unn.envs.physics import (
     ANGLE,
     BAR_LENGTH,
@@ -55,11 +55,10 @@ class CatcherTask(BatchedTask):
         self,
         robot: str | Path | ArmSpec = "arm3",
         n_worlds: int = 1,
-        max_episode_steps: int = 500,
+        max_episode_steps: int | None = MAX_EPISODE_STEPS,
         physics: PhysicsConfig | None = None,
     ) -> None:
-        if max_episode_steps < 1:
-            raise ValueError(f"max_episode_steps must be at least 1, got {max_episode_steps}")
+        max_episode_steps = check_max_episode_steps(max_episode_steps)
         self.arm = resolve_arm(robot)
         self.n_worlds = n_worlds
         self.max_episode_steps = max_episode_steps
@@ -203,15 +202,17 @@ class CatcherEnv(TaskEnv):
     ## Episode end
 
     Terminates when the ball falls below 0.25 m (or the physics blows up:
-    `info["physics_error"]`); truncates after `max_episode_steps` (500) steps of 0.02 s.
+    `info["physics_error"]`); truncates after 500 steps of 0.02 s: the registered spec's
+    `max_episode_steps`, applied by `gym.make` as a `TimeLimit` (`gym.make(..., max_episode_steps=N)`
+    changes it, `-1` removes it) and passed by `gym.make_vec` to the native vector env. The class
+    itself has no limit unless given `max_episode_steps`, so the limit is applied once.
     `info` carries `contact`, `held` (steps in contact so far) and `success` (`held > 450`,
     the paper's success criterion).
 
     ## Arguments
 
     `gym.make("unn/Catcher-v1", robot="arm5")`: `robot` is a preset name (`arm3`...`arm6`),
-    a path to a TOML arm file, or an `ArmSpec`. `max_episode_steps=500`,
-    `render_mode="rgb_array"`, `physics=PhysicsConfig(...)`.
+    a path to a TOML arm file, or an `ArmSpec`. `render_mode="rgb_array"`, `physics=PhysicsConfig(...)`.
 
     ## Version history
 
@@ -225,7 +226,7 @@ class CatcherEnv(TaskEnv):
     def __init__(
         self,
         robot: str | Path | ArmSpec = "arm3",
-        max_episode_steps: int = 500,
+        max_episode_steps: int | None = None,
         render_mode: str | None = None,
         physics: PhysicsConfig | None = None,
     ) -> None:
@@ -245,7 +246,7 @@ class CatcherVectorEnv(TaskVectorEnv):
         self,
         num_envs: int = 1,
         robot: str | Path | ArmSpec = "arm3",
-        max_episode_steps: int = 500,
+        max_episode_steps: int | None = MAX_EPISODE_STEPS,
         autoreset_mode: str = "NextStep",
         render_mode: str | None = None,
         physics: PhysicsConfig | None = None,

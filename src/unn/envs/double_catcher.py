@@ -11,7 +11,7 @@ import numpy as np
 import pymunk
 
 from unn.envs import presets as P
-from unn.envs.base import BatchedTask, TaskEnv, TaskVectorEnv
+from unn.envs.base import MAX_EPISODE_STEPS, BatchedTask, TaskEnv, TaskVectorEnv, check_max_episode_steps
 from unn.envs.catcher import CONTACT_TOLERANCE, bar_frame, blown_up
 from unn.envs.physics import (
     ANGLE,
@@ -139,11 +139,10 @@ class DoubleCatcherTask(BatchedTask):
         self,
         robots: Sequence[str | Path | ArmSpec] = ("arm3", "arm4"),
         n_worlds: int = 1,
-        max_episode_steps: int = 500,
+        max_episode_steps: int | None = MAX_EPISODE_STEPS,
         physics: PhysicsConfig | None = None,
     ) -> None:
-        if max_episode_steps < 1:
-            raise ValueError(f"max_episode_steps must be at least 1, got {max_episode_steps}")
+        max_episode_steps = check_max_episode_steps(max_episode_steps)
         self.arms = place_arms(robots)
         self.n_worlds = n_worlds
         self.max_episode_steps = max_episode_steps
@@ -319,7 +318,10 @@ class DoubleCatcherEnv(TaskEnv):
     ## Episode end
 
     Terminates when the beam's centre falls below 0.25 m (or the physics blows up:
-    `info["physics_error"]`); truncates after `max_episode_steps` (500) steps of 0.02 s.
+    `info["physics_error"]`); truncates after 500 steps of 0.02 s: the registered spec's
+    `max_episode_steps`, applied by `gym.make` as a `TimeLimit` (`gym.make(..., max_episode_steps=N)`
+    changes it, `-1` removes it) and passed by `gym.make_vec` to the native vector env. The class
+    itself has no limit unless given `max_episode_steps`, so the limit is applied once.
     `info` carries `contact_0`, `contact_1`, `held` (steps so far with both contacts) and
     `success`: `held > 450` and the beam within 0.1 m and 0.15 rad of the target now (read it at
     the episode's end).
@@ -328,7 +330,7 @@ class DoubleCatcherEnv(TaskEnv):
 
     `gym.make("unn/DoubleCatcher-v1", robots=("arm3", "arm4"))`: `robots` is a pair of preset
     names (`arm3`...`arm6`), TOML arm files or `ArmSpec`s (left, right; each arm's own `base` is
-    replaced by its slot's). `max_episode_steps=500`, `render_mode="rgb_array"`,
+    replaced by its slot's). `render_mode="rgb_array"`,
     `physics=PhysicsConfig(...)`.
 
     ## Version history
@@ -342,7 +344,7 @@ class DoubleCatcherEnv(TaskEnv):
     def __init__(
         self,
         robots: Sequence[str | Path | ArmSpec] = ("arm3", "arm4"),
-        max_episode_steps: int = 500,
+        max_episode_steps: int | None = None,
         render_mode: str | None = None,
         physics: PhysicsConfig | None = None,
     ) -> None:
@@ -362,7 +364,7 @@ class DoubleCatcherVectorEnv(TaskVectorEnv):
         self,
         num_envs: int = 1,
         robots: Sequence[str | Path | ArmSpec] = ("arm3", "arm4"),
-        max_episode_steps: int = 500,
+        max_episode_steps: int | None = MAX_EPISODE_STEPS,
         autoreset_mode: str = "NextStep",
         render_mode: str | None = None,
         physics: PhysicsConfig | None = None,
