@@ -110,7 +110,8 @@ def _preset_list(options: dict | None, n: int, n_presets: int) -> list[int | Non
     return presets
 
 
-def _index(info: dict[str, np.ndarray], k: int) -> dict[str, Any]:
+def world_entries(info: dict[str, np.ndarray], k: int) -> dict[str, Any]:
+    """World ``k``'s entries of batched arrays (an observation or an info): scalars as Python numbers."""
     return {key: value[k].item() if value.ndim == 1 else value[k] for key, value in info.items()}
 
 
@@ -144,13 +145,13 @@ class TaskEnv(gym.Env):
         super().reset(seed=seed)
         presets = _preset_list(options, 1, self.task.n_presets)
         self.task.reset_worlds(np.arange(1), presets, self.np_random)
-        info = _index(self.task.last_info(), 0)
-        return _index(self.task.observe(), 0), info
+        info = world_entries(self.task.last_info(), 0)
+        return world_entries(self.task.observe(), 0), info
 
     def step(self, action):
         reward, terminated, truncated, info = self.task.step(self.task.check_actions(action))
-        obs = _index(self.task.observe(), 0)
-        return obs, float(reward[0]), bool(terminated[0]), bool(truncated[0]), _index(info, 0)
+        obs = world_entries(self.task.observe(), 0)
+        return obs, float(reward[0]), bool(terminated[0]), bool(truncated[0]), world_entries(info, 0)
 
     def render(self):
         if self.render_mode == "rgb_array":
