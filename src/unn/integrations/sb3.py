@@ -26,10 +26,12 @@ contract of a ``DummyVecEnv`` of ``gym.make`` envs:
   sub-envs are worlds of one batched env: see each method).
 
 Same seeds, same actions: the same observations, rewards, dones and infos as the
-``DummyVecEnv``, bit for bit, up to each sub-env's first automatic restart; the restart's first
-observation is the same too, but a restarted world keeps its solver's warm-starting impulses
-for one substep (see `CatcherVectorEnv`), so the episodes after it drift apart by rounding
-(tested). Episode statistics come from SB3's ``VecMonitor``.
+``DummyVecEnv``, bit for bit, up to each sub-env's first automatic restart, and the restart's
+first observation too (tested). After it they differ: a restarted world keeps its joints'
+warm-starting impulses of the previous episode for one substep (as the native vector env's own
+autoreset does, see `CatcherVectorEnv`), which moved the joints of arm3 by up to 0.5 rad/s in the
+restart's first step (measured), where a fresh single env starts with none. Episode statistics
+come from SB3's ``VecMonitor``.
 """
 
 from __future__ import annotations
