@@ -2,6 +2,7 @@
 
 unn oracle [--robots arm3 arm4 arm5 arm6] [--presets 2000] [--gif runs/oracle/catcher.gif]
 unn render --policy oracle --robot arm5 --preset 3 --out episode.gif
+unn export runs/notice_arm3 --robot arm3 --onnx policy.onnx
 """
 
 from __future__ import annotations
@@ -193,6 +194,22 @@ def cmd_render(args: argparse.Namespace, console: Console) -> int:
     return 0
 
 
+def cmd_export(args: argparse.Namespace, console: Console) -> int:
+    from unn.export.graph import export_run
+
+    result = export_run(args.run, args.robot, args.onnx)
+    inputs = ", ".join(f"{name} ({width})" for name, width in result.inputs.items())
+    console.print(
+        f"wrote {result.path}: the {result.kind} policy of {args.run} for {' + '.join(args.robot)}, "
+        f"inputs {inputs} -> action ({result.n_actions}); onnxruntime matches the Python policy on "
+        f"{result.checked} observations (max |difference| {result.max_difference:.1e})",
+        markup=False,
+        highlight=False,
+        soft_wrap=True,
+    )
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace, console: Console) -> int:
     from unn.experiments.demo import DemoConfig, run_demo
 
@@ -268,6 +285,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--presets", type=_presets, default=CATCHER_PRESETS)
     p.add_argument("--against", help="a native run folder on the same robot(s) to compare with")
     p.set_defaults(func=cmd_transfer)
+
+    p = sub.add_parser("export", help="write a run's deployed policy (bases + notice, or the baseline) as ONNX")
+    p.add_argument("run", help="run folder")
+    p.add_argument("--robot", nargs="+", required=True, help="the run's robot(s), in order: what the graph drives")
+    p.add_argument("--onnx", required=True, metavar="FILE", help="the ONNX file to write")
+    p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("oracle", help="evaluate the scripted oracle (and zero/random policies) on the catcher presets")
     p.add_argument("--robots", nargs="+", default=list(PRESET_NAMES), help="preset names or .toml arm files")

@@ -1,0 +1,317 @@
+"""A run's deployed policy as one ONNX graph: ``unn export RUN --robot ARM --onnx FILE``.
+
+The graph is the deterministic policy that `unn evaluate` runs (the Gaussian's mean): for a
+notice run, every robot's input base, the notice and every robot's output base (the paper's
+eq. 6); for a baseline run, the actor. Its inputs are the env's observation entries by name
+(``robot`` and ``task``, or ``robot_0``, ``robot_1`` and ``task``), float32 with a batch
+dimension; its output ``action`` is the env's action, float32 in [-1, 1]. The numbers follow the
+Python pipeline's dtypes: the A bases in float64, the networks in float32.
+
+Every part is a torch module of ONNX-exportable operations: the networks as they are; the type
+A bases through their mirrors in `unn.export.torch_bases`; the type B input base's twist (the
+network's own derivative, taken by ``torch.func.jvp``, which the exporter cannot trace) by
+propagating the tangent through the network layer by layer, the same chain rule. ``torch.onnx.export``
+(the torch.export-based exporter, torch's default since 2.9, which needs onnxscript) writes the
+graph. Before anything is written, onnxruntime runs the graph on observations of the policy's
+own rollouts and its actions must match the Python policy's within ``TOLERANCE``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import logging
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from unn.bases.analytical import MAX_JOINT_ACCELERATION, AnalyticalInputBase, AnalyticalOutputBase
+from unn.bases.interface import INSTRUCTION
+from unn.bases.learned import LearnedInputBase, LearnedOutputBase, RLOutputBase
+from unn.evaluation import Policy
+from unn.experiments.artifacts import load_policy
+from unn.experiments.train import TrainConfig
+from unn.export.torch_bases import TorchAnalyticalInputBase, TorchAnalyticalOutputBase, limit_acceleration
+from unn.files import atomic_write
+from unn.policy.agents import BaselineAgent, ModularPolicy, robot_keys
+from unn.robots.spec import resolve_arm
+
+TOLERANCE = 1e-5
+"""Largest difference allowed between the graph's actions (onnxruntime) and the Python policy's."""
+CHECK_OBSERVATIONS = 1000
+"""Observations the export is checked on before it is written."""
+OPSET = 18
+
+
+def _require_onnx() -> None:
+    try:
+        import onnx  # noqa: F401
+        import onnxruntime  # noqa: F401
+        import onnxscript  # noqa: F401
+    except ImportError:
+        raise ValueError('ONNX export needs onnx, onnxruntime and onnxscript: pip install "unn[onnx]"') from None
+
+
+# ---------------------------------------------------------------------- torch forms of the learned bases
+class _LearnedInput(nn.Module):
+    """`LearnedInputBase` without ``torch.func.jvp``: the bar twist as the tangent of the pose
+    network, carried through each layer (linear: ``W t``; tanh: ``(1 - y^2) t``)."""
+
+    def __init__(self, base: LearnedInputBase) -> None:
+        super().__init__()
+        self.base = base
+
+    def forward(self, robot_obs: torch.Tensor) -> torch.Tensor:
+        b, n = self.base, self.base.arm.n_joints
+        x = (robot_obs[..., :n] - b.obs_centre[:n]) / b.obs_half[:n]
+        t = robot_obs[..., n:] / b.obs_half[:n]
+        for module in b.net:
+            if isinstance(module, nn.Linear):
+                x, t = F.linear(x, module.weight, module.bias), F.linear(t, module.weight)
+            elif isinstance(module, nn.Tanh):
+                x = torch.tanh(x)
+                t = t * (1 - x * x)
+            else:
+                raise ValueError(f"cannot export a B input base with a {type(module).__name__} layer")
+        pose, rate = x * b.out_scale, t * b.out_scale
+        cos, sin = pose[..., 2], pose[..., 3]
+        omega = (cos * rate[..., 3] - sin * rate[..., 2]) / (cos**2 + sin**2).clamp_min(1e-6)
+        return torch.cat([pose, rate[..., :2], omega[..., None]], dim=-1).to(torch.float64)
+
+
+class _LearnedOutput(nn.Module):
+    """`LearnedOutputBase.joint_actions`: the network, then the acceleration limit in float64."""
+
+    def __init__(self, base: LearnedOutputBase) -> None:
+        super().__init__()
+        self.base = base
+
+    def forward(self, instruction: torch.Tensor, robot_obs: torch.Tensor) -> torch.Tensor:
+        n, speed = self.base.arm.n_joints, float(self.base.arm.max_joint_speed)
+        qdot = self.base(torch.clamp(instruction, -1.0, 1.0), robot_obs).to(torch.float64) * speed
+        return limit_acceleration(qdot, robot_obs[..., n:].to(torch.float64), MAX_JOINT_ACCELERATION) / speed
+
+
+class _RLOutput(nn.Module):
+    """`RLOutputBase.joint_actions`: the Gaussian's mean, clipped."""
+
+    def __init__(self, base: RLOutputBase) -> None:
+        super().__init__()
+        self.base = base
+
+    def forward(self, instruction: torch.Tensor, robot_obs: torch.Tensor) -> torch.Tensor:
+        x = torch.cat([torch.clamp(instruction, -1.0, 1.0), robot_obs], dim=-1)
+        return torch.clamp(self.base.mean(self.base.norm(x)).to(torch.float64), -1.0, 1.0)
+
+
+def torch_input_base(base: object) -> nn.Module:
+    if type(base) is AnalyticalInputBase:
+        return TorchAnalyticalInputBase(base)
+    if type(base) is LearnedInputBase:
+        return _LearnedInput(base)
+    raise ValueError(f"no ONNX form for an input base of type {type(base).__name__}")
+
+
+def torch_output_base(base: object) -> nn.Module:
+    if type(base) is AnalyticalOutputBase:
+        return TorchAnalyticalOutputBase(base)
+    if type(base) is LearnedOutputBase:
+        return _LearnedOutput(base)
+    if type(base) is RLOutputBase:
+        return _RLOutput(base)
+    raise ValueError(f"no ONNX form for an output base of type {type(base).__name__}")
+
+
+# ---------------------------------------------------------------------- the deployed policies
+class DeployedNotice(nn.Module):
+    """`ModularPolicy.act` as a module: ``a = B_out(UNN(concat[B_in(s_i), s_t]), s_i)`` per robot.
+    Inputs: the robot observations in robot order, then the task observation."""
+
+    def __init__(self, policy: ModularPolicy) -> None:
+        super().__init__()
+        self.notice = policy.notice
+        self.inputs = nn.ModuleList(torch_input_base(b) for b in policy.inputs)
+        self.outputs = nn.ModuleList(torch_output_base(b) for b in policy.outputs)
+
+    def forward(self, *obs: torch.Tensor) -> torch.Tensor:
+        robots, task = obs[:-1], obs[-1]
+        features = [base(robot) for base, robot in zip(self.inputs, robots, strict=True)]
+        # As notice_inputs: float64 features beside the float32 task, then float32 for the notice.
+        s_prime = torch.cat([*features, task.to(torch.float64)], dim=-1).to(torch.float32)
+        instruction = self.notice(s_prime)
+        width = len(INSTRUCTION)
+        actions = [
+            base(instruction[..., k * width : (k + 1) * width], robot)
+            for k, (base, robot) in enumerate(zip(self.outputs, robots, strict=True))
+        ]
+        return torch.cat(actions, dim=-1).to(torch.float32)
+
+
+class DeployedBaseline(nn.Module):
+    """`BaselineAgent.act` as a module: the actor's mean on the whole observation, clipped."""
+
+    def __init__(self, agent: BaselineAgent) -> None:
+        super().__init__()
+        self.norm, self.net = agent.norm, agent.net
+
+    def forward(self, *obs: torch.Tensor) -> torch.Tensor:
+        return torch.clamp(self.net(self.norm(torch.cat(obs, dim=-1))), -1.0, 1.0)
+
+
+def deployed_module(policy: Policy) -> nn.Module:
+    if isinstance(policy, ModularPolicy):
+        return DeployedNotice(policy).eval()
+    if isinstance(policy, BaselineAgent):
+        return DeployedBaseline(policy).eval()
+    raise ValueError(f"no ONNX form for a policy of type {type(policy).__name__}")
+
+
+# ---------------------------------------------------------------------- ONNX
+def to_onnx(module: nn.Module, example: dict[str, np.ndarray], metadata: dict[str, str]) -> bytes:
+    """The module as a serialized ONNX model with a dynamic batch size; inputs named as ``example``'s keys."""
+    import onnx
+
+    names = list(example)
+    args = tuple(torch.as_tensor(example[k]) for k in names)
+    batch = torch.export.Dim("batch", min=1)
+    quiet = logging.getLogger("torch.onnx._internal.exporter._registration")  # torchvision-not-installed notes
+    level = quiet.level
+    quiet.setLevel(logging.ERROR)
+    try:
+        with warnings.catch_warnings(), contextlib.redirect_stdout(None):
+            warnings.simplefilter("ignore")  # the exporter's deprecation and axis-naming chatter
+            program = torch.onnx.export(
+                module,
+                args,
+                input_names=names,
+                output_names=["action"],
+                dynamic_shapes=(tuple({0: batch} for _ in names),),  # forward(*obs): one varargs entry
+                opset_version=OPSET,
+                dynamo=True,
+                verbose=False,
+            )
+    finally:
+        quiet.setLevel(level)
+    model = program.model_proto
+    for key, value in metadata.items():
+        onnx.helper.set_model_props(model, {**{p.key: p.value for p in model.metadata_props}, key: value})
+    onnx.checker.check_model(model)
+    return model.SerializeToString()
+
+
+class OnnxPolicy:
+    """An exported graph run by onnxruntime, with the ``act(obs)`` of every unn policy."""
+
+    def __init__(self, model: bytes | str | Path) -> None:
+        import onnxruntime as ort
+
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = options.inter_op_num_threads = 1  # small graphs: one thread is fastest
+        source = str(model) if isinstance(model, Path) else model
+        self.session = ort.InferenceSession(source, options, providers=["CPUExecutionProvider"])
+        self.inputs = [i.name for i in self.session.get_inputs()]
+
+    def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        feed = {name: np.ascontiguousarray(obs[name], dtype=np.float32) for name in self.inputs}
+        return self.session.run(["action"], feed)[0]
+
+
+def rollout_observations(policy: Policy, config: TrainConfig, count: int, seed: int = 0) -> dict[str, np.ndarray]:
+    """``count`` observations of the policy's own episodes (every 4th step of 40 envs, restarting
+    finished ones), batched as the env returns them."""
+    num_envs, every = 40, 4
+    vec = gym.make_vec(config.env_id, num_envs=num_envs, vectorization_mode="vector_entry_point", **config.env_kwargs())
+    obs, _ = vec.reset(seed=seed)
+    kept: list[dict[str, np.ndarray]] = []
+    step = 0
+    while len(kept) * num_envs < count:
+        if step % every == 0:
+            kept.append(obs)
+        obs, *_ = vec.step(policy.act(obs))
+        step += 1
+    vec.close()
+    return {key: np.concatenate([o[key] for o in kept])[:count] for key in kept[0]}
+
+
+# ---------------------------------------------------------------------- the command
+@dataclass(frozen=True)
+class ExportResult:
+    path: Path
+    kind: str
+    """notice (with each robot's base types) or baseline."""
+    inputs: dict[str, int]
+    """Input name -> width."""
+    n_actions: int
+    max_difference: float
+    """Largest |action difference| of onnxruntime vs the Python policy on the check observations."""
+    checked: int
+
+
+def check_robots(run_dir: str | Path, config: TrainConfig, robots: list[str]) -> None:
+    """The robots named for the export must be the run's own, in its order."""
+    if len(robots) != len(config.robots):
+        raise ValueError(f"run {run_dir} drives {len(config.robots)} robot(s) {list(config.robots)}; got {robots}")
+    for given, trained in zip(robots, config.robots, strict=True):
+        arm, own = resolve_arm(given), resolve_arm(trained)
+        if arm.n_joints != own.n_joints:
+            raise ValueError(
+                f"robot {given} has {arm.n_joints} joints, but run {run_dir}'s policy drives "
+                f"{trained} ({own.n_joints} joints)"
+            )
+        if dataclasses.replace(arm, name=own.name) != own:  # the name is a label: the same arm may be named twice
+            raise ValueError(
+                f"run {run_dir} was trained on {trained}, not {given} (same joint count, another arm); "
+                "move a notice to another arm with `unn transfer`"
+            )
+
+
+def check_output_path(path: str | Path) -> Path:
+    path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"--onnx {path} is a folder; give a file name")
+    for parent in path.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise ValueError(f"--onnx {path}: {parent} is a file, not a folder")
+            break
+    return path
+
+
+def export_run(run_dir: str | Path, robots: list[str], path: str | Path) -> ExportResult:
+    """Write run ``run_dir``'s deployed policy for ``robots`` as one ONNX graph at ``path``.
+
+    Everything is checked first (the run, the robots, the output path, then the exported graph
+    against the Python policy); a refused export writes nothing.
+    """
+    _require_onnx()
+    path = check_output_path(path)
+    policy, config = load_policy(run_dir)
+    check_robots(run_dir, config, robots)
+    observations = rollout_observations(policy, config, CHECK_OBSERVATIONS)
+    keys = robot_keys(observations) + ["task"]
+    observations = {k: observations[k] for k in keys}
+    kind = f"notice ({'/'.join(config.bases)} bases)" if isinstance(policy, ModularPolicy) else "baseline"
+    metadata = {
+        "unn.env_id": config.env_id,
+        "unn.robots": ",".join(config.robots),
+        "unn.policy": kind,
+        "unn.inputs": ",".join(keys),
+    }
+    model = to_onnx(deployed_module(policy), {k: v[:2] for k, v in observations.items()}, metadata)
+    expected = policy.act(observations)
+    got = OnnxPolicy(model).act(observations)
+    difference = float(np.abs(got.astype(np.float64) - expected).max())
+    if not difference <= TOLERANCE:  # also refuses NaN
+        raise ValueError(
+            f"the exported graph differs from the Python policy by {difference:.3g} (> {TOLERANCE:g}) on "
+            f"{CHECK_OBSERVATIONS} observations: nothing written (have the bases changed? see unn.export.torch_bases)"
+        )
+    atomic_write(path, model)
+    inputs = {k: int(v.shape[1]) for k, v in observations.items()}
+    return ExportResult(path, kind, inputs, int(expected.shape[1]), difference, len(expected))
