@@ -1,12 +1,13 @@
-"""The env ids as Gymnasium users meet them: spec time limits, TimeLimit, make_vec, retired ids."""
+"""The env ids as Gymnasium users meet them: spec time limits, TimeLimit, make_vec, retired ids, RecordVideo."""
 
 from __future__ import annotations
 
 import gymnasium as gym
+import imageio  # comes with moviepy (the video extra)
 import numpy as np
 import pytest
 from gymnasium.error import DeprecatedEnv
-from gymnasium.wrappers import TimeLimit
+from gymnasium.wrappers import RecordVideo, TimeLimit
 
 from unn.envs import CATCHER_ID, DOUBLE_CATCHER_ID, MAX_EPISODE_STEPS, RETIRED_IDS, PhysicsConfig
 
@@ -95,3 +96,20 @@ def test_retired_ids_fail_naming_the_new_one(old, new):
 def test_bad_task_time_limit_is_refused(bad):
     with pytest.raises(ValueError, match="max_episode_steps must be a positive integer or None"):
         gym.make_vec(CATCHER_ID, num_envs=2, vectorization_mode="vector_entry_point", max_episode_steps=bad)
+
+
+def test_record_video_writes_an_mp4_of_the_episode(tmp_path):
+    """Gymnasium's RecordVideo needs moviepy (the ``video`` extra); it then writes every frame."""
+    folder = tmp_path / "videos"
+    env = RecordVideo(gym.make(CATCHER_ID, render_mode="rgb_array"), str(folder), episode_trigger=lambda _: True)
+    env.reset(seed=0)
+    steps, done = 0, False
+    while not done:
+        _, _, terminated, truncated, _ = env.step(np.zeros(3, np.float32))
+        steps, done = steps + 1, terminated or truncated
+    env.close()
+    (video,) = folder.glob("*.mp4")
+    reader = imageio.get_reader(video)
+    frames = [frame for frame in reader]
+    assert reader.get_meta_data()["fps"] == 50 and frames[0].shape == (400, 400, 3)
+    assert len(frames) == steps + 1  # the reset frame and one per step
