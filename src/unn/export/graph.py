@@ -18,7 +18,6 @@ own rollouts and its actions must match the Python policy's within ``TOLERANCE``
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import logging
 import warnings
@@ -184,7 +183,7 @@ def to_onnx(module: nn.Module, example: dict[str, np.ndarray], metadata: dict[st
     level = quiet.level
     quiet.setLevel(logging.ERROR)
     try:
-        with warnings.catch_warnings(), contextlib.redirect_stdout(None):
+        with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the exporter's deprecation and axis-naming chatter
             program = torch.onnx.export(
                 module,
