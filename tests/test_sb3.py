@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 from stable_baselines3 import PPO
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_checker import check_env
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecMonitor, VecNormalize
 
@@ -159,6 +160,46 @@ def test_sb3_ppo_learns_on_the_adapter():
     # Measured: mean return on presets 0..127 from 2.0 to 21.3 (seed 0); ask for 5x.
     assert after["mean_return"] > 5 * before["mean_return"] > 0
     assert len(model.ep_info_buffer) == 100  # VecMonitor saw whole episodes end
+
+
+class RawRewards(BaseCallback):
+    """What the adapter handed SB3 at each step (before SB3 adds its truncation bootstraps), and the
+    critic's values of the truncated episodes' terminal observations, taken before the update."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.rewards: list[np.ndarray] = []
+        self.terminal: list[dict[int, dict]] = []
+        self.values: list[dict[int, float]] = []
+
+    def _on_step(self) -> bool:
+        self.rewards.append(self.locals["rewards"].copy())
+        infos = self.locals["infos"]
+        self.terminal.append({i: e["terminal_observation"] for i, e in enumerate(infos) if e["TimeLimit.truncated"]})
+        return True
+
+    def _on_rollout_end(self) -> None:
+        policy = self.model.policy
+        with torch.no_grad():
+            self.values = [
+                {i: policy.predict_values(policy.obs_to_tensor(obs)[0])[0, 0].item() for i, obs in step.items()}
+                for step in self.terminal
+            ]
+
+
+def test_sb3_bootstraps_truncated_episodes_from_the_terminal_observation():
+    venv = make_sb3_vec_env(CATCHER_ID, 8, seed=0, robot="arm3", max_episode_steps=10)
+    model = PPO("MultiInputPolicy", venv, n_steps=32, batch_size=64, n_epochs=1, seed=0, device="cpu", verbose=0)
+    raw = RawRewards()
+    model.learn(8 * 32, callback=raw)  # one rollout: every episode is truncated after 10 steps
+    stored = model.rollout_buffer.rewards  # (32, 8), with gamma * V(terminal observation) added where truncated
+    for t, values in enumerate(raw.values):
+        for i in range(8):
+            bootstrap = stored[t, i] - raw.rewards[t][i]
+            expected = model.gamma * values[i] if i in values else 0.0
+            assert bootstrap == pytest.approx(expected, rel=1e-5, abs=1e-6)
+    assert [sorted(v) for v in raw.values if v] == [list(range(8))] * 3  # steps 10, 20, 30 of every env
+    assert all(value != 0 for v in raw.values for value in v.values())
 
 
 def test_import_unn_does_not_import_sb3_and_a_missing_sb3_is_named():

@@ -198,8 +198,8 @@ def to_onnx(module: nn.Module, example: dict[str, np.ndarray], metadata: dict[st
     finally:
         quiet.setLevel(level)
     model = program.model_proto
-    for key, value in metadata.items():
-        onnx.helper.set_model_props(model, {**{p.key: p.value for p in model.metadata_props}, key: value})
+    # set_model_props replaces the exporter's own properties: keep them beside ours.
+    onnx.helper.set_model_props(model, {**{p.key: p.value for p in model.metadata_props}, **metadata})
     onnx.checker.check_model(model)
     return model.SerializeToString()
 
@@ -211,7 +211,7 @@ class OnnxPolicy:
         import onnxruntime as ort
 
         options = ort.SessionOptions()
-        options.intra_op_num_threads = options.inter_op_num_threads = 1  # small graphs: one thread is fastest
+        options.intra_op_num_threads = options.inter_op_num_threads = 1  # as torch in unn: the cores are shared
         source = str(model) if isinstance(model, Path) else model
         self.session = ort.InferenceSession(source, options, providers=["CPUExecutionProvider"])
         self.inputs = [i.name for i in self.session.get_inputs()]
