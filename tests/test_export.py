@@ -239,6 +239,7 @@ def a_toml_arm3_of_other_lengths(folder: Path) -> Path:
         ),
         (lambda d: ["export", FIXTURE, "--robot", "arm3", "--onnx", d], "is a folder"),
         (lambda d: ["export", FIXTURE, "--robot", "arm3", "--onnx", d / "long3.toml" / "p.onnx"], "is a file"),
+        (lambda d: ["export", FIXTURE, "--robot", "arm3", "--onnx", "/sys/unn/p.onnx"], "cannot write in /sys"),
     ],
 )
 def test_export_errors_are_one_line_and_write_nothing(make_argv, message, tmp_path, capsys, monkeypatch):

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import tempfile
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -278,6 +279,11 @@ def check_output_path(path: str | Path) -> Path:
         if parent.exists():
             if not parent.is_dir():
                 raise ValueError(f"--onnx {path}: {parent} is a file, not a folder")
+            try:  # before the export's work, not after it
+                with tempfile.TemporaryFile(dir=parent):
+                    pass
+            except OSError as e:
+                raise ValueError(f"--onnx {path}: cannot write in {parent} ({e.strerror or e})") from None
             break
     return path
 
@@ -311,6 +317,9 @@ def export_run(run_dir: str | Path, robots: list[str], path: str | Path) -> Expo
             f"the exported graph differs from the Python policy by {difference:.3g} (> {TOLERANCE:g}) on "
             f"{CHECK_OBSERVATIONS} observations: nothing written (have the bases changed? see unn.export.torch_bases)"
         )
-    atomic_write(path, model)
+    try:
+        atomic_write(path, model)  # all or nothing: a failed write leaves no file
+    except OSError as e:
+        raise ValueError(f"--onnx {path}: cannot write it ({e.strerror or e})") from None
     inputs = {k: int(v.shape[1]) for k, v in observations.items()}
     return ExportResult(path, kind, inputs, int(expected.shape[1]), difference, len(expected))
