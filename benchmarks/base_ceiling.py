@@ -10,7 +10,8 @@ oracle of the task plays every preset, in one run:
 * ``oracle``: its own joint-speed commands, straight to the env;
 * ``through A`` / ``through B``: the same commands turned into the bar twist they would produce,
   ``J(q) qdot``, expressed as an instruction (divided by `INSTRUCTION_SCALE`) and sent through
-  the A output base (`AnalyticalOutputBase`) or a B output base fitted to it.
+  the A output base (`AnalyticalOutputBase`) or a B output base fitted to it
+  (`unn.control.routing.ThroughOutputBases`); with ``--phases hold`` only the holding phase.
 
 The oracle reacts to where the arm really is, so what survives is a lower bound of what the best
 notice could do through that base. On redundant arms (4 joints and more) the oracle's approach
@@ -25,44 +26,18 @@ from __future__ import annotations
 
 import argparse
 
-import numpy as np
 import torch
 
 import unn  # noqa: F401  (registers the envs)
 from unn.bases.analytical import AnalyticalOutputBase
-from unn.bases.interface import INSTRUCTION_SCALE, OutputBase
+from unn.bases.interface import OutputBase
 from unn.bases.learned import LearnedOutputBase
 from unn.control import CatcherOracle
 from unn.control.double_oracle import DoubleCatcherOracle
+from unn.control.routing import ThroughOutputBases
 from unn.evaluation import evaluate
 from unn.experiments.train import TASK_IDS, task_env_kwargs
-from unn.robots.kinematics import bar_jacobian
 from unn.robots.spec import ArmSpec
-
-
-class ThroughOutputBases:
-    """The oracle's joint commands re-expressed as bar-twist instructions for output bases."""
-
-    def __init__(self, oracle, arms: list[ArmSpec], bases: list[OutputBase]) -> None:
-        self.oracle = oracle
-        self.arms = arms
-        self.bases = bases
-        self.scale = np.asarray(INSTRUCTION_SCALE)
-
-    def reset(self, worlds: np.ndarray) -> None:
-        self.oracle.reset(worlds)
-
-    def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
-        commands = self.oracle.act(obs).astype(np.float64)
-        keys = ["robot"] if len(self.arms) == 1 else [f"robot_{k}" for k in range(len(self.arms))]
-        actions, start = [], 0
-        for arm, base, key in zip(self.arms, self.bases, keys, strict=True):
-            n = arm.n_joints
-            q = obs[key][:, :n].astype(np.float64)
-            twist = np.einsum("bij,bj->bi", bar_jacobian(arm, q), commands[:, start : start + n] * arm.max_joint_speed)
-            actions.append(base.joint_actions(twist / self.scale, obs[key]))
-            start += n
-        return np.concatenate(actions, axis=-1).astype(np.float32)
 
 
 def make_oracle(task: str, arms: list[ArmSpec]):
@@ -77,14 +52,16 @@ def output_base(kind: str, arm: ArmSpec, seed: int = 0) -> OutputBase:
     return base
 
 
-def ceiling(task: str, robots: list[str], presets: int, kinds: list[str], num_envs: int = 50) -> dict[str, dict]:
+def ceiling(
+    task: str, robots: list[str], presets: int, kinds: list[str], num_envs: int = 50, phases: str = "all"
+) -> dict[str, dict]:
     """Summaries of the oracle and of the oracle through each base kind in ``kinds``."""
     env_kwargs = task_env_kwargs(task, robots)
     arms = list(env_kwargs["robots"]) if task == "double-catcher" else [env_kwargs["robot"]]
     env_id = TASK_IDS[task]
     out = {"oracle": evaluate(env_id, make_oracle(task, arms), presets, num_envs=num_envs, **env_kwargs).summary()}
     for kind in kinds:
-        policy = ThroughOutputBases(make_oracle(task, arms), arms, [output_base(kind, arm) for arm in arms])
+        policy = ThroughOutputBases(make_oracle(task, arms), arms, [output_base(kind, arm) for arm in arms], phases)
         out[kind] = evaluate(env_id, policy, presets, num_envs=num_envs, **env_kwargs).summary()
     return out
 
@@ -96,13 +73,14 @@ def main() -> None:
     parser.add_argument("--presets", type=int, default=None, help="presets 0 .. N-1 (default: all of the task's)")
     parser.add_argument("--bases", nargs="+", choices=["A", "B"], default=["A"])
     parser.add_argument("--num-envs", type=int, default=50)
+    parser.add_argument("--phases", choices=["all", "hold"], default="all", help="hold: route only the holding phase")
     args = parser.parse_args()
     torch.set_num_threads(1)
     double = args.task == "double-catcher"
     robots = args.robots or (["arm3", "arm3"] if double else ["arm3"])
     presets = args.presets or (1500 if double else 2000)
     try:
-        results = ceiling(args.task, robots, presets, args.bases, args.num_envs)
+        results = ceiling(args.task, robots, presets, args.bases, args.num_envs, args.phases)
     except ValueError as error:
         parser.error(str(error))
     oracle = results["oracle"]["successes"]

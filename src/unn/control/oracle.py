@@ -183,6 +183,13 @@ class CatcherOracle:
             }
         return self._state
 
+    @property
+    def caught(self) -> np.ndarray:
+        """Per env of the last batch: whether the ball was caught (the holding phase), ``(B,)``."""
+        if self._state is None:
+            raise ValueError("the oracle has not acted yet: call act() first")
+        return self._state["caught"].copy()
+
     # ------------------------------------------------------------------ acting
     def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         """Joint velocity commands in [-1, 1], shape ``(B, n)``, for a batch of observations."""

@@ -1,0 +1,36 @@
+"""The output-base contract (issue 10): good motions pass through the A output base.
+
+The scripted oracle's commands, routed through the A output base as bar-twist instructions, keep
+at least 95 % of its successes. On arm3 everything is routed (the exact inverse reproduces every
+command); on arm6 the holding phase is (its joint-space approach to the ball has a null-space
+part that no twist carries: see benchmarks/base_ceiling.py and the README).
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from unn.bases.analytical import AnalyticalOutputBase
+from unn.control import CatcherOracle
+from unn.control.routing import ThroughOutputBases
+from unn.envs import CATCHER_ID
+from unn.evaluation import evaluate
+from unn.robots import preset_arm
+
+
+@pytest.mark.parametrize(("name", "phases"), [("arm3", "all"), ("arm6", "hold")])
+def test_oracle_commands_survive_the_a_output_base(name, phases):
+    arm = preset_arm(name)
+    oracle = evaluate(CATCHER_ID, CatcherOracle(arm), 100, num_envs=50, robot=arm)
+    routed_policy = ThroughOutputBases(CatcherOracle(arm), [arm], [AnalyticalOutputBase(arm)], phases)
+    routed = evaluate(CATCHER_ID, routed_policy, 100, num_envs=50, robot=arm)
+    assert oracle.success.sum() >= 90  # the oracle itself: 96 of 100 on both (measured; routed: 96 and 96)
+    assert routed.success.sum() >= 0.95 * oracle.success.sum()
+
+
+def test_routing_checks_its_arguments():
+    arm = preset_arm("arm3")
+    with pytest.raises(ValueError, match="phases must be"):
+        ThroughOutputBases(CatcherOracle(arm), [arm], [AnalyticalOutputBase(arm)], "catch")
+    with pytest.raises(ValueError, match="one output base per arm"):
+        ThroughOutputBases(CatcherOracle(arm), [arm, arm], [AnalyticalOutputBase(arm)])
