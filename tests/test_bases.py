@@ -83,10 +83,12 @@ def test_analytical_output_base_produces_the_instructed_twist(preset, rng):
     np.testing.assert_allclose(produced, instruction * SCALE, atol=1e-10)
     pinv = np.einsum("bij,bj->bi", np.linalg.pinv(bar_jacobian(preset, q)), instruction * SCALE)
     np.testing.assert_allclose(action * preset.max_joint_speed, pinv, atol=1e-10)
-    # The default base keeps 30 % of the measured joint speeds (clipped to the top speed).
+    # The default base keeps 1 - 3/n of the measured joint speeds (clipped to the top speed):
+    # none on arm3, half on arm6.
+    keep = {"arm3": 0.0, "arm4": 0.25, "arm5": 0.4, "arm6": 0.5}[preset.name]
     smoothed = AnalyticalOutputBase(preset).joint_actions(instruction, obs)
     now = np.clip(obs[:, preset.n_joints :] / preset.max_joint_speed, -1, 1)
-    np.testing.assert_allclose(smoothed, 0.7 * action + 0.3 * now, atol=1e-12)
+    np.testing.assert_allclose(smoothed, (1 - keep) * action + keep * now, atol=1e-12)
     with pytest.raises(ValueError, match="smoothing must be in"):
         AnalyticalOutputBase(preset, smoothing=1.0)
 

@@ -84,6 +84,16 @@ def test_loading_into_another_interface_names_the_difference(tmp_path, change, f
         Notice.load(path, expected=replace(SIGNATURE, **change))
 
 
+def test_a_notice_of_the_old_interface_is_refused_by_name(tmp_path):
+    """Interface 1 (instructions of +-2 m/s through damped bases) cannot drive the new bases."""
+    path = tmp_path / "old.pt"
+    notice = Notice(SIGNATURE)
+    payload = {"format": "unn-notice/1", "signature": {}, "hidden": [64, 64], "state": notice.state_dict()}
+    atomic_torch_save(payload, path)
+    with pytest.raises(ValueError, match=r"old interface unn-notice/1 .*reads unn-notice/2: retrain the notice"):
+        Notice.load(path)
+
+
 def test_damaged_or_foreign_files_give_a_clear_error(tmp_path):
     path = trained_looking_notice().save(tmp_path / "notice.pt")
     data = path.read_bytes()

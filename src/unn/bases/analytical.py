@@ -24,8 +24,15 @@ class AnalyticalInputBase:
         return np.concatenate(features, axis=-1)
 
 
-SMOOTHING = 0.3
-"""The fraction of the measured joint speeds kept in each command (see `AnalyticalOutputBase`)."""
+def default_smoothing(arm: ArmSpec) -> float:
+    """The fraction of the measured joint speeds an output base keeps in its commands: ``1 - 3/n``.
+
+    0 for three joints, 0.25, 0.4, 0.5 for four to six. Long chains track sudden changes of their
+    joint speeds badly (each motor's reaction loads the joints below it; the oracle's command
+    ramps are gentler for them for the same reason), and a notice trained on arm3 shook the ball
+    off arm6's bar without it (README: 0 successes of 2000, 1802 with it).
+    """
+    return max(0.0, 1.0 - 3.0 / arm.n_joints)
 
 
 class AnalyticalOutputBase:
@@ -36,8 +43,7 @@ class AnalyticalOutputBase:
     twist an instruction of 1 asks for). Every twist the arm can produce within its joint speeds
     and limits is produced exactly; for one it cannot, the joints that can help run at full speed.
     The command then keeps a fraction ``smoothing`` of the measured joint speeds (a first-order
-    filter): long chains track sudden changes badly (each motor's reaction loads the joints below
-    it), and without it an arm3 notice moved to arm6 shook every ball off (README). No damping:
+    filter; `default_smoothing` by default: none for three joints, more for longer chains). No damping:
     measured with the oracle's own commands routed through the base (benchmarks/base_ceiling.py),
     a damping of 0.3 m kept 19 % of its successes.
     """
@@ -45,8 +51,9 @@ class AnalyticalOutputBase:
     kind = "A"
 
     def __init__(
-        self, arm: ArmSpec, scale: tuple[float, float, float] = INSTRUCTION_SCALE, smoothing: float = SMOOTHING
+        self, arm: ArmSpec, scale: tuple[float, float, float] = INSTRUCTION_SCALE, smoothing: float | None = None
     ) -> None:
+        smoothing = default_smoothing(arm) if smoothing is None else smoothing
         if not 0.0 <= smoothing < 1.0:
             raise ValueError(f"smoothing must be in [0, 1), got {smoothing}")
         self.arm = arm
@@ -61,8 +68,10 @@ class AnalyticalOutputBase:
         return smooth(self.arm, action, qdot_now, self.smoothing)
 
 
-def smooth(arm: ArmSpec, action: np.ndarray, qdot_now: np.ndarray, smoothing: float = SMOOTHING) -> np.ndarray:
-    """Joint actions that keep a fraction ``smoothing`` of the measured joint speeds ``qdot_now``."""
+def smooth(arm: ArmSpec, action: np.ndarray, qdot_now: np.ndarray, smoothing: float | None = None) -> np.ndarray:
+    """Joint actions that keep a fraction ``smoothing`` (`default_smoothing` by default) of the
+    measured joint speeds ``qdot_now``."""
+    smoothing = default_smoothing(arm) if smoothing is None else smoothing
     now = np.clip(qdot_now / arm.max_joint_speed, -1.0, 1.0)
     return action + smoothing * (now - action)
 
