@@ -74,7 +74,7 @@ def test_mirror_smoothing_by_hand_and_against_numpy(rng):
     by_hand = T.smooth(arm, t64([[0.5, -1.0, 0.0, 1.0]]), t64([[1.5, -6.0, 0.75, 0.0]]), 0.3).numpy()
     np.testing.assert_allclose(by_hand, [[0.5, -1.0, 0.075, 0.7]], rtol=0, atol=1e-15)
     action, now = rng.uniform(-1, 1, (500, 4)), rng.uniform(-4, 4, (500, 4))
-    for smoothing in (analytical.SMOOTHING, 0.0, 0.9):
+    for smoothing in (analytical.default_smoothing(arm), 0.0, 0.9):
         np.testing.assert_array_equal(
             T.smooth(arm, t64(action), t64(now), smoothing).numpy(), analytical.smooth(arm, action, now, smoothing)
         )

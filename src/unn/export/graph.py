@@ -34,7 +34,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from unn.bases.analytical import SMOOTHING, AnalyticalInputBase, AnalyticalOutputBase
+from unn.bases.analytical import AnalyticalInputBase, AnalyticalOutputBase, default_smoothing
 from unn.bases.interface import INSTRUCTION
 from unn.bases.learned import LearnedInputBase, LearnedOutputBase, RLOutputBase
 from unn.evaluation import Policy
@@ -100,7 +100,7 @@ class _LearnedOutput(nn.Module):
         arm = self.base.arm
         instruction = saturate(instruction.to(torch.float64)).to(torch.float32)
         action = self.base(instruction, robot_obs).to(torch.float64)
-        return smooth(arm, action, robot_obs[..., arm.n_joints :].to(torch.float64), SMOOTHING)
+        return smooth(arm, action, robot_obs[..., arm.n_joints :].to(torch.float64), default_smoothing(arm))
 
 
 class _RLOutput(nn.Module):
