@@ -32,5 +32,7 @@ def test_routing_checks_its_arguments():
     arm = preset_arm("arm3")
     with pytest.raises(ValueError, match="phases must be"):
         ThroughOutputBases(CatcherOracle(arm), [arm], [AnalyticalOutputBase(arm)], "catch")
+    with pytest.raises(ValueError, match="needs an oracle that tells its holding phase"):
+        ThroughOutputBases(object(), [arm], [AnalyticalOutputBase(arm)], "hold")
     with pytest.raises(ValueError, match="one output base per arm"):
         ThroughOutputBases(CatcherOracle(arm), [arm, arm], [AnalyticalOutputBase(arm)])

@@ -23,6 +23,9 @@ class ThroughOutputBases:
     def __init__(self, oracle, arms: list[ArmSpec], bases: list[OutputBase], phases: str = "all") -> None:
         if phases not in ("all", "hold"):
             raise ValueError(f"phases must be 'all' or 'hold', got {phases!r}")
+        if phases == "hold" and not hasattr(type(oracle), "caught"):
+            name = type(oracle).__name__
+            raise ValueError(f"phases='hold' needs an oracle that tells its holding phase; {name} does not")
         if len(arms) != len(bases):
             raise ValueError(f"one output base per arm: {len(arms)} arms, {len(bases)} bases")
         self.oracle = oracle
