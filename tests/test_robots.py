@@ -220,3 +220,19 @@ def test_resolve_arm_rejects_unknown_name_and_wrong_type():
         resolve_arm("robot9")
     with pytest.raises(TypeError, match="robot must be"):
         resolve_arm(3)
+
+
+EXAMPLE_ARMS = sorted((Path(__file__).parents[1] / "experiments" / "robots").glob("*.toml"))
+
+
+@pytest.mark.parametrize("path", EXAMPLE_ARMS, ids=lambda p: p.stem)
+def test_example_arms_outside_the_presets_load_and_pass_the_env_checker(path: Path):
+    import gymnasium as gym
+    from gymnasium.utils.env_checker import check_env
+
+    arm = load_arm(path)
+    assert arm.n_joints >= 7 and len(set(arm.link_lengths)) > 1  # what they are there to show
+    assert sum(arm.link_lengths) == pytest.approx(1.2)
+    env = gym.make("unn/Catcher-v1", robot=str(path))
+    check_env(env.unwrapped)
+    env.close()
