@@ -49,6 +49,7 @@ class AnalyticalOutputBase:
     """
 
     kind = "A"
+    trainable = False
 
     def __init__(
         self, arm: ArmSpec, scale: tuple[float, float, float] = INSTRUCTION_SCALE, smoothing: float | None = None

@@ -6,13 +6,22 @@ of any number of joints. Shapes carry a leading batch dimension.
 * input base: robot observation ``[q (n), qdot (n)]`` -> features ``s'_i`` (`FEATURES`);
 * output base: instruction (`INSTRUCTION`, in [-1, 1] units scaled by `INSTRUCTION_SCALE`) and
   robot observation -> joint velocity action in [-1, 1]^n (scaled by the arm's top speed).
+
+An output base also says whether PPO trains it (``trainable``): a fixed one (types A, B) is a
+deterministic part of the pipeline; a trainable one (types C, D) carries a Gaussian over its joint
+actions (`TrainableOutputBase`), and the notice above it is then frozen. Input bases are never
+trained: the forward model is known (DESIGN.md section 2).
 """
 
 from __future__ import annotations
 
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
+
+if TYPE_CHECKING:
+    import torch
+    from torch import nn
 
 FEATURES = ("bar_x", "bar_y", "bar_cos", "bar_sin", "bar_vx", "bar_vy", "bar_omega")
 """s'_i: the bar pose (position, orientation as cos/sin) and the bar twist, task frame, SI units."""
@@ -32,12 +41,38 @@ class InputBase(Protocol):
 
 class OutputBase(Protocol):
     kind: str
+    trainable: bool
+    """True when PPO trains this base (a `TrainableOutputBase`); False when it is a fixed part of the pipeline."""
 
-    def joint_actions(self, instruction: np.ndarray, robot_obs: np.ndarray) -> np.ndarray: ...
+    def joint_actions(self, instruction: np.ndarray, robot_obs: np.ndarray) -> np.ndarray:
+        """The deterministic joint actions (for a trainable base: its Gaussian's mean, clipped to [-1, 1])."""
+        ...
+
+
+class TrainableOutputBase(OutputBase, Protocol):
+    """An output base PPO trains: a Gaussian over joint actions on its own normalized inputs."""
+
+    norm: nn.Module
+    """Running statistics of `inputs` (a `RunningNorm`), which belong to the base."""
+    log_std: torch.Tensor
+    """The Gaussian's state-independent log-std, one per joint."""
+
+    def inputs(self, instruction: np.ndarray, robot_obs: np.ndarray) -> torch.Tensor:
+        """The raw (unnormalized) network input of a batch."""
+        ...
+
+    def mean(self, x_normalized: torch.Tensor) -> torch.Tensor:
+        """The Gaussian's mean (unclipped joint actions) for normalized inputs."""
+        ...
+
+
+def check_robot_obs(robot_obs: np.ndarray, n: int) -> None:
+    """Refuse (ValueError) a robot observation whose width is not ``[q, qdot]`` of ``n`` joints."""
+    if robot_obs.shape[-1] != 2 * n:
+        raise ValueError(f"robot observation has {robot_obs.shape[-1]} entries, expected {2 * n} for {n} joints")
 
 
 def split_robot_obs(robot_obs: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
     """``[q, qdot]`` -> ``(q, qdot)``, checking the width against the arm's joint count."""
-    if robot_obs.shape[-1] != 2 * n:
-        raise ValueError(f"robot observation has {robot_obs.shape[-1]} entries, expected {2 * n} for {n} joints")
+    check_robot_obs(robot_obs, n)
     return robot_obs[..., :n].astype(np.float64), robot_obs[..., n:].astype(np.float64)

@@ -108,6 +108,7 @@ class LearnedOutputBase(_ArmNet):
     """
 
     kind = "B"
+    trainable = False
 
     def __init__(self, arm: ArmSpec, hidden: tuple[int, ...] = (64, 64)) -> None:
         super().__init__(arm)
@@ -207,6 +208,8 @@ class RLOutputBase(nn.Module):
     Input: the (clipped) instruction and the robot observation, normalized by running statistics
     that belong to this base. One hidden layer of 64 tanh units; log-std a free vector of size n.
     """
+
+    trainable = True
 
     def __init__(self, arm: ArmSpec, kind: str = "D", log_std: float = -0.5) -> None:
         super().__init__()
