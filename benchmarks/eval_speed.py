@@ -19,7 +19,7 @@ What is measured, for each batch size (``num_envs``) and each policy, in one run
   presets: 1M episode steps, ``ceil(2000 / num_envs) * num_envs * 500`` stepped) at this case's
   stepped rate.
 
-Policies: ``notice`` is a `NoticeAgent` through type A bases with untrained weights (its episodes
+Policies: ``notice`` is a `ModularPolicy` through type A bases with untrained weights (its episodes
 end early: the ball falls, so its 1M projection is what a trained agent that holds the ball for
 500 steps would cost per step); ``oracle`` is the scripted `unn.control.CatcherOracle` (catches
 most balls, so episodes run close to the full 500 steps: the realistic long-episode case, with a
@@ -42,7 +42,7 @@ from unn.bases.files import make_bases
 from unn.envs import CATCHER_ID
 from unn.evaluation import ZeroPolicy, evaluate
 from unn.experiments.train import signature_for
-from unn.policy.agents import NoticeAgent
+from unn.policy.agents import ModularPolicy
 from unn.policy.notice import Notice
 from unn.robots.spec import resolve_arm
 
@@ -79,9 +79,8 @@ def make_policy(case: str, robot: str):
     if case == "notice":
         torch.manual_seed(0)
         env = gym.make_vec(CATCHER_ID, num_envs=1, vectorization_mode="vector_entry_point", robot=robot)
-        n_obs = sum(int(np.prod(space.shape)) for space in env.single_observation_space.values())
         input_base, output_base = make_bases(resolve_arm(robot), "A", seed=0)
-        agent = NoticeAgent(Notice(signature_for(env, CATCHER_ID)), [input_base], [output_base], n_obs)
+        agent = ModularPolicy(Notice(signature_for(env, CATCHER_ID)), [input_base], [output_base])
         env.close()
         return agent
     raise ValueError(f"unknown case {case!r}")

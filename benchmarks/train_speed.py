@@ -11,8 +11,8 @@ device cpu, for every learner.
 
 * ours: `unn.algorithm.ppo.PPO` on the native vector env
   (``gym.make_vec("unn/Catcher-v1", robot="arm3", vectorization_mode="vector_entry_point",
-  autoreset_mode="SameStep")``), with a `BaselineAgent` (64-64 tanh actor and critic: the same
-  networks as SB3's MlpPolicy below), and, on a second line, a `NoticeAgent` through type A
+  autoreset_mode="SameStep")``), with the baseline (64-64 tanh actor and critic: the same
+  networks as SB3's MlpPolicy below), and, on a second line, a notice through type A
   bases (forward kinematics in, damped-least-squares IK out, both batched in numpy).
 * SB3: ``PPO("MlpPolicy", net_arch=dict(pi=[64, 64], vf=[64, 64]), activation_fn=Tanh)`` on
   ``make_vec_env("unn/Catcher-v1", robot="arm3", wrapper_class=FlattenObservation)`` (a
@@ -42,7 +42,7 @@ from unn.algorithm.ppo import PPO, PPOConfig
 from unn.bases.files import make_bases
 from unn.envs import CATCHER_ID
 from unn.experiments.train import signature_for
-from unn.policy.agents import BaselineAgent, NoticeAgent
+from unn.policy.agents import Critic, ModularPolicy, baseline
 from unn.policy.notice import Notice
 from unn.robots.spec import resolve_arm
 
@@ -61,10 +61,11 @@ class Ours:
         )
         n_obs = sum(int(np.prod(space.shape)) for space in self.env.single_observation_space.values())
         if agent_kind == "baseline":
-            agent = BaselineAgent(n_obs, int(np.prod(self.env.single_action_space.shape)))
+            agent = baseline([resolve_arm(args.robot)], n_obs)
         else:
             input_base, output_base = make_bases(resolve_arm(args.robot), "A", seed=seed)
-            agent = NoticeAgent(Notice(signature_for(self.env, CATCHER_ID)), [input_base], [output_base], n_obs)
+            notice = Notice(signature_for(self.env, CATCHER_ID))
+            agent = ModularPolicy(notice, [input_base], [output_base], Critic(n_obs))
         rollout = args.num_envs * args.n_steps
         config = PPOConfig(
             num_steps=args.n_steps, num_minibatches=rollout // args.batch_size, update_epochs=args.epochs
@@ -159,8 +160,8 @@ def main() -> None:
         parser.error(f"the rollout ({rollout}) must be a multiple of --batch-size ({args.batch_size})")
     torch.set_num_threads(1)
 
-    learners = {"ours, BaselineAgent (MLP 64-64)": Ours(args, "baseline")}
-    learners["ours, NoticeAgent (A bases)"] = Ours(args, "notice")
+    learners = {"ours, baseline (MLP 64-64)": Ours(args, "baseline")}
+    learners["ours, notice (A bases)"] = Ours(args, "notice")
     if not args.no_sb3:
         learners["SB3 PPO MlpPolicy (64-64)"] = SB3(args)
     names = list(learners)

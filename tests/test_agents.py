@@ -1,25 +1,34 @@
-"""Agents: the contract every agent kind keeps on both tasks, and which parameters PPO may train."""
+"""The modular policy: the contract it keeps for every kind of agent on both tasks, where its Gaussian
+sits (which parameters PPO may train), its frozen notice run once per step, and old files."""
 
 from __future__ import annotations
 
+import shutil
 from dataclasses import dataclass
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch
 
-from unn.algorithm.ppo import PPO, PPOConfig
+from unn.algorithm.ppo import PPO, PPOConfig, ppo_update
 from unn.bases.analytical import AnalyticalInputBase, AnalyticalOutputBase
+from unn.bases.identity import DirectOutput, RawObservation
 from unn.bases.interface import FEATURES
 from unn.bases.learned import LearnedInputBase, LearnedOutputBase, RLOutputBase
 from unn.envs import CATCHER_ID, DOUBLE_CATCHER_ID
-from unn.experiments.train import signature_for
-from unn.policy.agents import BaseAgent, BaselineAgent, ModularPolicy, NoticeAgent
+from unn.evaluation import evaluate
+from unn.experiments.artifacts import load_policy, run_config
+from unn.experiments.run_folder import CHECKPOINT, load_checkpoint, read_checkpoint, read_metrics
+from unn.experiments.train import build_agent, make_train_env, signature_for, train
+from unn.policy.agents import Critic, ModularPolicy, baseline, baseline_state_of_layout_1
 from unn.policy.notice import Notice
 from unn.robots import ArmSpec, preset_arm
 
 TASKS = {"catcher": (CATCHER_ID, ("arm3",)), "double-catcher": (DOUBLE_CATCHER_ID, ("arm3", "arm4"))}
+LAYOUT_1 = Path(__file__).parent / "data" / "baseline_layout1"
+"""A baseline run saved before the baseline was a modular policy (see tests/data/README.md)."""
 
 
 def make_env(task: str, num_envs: int = 6) -> gym.vector.VectorEnv:
@@ -70,18 +79,19 @@ CASES = [
 ]
 
 
-def build(case: Case, env: gym.vector.VectorEnv):
+def n_obs_of(env: gym.vector.VectorEnv) -> int:
+    return sum(int(np.prod(space.shape)) for space in env.single_observation_space.values())
+
+
+def build(case: Case, env: gym.vector.VectorEnv) -> ModularPolicy:
     env_id, robots = TASKS[case.task]
-    n_obs = sum(int(np.prod(space.shape)) for space in env.single_observation_space.values())
-    if case.agent == "baseline":
-        return BaselineAgent(n_obs, env.single_action_space.shape[0])
     arms = [preset_arm(r) for r in robots]
+    if case.agent == "baseline":
+        return baseline(arms, n_obs_of(env))
     pairs = [make_bases(arm, kind, seed=k) for k, (arm, kind) in enumerate(zip(arms, case.bases, strict=True))]
     inputs, outputs = [p[0] for p in pairs], [p[1] for p in pairs]
     torch.manual_seed(0)
-    notice = Notice(signature_for(env, env_id))
-    cls = NoticeAgent if case.agent == "notice" else BaseAgent
-    return cls(notice, inputs, outputs, n_obs)
+    return ModularPolicy(Notice(signature_for(env, env_id)), inputs, outputs, Critic(n_obs_of(env)))
 
 
 @pytest.fixture(params=CASES, ids=lambda c: c.id)
@@ -105,7 +115,7 @@ def test_agent_contract(setup):
     joints = [preset_arm(r).n_joints for r in TASKS[case.task][1]]
     n_task = obs["task"].shape[1]
 
-    x = agent.actor_inputs(obs)
+    step = agent.sample(obs)
     if case.agent == "notice":
         width, dims = len(joints) * len(FEATURES) + n_task, 3 * len(joints)
     elif case.agent == "bases":
@@ -113,60 +123,63 @@ def test_agent_contract(setup):
         width, dims = sum(3 + 2 * n for n in trained), sum(trained)
     else:
         width, dims = sum(2 * n for n in joints) + n_task, n_actions
-    assert x.shape == (batch, width) and x.dtype == torch.float32
-    assert torch.isfinite(x).all()
-
-    z = agent.normalize(x)
-    assert z.shape == x.shape and z.abs().max() <= 10.0
-    dist = agent.distribution(z)
-    assert dist.mean.shape == (batch, dims) and dist.std.shape == (batch, dims)
+    assert step.raw.shape == step.x.shape == (batch, width) and step.raw.dtype == torch.float32
+    assert torch.isfinite(step.raw).all() and step.x.abs().max() <= 10.0
+    assert step.dist.mean.shape == step.action.shape == (batch, dims)
     # The initial spread: e^-2 of the instruction range for a notice, e^-0.5 of the joint range otherwise.
     initial = -2.0 if case.agent == "notice" else -0.5
-    torch.testing.assert_close(dist.std, torch.full((batch, dims), float(np.exp(initial))))
+    torch.testing.assert_close(step.dist.std, torch.full((batch, dims), float(np.exp(initial))))
+    assert step.env_action.shape == (batch, n_actions) == (batch, sum(joints))
+    assert step.env_action.dtype == np.float32 and env.single_action_space.contains(step.env_action[0])
+    # The update re-evaluates the stored sample at the stored input: the rollout's log-probability.
+    logprob, entropy = agent.evaluate(step.x, step.action)
+    assert torch.equal(logprob, step.log_prob()) and logprob.shape == entropy.shape == (batch,)
+    # Sampling left the statistics alone.
+    assert torch.equal(agent.normalize(step.raw), step.x)
 
-    # Even far-out samples become valid env actions.
-    sample = (5.0 * dist.sample()).numpy()
-    actions = agent.env_actions(sample, obs)
-    assert actions.shape == (batch, n_actions) == (batch, sum(joints))
-    assert actions.dtype == np.float32
-    assert env.single_action_space.contains(actions[0])
-    assert np.abs(actions).max() <= 1.0 and np.isfinite(actions).all()
-
-    # act is the deterministic policy: the mean through the rest of the pipeline, the same every call.
+    # act is the deterministic policy, the same every call, and the stochastic one at zero spread.
     a1, a2 = agent.act(obs), agent.act(obs)
     np.testing.assert_array_equal(a1, a2)
-    np.testing.assert_array_equal(a1, agent.env_actions(dist.mean.detach().numpy(), obs))
-    assert a1.shape == (batch, n_actions)
-    # normalize(update=False) left the statistics alone.
-    torch.testing.assert_close(agent.normalize(x), z)
+    assert a1.shape == (batch, n_actions) and a1.dtype == np.float32
+    with torch.no_grad():
+        for part in agent.gaussian_on:
+            part.log_std.fill_(-float("inf"))
+    np.testing.assert_array_equal(agent.sample(obs).env_action, a1)
+
+    # Even far-out samples become valid env actions.
+    with torch.no_grad():
+        for part in agent.gaussian_on:
+            part.log_std.fill_(3.0)
+    far = agent.sample(obs)
+    assert far.action.abs().max() > 5.0
+    assert np.abs(far.env_action).max() <= 1.0 and np.isfinite(far.env_action).all()
 
 
 def test_trainable_parameters_are_exactly_the_learning_part(setup):
     case, env, agent, obs = setup
     trainable = {id(p) for p in agent.parameters() if p.requires_grad}
     expected = {id(p) for p in agent.critic.parameters()}
-    if case.agent == "notice":
-        expected |= {id(p) for p in agent.notice.parameters()}
-    elif case.agent == "bases":
-        expected |= {id(p) for b in agent.outputs if isinstance(b, RLOutputBase) for p in b.parameters()}
+    if case.agent == "bases":  # the Gaussian on the C/D bases, under a frozen notice
+        expected |= {id(p) for b in agent.outputs if b.kind in "CD" for p in b.parameters()}
         assert not any(p.requires_grad for p in agent.notice.parameters())
-    else:
-        expected |= {id(agent.log_std)} | {id(p) for p in agent.net.parameters()}
+        assert agent.gaussian_on == tuple(b for b in agent.outputs if b.kind in "CD")
+    else:  # the Gaussian on the notice (the baseline's network is in its place)
+        expected |= {id(p) for p in agent.notice.parameters()}
+        assert agent.gaussian_on == (agent.notice,)
     assert trainable == expected
     # Fixed (type B) bases are not parameters of the agent at all, so PPO cannot reach them.
-    if case.agent != "baseline":
-        for base in agent.inputs + agent.outputs:
-            if isinstance(base, (LearnedInputBase, LearnedOutputBase)):
-                assert not {id(p) for p in base.parameters()} & {id(p) for p in agent.parameters()}
+    for base in agent.inputs + agent.outputs:
+        if isinstance(base, (LearnedInputBase, LearnedOutputBase)):
+            assert not {id(p) for p in base.parameters()} & {id(p) for p in agent.parameters()}
     # PPO's optimizer holds exactly those.
     ppo = PPO(agent, env, PPOConfig(num_steps=2), total_steps=100, seed=0)
     held = {id(p) for group in ppo.optimizer.param_groups for p in group["params"]}
     assert held == expected
 
     # A gradient step of the actor's log-likelihood reaches the trainable actor and nothing frozen.
-    x = agent.normalize(agent.actor_inputs(obs))
-    dist = agent.distribution(x)
-    dist.log_prob(dist.mean.detach() + 0.1).sum().backward()
+    step = agent.sample(obs)
+    logprob, _ = agent.evaluate(step.x, step.dist.mean + 0.1)
+    logprob.sum().backward()
     actor = expected - {id(p) for p in agent.critic.parameters()}
     for p in agent.parameters():
         if id(p) in actor:
@@ -177,18 +190,41 @@ def test_trainable_parameters_are_exactly_the_learning_part(setup):
         assert all(p.grad is None for p in agent.notice.parameters())
 
 
+def test_the_notice_runs_once_per_rollout_step_and_a_frozen_one_not_in_the_update(setup):
+    case, env, agent, obs = setup
+    calls = []
+    agent.notice.net.register_forward_hook(lambda module, args, output: calls.append(args[0].shape[0]))
+    ppo = PPO(agent, env, PPOConfig(num_steps=4, num_minibatches=2, update_epochs=3), total_steps=48, seed=0)
+    batch, _ = ppo.collect()
+    assert calls == [env.num_envs] * 4  # one forward of the whole batch per step
+    calls.clear()
+    ppo_update(agent, ppo.optimizer, batch, ppo.config, ppo.generator)
+    # A trained notice is evaluated on each of the 2 x 3 minibatches; a frozen one is not needed there.
+    assert len(calls) == (0 if case.agent == "bases" else 6)
+    calls.clear()
+    agent.act(obs)
+    assert calls == [env.num_envs]
+
+
+def test_output_bases_say_whether_they_are_trainable():
+    arm = preset_arm("arm3")
+    fixed = [AnalyticalOutputBase(arm), LearnedOutputBase(arm), DirectOutput(arm)]
+    assert [b.trainable for b in fixed] == [False, False, False]
+    assert [RLOutputBase(arm, kind).trainable for kind in "CD"] == [True, True]
+
+
 @pytest.mark.parametrize("task", TASKS)
-def test_modular_policy_on_a_bases_equals_the_notice_agent(task):
+def test_act_is_the_pipeline_of_eq_6(task):
     env = make_env(task, num_envs=8)
     obs, _ = env.reset(seed=1)
     agent = build(Case(task, "notice", ("A",) * len(TASKS[task][1])), env)
     with torch.no_grad():  # a notice that has moved away from its near-zero initial output
         agent.notice.net[-1].weight.mul_(100.0)
-    agent.notice.norm.update(agent.actor_inputs(obs))
-    policy = ModularPolicy(agent.notice, agent.inputs, agent.outputs)
-    actions = policy.act(obs)
-    np.testing.assert_array_equal(actions, agent.act(obs))
+    agent.update_statistics(agent.sample(obs).raw)
+    actions = agent.act(obs)
     assert np.abs(actions).max() > 0.05  # not trivially zero
+    # A deployed policy (no critic) of the same parts acts the same.
+    np.testing.assert_array_equal(ModularPolicy(agent.notice, agent.inputs, agent.outputs).act(obs), actions)
     # The pipeline by hand: the instruction of each robot through its own inverse kinematics.
     s_prime = np.concatenate([b.features(obs[k]) for b, k in zip(agent.inputs, sorted(obs)[:-1], strict=True)], -1)
     s_prime = np.concatenate([s_prime, obs["task"]], -1)
@@ -205,18 +241,68 @@ def test_modular_policy_on_a_bases_equals_the_notice_agent(task):
     env.close()
 
 
-def test_agents_refuse_the_wrong_number_of_bases():
+def test_the_baseline_is_its_network_on_the_whole_observation():
+    env = make_env("double-catcher", num_envs=5)
+    obs, _ = env.reset(seed=2)
+    agent = build(Case("double-catcher", "baseline", ()), env)
+    assert [type(b) for b in agent.inputs + agent.outputs] == [RawObservation] * 2 + [DirectOutput] * 2
+    assert agent.notice.output_widths == (3, 4)
+    with torch.no_grad():
+        agent.notice.net[-1].weight.mul_(300.0)  # outputs beyond [-1, 1]: some clipped
+        flat = np.concatenate([obs["robot_0"], obs["robot_1"], obs["task"]], -1)
+        by_hand = agent.notice.net(agent.notice.norm(torch.as_tensor(flat))).numpy()
+    assert np.abs(by_hand).max() > 1.0
+    np.testing.assert_array_equal(agent.act(obs), np.clip(by_hand, -1.0, 1.0))
+    env.close()
+
+
+def test_a_policy_refuses_the_wrong_number_of_bases():
     env = make_env("double-catcher", num_envs=2)
     arm = preset_arm("arm3")
     notice = Notice(signature_for(env, DOUBLE_CATCHER_ID))
     a_in, a_out = AnalyticalInputBase(arm), AnalyticalOutputBase(arm)
     with pytest.raises(ValueError, match="drives 2 robot"):
-        NoticeAgent(notice, [a_in], [a_out], 40)
+        ModularPolicy(notice, [a_in], [a_out], Critic(40))
     with pytest.raises(ValueError, match="drives 2 robot"):
         ModularPolicy(notice, [a_in], [a_out])
-    with pytest.raises(ValueError, match="no output base of type C or D"):
-        BaseAgent(notice, [a_in, a_in], [a_out, a_out], 40)
+    with pytest.raises(ValueError, match="PPO trains a policy with a critic"):
+        PPO(ModularPolicy(notice, [a_in] * 2, [a_out] * 2), env, PPOConfig(num_steps=2), total_steps=8, seed=0)
     env.close()
+
+
+# ---------------------------------------------------------------------- files of the old layout
+def test_a_baseline_file_of_layout_1_loads_and_wins_what_it_won():
+    policy, config = load_policy(LAYOUT_1)
+    assert torch.load(LAYOUT_1 / "agent.pt", weights_only=True)["format"] == "unn-baseline/1"
+    result = evaluate(config.env_id, policy, 3, num_envs=8, **config.env_kwargs())
+    recorded = np.load(LAYOUT_1 / "eval_presets.npz")
+    np.testing.assert_array_equal(result.returns, recorded["returns"])
+    np.testing.assert_array_equal(result.success, recorded["success"])
+
+
+def test_a_baseline_checkpoint_of_layout_1_resumes(tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    for name in ("config.toml", "metrics.csv"):
+        shutil.copy(LAYOUT_1 / name, run)
+    shutil.copy(LAYOUT_1 / "checkpoint_512.pt", run / CHECKPOINT)
+    config = run_config(run)
+    # The checkpoint's networks and optimizer state land where they belong.
+    env = make_train_env(config)
+    agent = build_agent(config, env, run, None)
+    ppo = PPO(agent, env, config.ppo, config.total_steps, config.seed)
+    saved = read_checkpoint(run / CHECKPOINT)
+    load_checkpoint(saved, ppo, config.seed, run / CHECKPOINT)
+    old = baseline_state_of_layout_1(saved["ppo"]["agent"])
+    assert "log_std" in saved["ppo"]["agent"] and set(old) == set(agent.state_dict())
+    assert all(torch.equal(agent.state_dict()[k], v) for k, v in old.items())
+    assert ppo.optimizer.state_dict()["state"][0]["step"] == 5 * 4  # 5 epochs x 4 minibatches of iteration 1
+    env.close()
+    # And the run continues from it to its end, its new agent file readable.
+    train(config, run, resume=True)
+    assert [row["step"] for row in read_metrics(run / "metrics.csv")] == [512.0, 1024.0, 1536.0]
+    assert torch.load(run / "agent.pt", weights_only=True)["format"] == "unn-baseline/2"
+    load_policy(run)
 
 
 @pytest.mark.parametrize("shape", [(256, 4), (64, 3), (32, 6), (7, 5), (1, 3)])

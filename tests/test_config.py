@@ -291,8 +291,7 @@ def test_an_unset_network_log_std_keeps_each_modules_own_default(tmp_path):
 
     def initial_log_std(run: str, **fields) -> set[float]:
         agent = build_agent(TrainConfig(env=EnvConfig(num_envs=2), **fields), env, tmp_path / run, None)
-        log_std = agent.notice.log_std if fields.get("agent", "notice") == "notice" else agent.log_std
-        return set(log_std.tolist())
+        return set(agent.notice.log_std.tolist())  # the baseline's network is in the notice's place
 
     assert initial_log_std("notice") == {-2.0}
     assert initial_log_std("baseline", agent="baseline") == {-0.5}

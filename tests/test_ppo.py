@@ -10,7 +10,7 @@ from unn.algorithm.ppo import PPO, PPOConfig, clipped_surrogate, gae
 from unn.bases.analytical import AnalyticalInputBase, AnalyticalOutputBase
 from unn.envs.physics import VX, VY, X, Y
 from unn.evaluation import RandomPolicy, evaluate
-from unn.policy.agents import NoticeAgent
+from unn.policy.agents import Critic, ModularPolicy
 from unn.policy.notice import Notice, NoticeSignature
 from unn.robots import preset_arm
 
@@ -58,10 +58,10 @@ def test_clipped_surrogate_by_hand():
     assert clipped_surrogate(ratio, -torch.ones(3), 0.2).item() == pytest.approx(1.1)
 
 
-def _constant_critic_agent(arm, value: float) -> NoticeAgent:
+def _constant_critic_agent(arm, value: float) -> ModularPolicy:
     signature = NoticeSignature("unn/Catcher-v1", 0, 1, ("ball_x", "ball_y", "ball_vx", "ball_vy", "contact"))
-    agent = NoticeAgent(
-        Notice(signature), [AnalyticalInputBase(arm)], [AnalyticalOutputBase(arm)], 2 * arm.n_joints + 5
+    agent = ModularPolicy(
+        Notice(signature), [AnalyticalInputBase(arm)], [AnalyticalOutputBase(arm)], Critic(2 * arm.n_joints + 5)
     )
     last = agent.critic.net[-1]
     torch.nn.init.zeros_(last.weight)
@@ -110,7 +110,7 @@ def test_rollout_logprobs_and_values_are_those_of_each_step(num_envs):
     with torch.no_grad():
         for t in range(ppo.config.num_steps):
             rows = slice(t * num_envs, (t + 1) * num_envs)
-            logprob = ppo.agent.distribution(batch.actor_x[rows]).log_prob(batch.actions[rows]).sum(-1)
+            logprob, _ = ppo.agent.evaluate(batch.actor_x[rows], batch.actions[rows])
             assert torch.equal(batch.logprobs[rows], logprob)
             assert torch.equal(batch.values[t], ppo.agent.critic(batch.critic_x[rows]))
     torch.testing.assert_close(batch.returns, (batch.advantages + batch.values.reshape(-1)))
@@ -123,7 +123,7 @@ def test_ppo_config_validation():
         PPOConfig(num_minibatches=0)
 
 
-def _train_notice(steps: int, seed: int, num_envs: int = 32) -> tuple[NoticeAgent, PPO]:
+def _train_notice(steps: int, seed: int, num_envs: int = 32) -> tuple[ModularPolicy, PPO]:
     torch.manual_seed(seed)
     arm = preset_arm("arm3")
     env = gym.make_vec(
@@ -134,8 +134,8 @@ def _train_notice(steps: int, seed: int, num_envs: int = 32) -> tuple[NoticeAgen
         autoreset_mode="SameStep",
     )
     signature = NoticeSignature("unn/Catcher-v1", 0, 1, env.unwrapped.task.task_obs)
-    agent = NoticeAgent(
-        Notice(signature), [AnalyticalInputBase(arm)], [AnalyticalOutputBase(arm)], 2 * arm.n_joints + 5
+    agent = ModularPolicy(
+        Notice(signature), [AnalyticalInputBase(arm)], [AnalyticalOutputBase(arm)], Critic(2 * arm.n_joints + 5)
     )
     ppo = PPO(agent, env, PPOConfig(num_steps=32), steps, seed)
     while ppo.iteration < 4 if steps < 0 else ppo.iteration < ppo.iterations:

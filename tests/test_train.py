@@ -12,7 +12,7 @@ import torch
 from unn.algorithm.ppo import PPOConfig
 from unn.evaluation import evaluate
 from unn.experiments.train import EVAL_KEYS, EnvConfig, TrainConfig, train
-from unn.policy.agents import NoticeAgent
+from unn.policy.agents import ModularPolicy
 
 # 8 envs x 32 steps: 256 env steps per iteration, 8 iterations.
 TINY = {"total_steps": 2048, "eval_presets": 3, "env": EnvConfig(num_envs=8), "ppo": PPOConfig(num_steps=32)}
@@ -39,7 +39,7 @@ def test_evaluations_every_k_steps_reach_the_callback_and_leave_training_unchang
     config = TrainConfig(eval_every=512, **TINY)
     result = train(config, tmp_path / "with", callback=callback)
     assert [s for s, _ in seen] == [256 * k for k in range(1, 9)]
-    assert isinstance(agents[0], NoticeAgent) and all(a is agents[0] for a in agents)
+    assert isinstance(agents[0], ModularPolicy) and all(a is agents[0] for a in agents)
     evaluated = [s for s, m in seen if not math.isnan(m["eval_successes"])]
     assert evaluated == [512, 1024, 1536]  # the budget's end is the final evaluation's, not evaluated twice
     for _, metrics in seen:

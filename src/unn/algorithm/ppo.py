@@ -1,4 +1,4 @@
-"""Proximal Policy Optimization (Schulman et al. 2017) for any `unn.policy.agents.Agent`.
+"""Proximal Policy Optimization (Schulman et al. 2017) for a `unn.policy.agents.ModularPolicy`.
 
 One rollout of ``num_steps`` steps in a native vector env, GAE(lambda), then `ppo_update`: the
 clipped surrogate over shuffled minibatches, read top to bottom. The details that matter for
@@ -20,7 +20,7 @@ import torch
 from gymnasium.vector import VectorEnv
 
 from unn.algorithm.optim import Adam, clip_grad_norm_
-from unn.policy.agents import Agent
+from unn.policy.agents import ModularPolicy
 from unn.policy.normalization import RunningReturnScale
 
 
@@ -116,7 +116,7 @@ class Batch:
 
 
 def ppo_update(
-    agent: Agent, optimizer: torch.optim.Optimizer, b: Batch, config: PPOConfig, generator: torch.Generator
+    agent: ModularPolicy, optimizer: torch.optim.Optimizer, b: Batch, config: PPOConfig, generator: torch.Generator
 ) -> dict[str, float]:
     """Several epochs of clipped-surrogate minibatch updates on one batch; returns diagnostics."""
     size = b.actions.shape[0]
@@ -137,10 +137,9 @@ def ppo_update(
         )
         for start in range(0, size, minibatch):
             mb = slice(start, start + minibatch)
-            dist = agent.distribution(actor_x[mb])
-            new_logprob = dist.log_prob(actions[mb]).sum(-1)
-            with torch.set_grad_enabled(config.ent_coef != 0):  # no graph for a term weighted 0
-                entropy = dist.entropy().sum(-1).mean()
+            new_logprob, entropy = agent.evaluate(actor_x[mb], actions[mb])
+            with torch.set_grad_enabled(config.ent_coef != 0):  # no gradient for a term weighted 0
+                entropy = entropy.mean()
             log_ratio = new_logprob - old_logprobs[mb]
             ratio = log_ratio.exp()
 
@@ -183,9 +182,11 @@ class PPO:
     observation statistics. `state_dict` / `load_state_dict` cover everything a checkpoint needs.
     """
 
-    def __init__(self, agent: Agent, env: VectorEnv, config: PPOConfig, total_steps: int, seed: int) -> None:
+    def __init__(self, agent: ModularPolicy, env: VectorEnv, config: PPOConfig, total_steps: int, seed: int) -> None:
         if env.metadata.get("autoreset_mode").value != "SameStep":
             raise ValueError("PPO needs a vector env with autoreset_mode='SameStep' (it reads info['final_obs'])")
+        if agent.critic is None:
+            raise ValueError("PPO trains a policy with a critic: give ModularPolicy a Critic")
         self.agent, self.env, self.config = agent, env, config
         self.num_envs = env.num_envs
         self.batch_size = self.num_envs * config.num_steps
@@ -206,19 +207,14 @@ class PPO:
     def collect(self) -> tuple[Batch, EpisodeLog]:
         """One rollout: ``num_steps`` steps of every env, then GAE."""
         cfg, agent = self.config, self.agent
-        raw_actor, raw_critic, inputs, dists, samples, rewards, dones = [], [], [], [], [], [], []
+        steps, raw_critic, rewards, dones = [], [], [], []
         log = EpisodeLog()
         # Observation statistics stay fixed during a rollout (so every stored input is normalized
         # alike) and absorb the rollout's raw inputs at its end.
         for _ in range(cfg.num_steps):
-            raw_actor.append(agent.actor_inputs(self.obs))
+            steps.append(agent.sample(self.obs))
             raw_critic.append(agent.critic.inputs(self.obs))
-            inputs.append(agent.normalize(raw_actor[-1]))
-            dists.append(agent.distribution(inputs[-1]))
-            samples.append(dists[-1].sample())
-
-            env_action = agent.env_actions(samples[-1].numpy(), self.obs)
-            self.obs, reward, terminated, truncated, info = self.env.step(env_action)
+            self.obs, reward, terminated, truncated, info = self.env.step(steps[-1].env_action)
             done = terminated | truncated
             r = np.array(reward, dtype=np.float32)  # a copy: the bootstrap below writes into it
             if cfg.scale_rewards:
@@ -242,11 +238,11 @@ class PPO:
         # needs is computed after it, away from the env steps (among which it ran slower): the
         # log-probabilities and the values, still one step's rows at a time (a matmul's batch
         # size can change its last bits: these are the numbers a step-by-step rollout computes).
-        logprobs = torch.cat([dist.log_prob(a).sum(-1) for dist, a in zip(dists, samples, strict=True)])
+        logprobs = torch.cat([step.log_prob() for step in steps])
         raw_critic = torch.cat(raw_critic)
         critic_x = agent.critic.norm(raw_critic)  # elementwise: the same as per step
         values = torch.stack([agent.critic(c) for c in critic_x.split(self.num_envs)])
-        agent.normalize(torch.cat(raw_actor), update=True)
+        agent.update_statistics(torch.cat([step.raw for step in steps]))
         agent.critic.norm.update(raw_critic)
 
         last_value = agent.critic(self._critic_x(self.obs))
@@ -254,9 +250,9 @@ class PPO:
         done_t = torch.as_tensor(np.stack(dones), dtype=torch.float32)
         advantages = gae(reward_t, values, done_t, last_value, cfg.gamma, cfg.gae_lambda)
         batch = Batch(
-            actor_x=torch.cat(inputs),
+            actor_x=torch.cat([step.x for step in steps]),
             critic_x=critic_x,
-            actions=torch.cat(samples),
+            actions=torch.cat([step.action for step in steps]),
             logprobs=logprobs,
             advantages=advantages.reshape(-1),
             returns=(advantages + values).reshape(-1),

@@ -5,14 +5,19 @@ from __future__ import annotations
 from pathlib import Path
 
 import gymnasium as gym
-import numpy as np
 
 from unn.bases.files import load_bases, make_bases
-from unn.evaluation import Policy
 from unn.experiments.run_folder import CONFIG, LEGACY_CONFIG, read_run_config
-from unn.experiments.train import BASELINE_FORMAT, TASK_IDS, TrainConfig, signature_for, task_env_kwargs
+from unn.experiments.train import (
+    BASELINE_FORMATS,
+    TASK_IDS,
+    TrainConfig,
+    observation_size,
+    signature_for,
+    task_env_kwargs,
+)
 from unn.files import read_torch_file
-from unn.policy.agents import BaselineAgent, ModularPolicy
+from unn.policy.agents import ModularPolicy, baseline
 from unn.policy.notice import Notice
 from unn.robots.spec import ArmSpec, resolve_arm
 
@@ -24,21 +29,23 @@ def run_config(run_dir: str | Path) -> TrainConfig:
     return config
 
 
-def load_policy(run_dir: str | Path) -> tuple[Policy, TrainConfig]:
+def load_policy(run_dir: str | Path) -> tuple[ModularPolicy, TrainConfig]:
     """The deterministic policy a finished run produced, and its config."""
     run_dir = Path(run_dir)
     config = run_config(run_dir)
     if config.agent == "baseline":
-        payload = read_torch_file(run_dir / "agent.pt", "baseline agent", BASELINE_FORMAT)
+        path = run_dir / "agent.pt"
+        payload = read_torch_file(path, "baseline agent")
+        if (found := payload.get("format")) not in BASELINE_FORMATS:
+            raise ValueError(f"{path} is not a baseline agent file (format {found!r}, expected {BASELINE_FORMATS[0]})")
         env = _env(config.env_id, config.env_kwargs())
-        n_obs = sum(int(np.prod(s.shape)) for s in env.single_observation_space.values())
         net = config.network
-        n_actions = int(np.prod(env.single_action_space.shape))
-        agent = BaselineAgent(n_obs, n_actions, net.hidden, critic_hidden=net.critic_hidden)
+        arms = [resolve_arm(r) for r in config.env.robots]
+        agent = baseline(arms, observation_size(env), net.hidden, net.critic_hidden)
         try:
             agent.load_state_dict(payload["state"])
         except (KeyError, TypeError, RuntimeError) as e:
-            raise ValueError(f"{run_dir / 'agent.pt'} is a damaged baseline agent file: {type(e).__name__}") from None
+            raise ValueError(f"{path} is a damaged baseline agent file: {type(e).__name__}") from None
         return agent, config
     notice = Notice.load(run_dir / "notice.pt")
     inputs, outputs = [], []

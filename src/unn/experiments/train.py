@@ -49,7 +49,7 @@ from unn.experiments.run_folder import (
     save_checkpoint,
 )
 from unn.files import atomic_torch_save, atomic_write, remove_stale_temp_files
-from unn.policy.agents import Agent, BaseAgent, BaselineAgent, NoticeAgent
+from unn.policy.agents import Critic, ModularPolicy, baseline
 from unn.policy.networks import NetworkConfig
 from unn.policy.notice import Notice, NoticeSignature
 from unn.robots.spec import resolve_arm
@@ -80,7 +80,11 @@ def task_env_kwargs(task: str, robots: list | tuple) -> dict[str, Any]:
 
 
 AGENTS = ("notice", "baseline", "bases")
-BASELINE_FORMAT = "unn-baseline/1"
+BASELINE_FORMAT = "unn-baseline/2"
+"""2: the baseline as a modular policy (its network's entries under ``notice.``). 1 (before 2026-12-15): the
+same entries at the top of the state, still read (`unn.policy.agents.baseline_state_of_layout_1`)."""
+BASELINE_FORMATS = (BASELINE_FORMAT, "unn-baseline/1")
+"""The baseline agent files this version reads."""
 
 
 @dataclass
@@ -198,7 +202,7 @@ class TrainConfig:
         return from_table(cls, data, where)
 
 
-TrainCallback = Callable[[int, "Agent", dict[str, float]], bool | None]
+TrainCallback = Callable[[int, "ModularPolicy", dict[str, float]], bool | None]
 """``callback(step, agent, metrics)`` after every PPO iteration: the env steps so far, the agent and the
 iteration's metrics row (with ``eval_successes``, ``eval_success_rate`` and ``eval_mean_return`` when
 ``eval_every`` is set: NaN where no evaluation ran). Return True to stop early (the run is then finished
@@ -234,17 +238,16 @@ def signature_for(env: gym.vector.VectorEnv, env_id: str) -> NoticeSignature:
     return NoticeSignature(env_id, task.version, len(task.arms) if hasattr(task, "arms") else 1, tuple(task.task_obs))
 
 
-def build_agent(config: TrainConfig, env: gym.vector.VectorEnv, run_dir: Path, notice: Notice | None) -> Agent:
-    """The agent of a job, with its bases built (B fitted, C initialized) and saved to the run folder.
-
-    ``notice`` is the frozen notice of an ``agent=bases`` job (`frozen_notice`).
+def build_agent(config: TrainConfig, env: gym.vector.VectorEnv, run_dir: Path, notice: Notice | None) -> ModularPolicy:
+    """The policy a job trains, with its critic, its bases built (B fitted, C initialized) and saved to the run
+    folder. Where its Gaussian sits follows from the bases (`ModularPolicy`): on the notice through A/B bases,
+    on the C/D output bases under the frozen ``notice`` of an ``agent=bases`` job (`frozen_notice`).
     """
     arms = [resolve_arm(r) for r in config.env.robots]
     net = config.network
-    n_obs = sum(int(np.prod(space.shape)) for space in env.single_observation_space.values())
+    n_obs = observation_size(env)
     if config.agent == "baseline":
-        n_actions = int(np.prod(env.single_action_space.shape))
-        return BaselineAgent(n_obs, n_actions, net.hidden, critic_hidden=net.critic_hidden, **net.log_std_kwargs())
+        return baseline(arms, n_obs, net.hidden, net.critic_hidden, **net.log_std_kwargs())
     inputs, outputs = [], []
     for k, (arm, kind) in enumerate(zip(arms, config.bases.types, strict=True)):
         path = run_dir / f"bases_{k}.pt"
@@ -258,8 +261,12 @@ def build_agent(config: TrainConfig, env: gym.vector.VectorEnv, run_dir: Path, n
         outputs.append(output_base)
     if config.agent == "notice":
         notice = Notice(signature_for(env, config.env_id), net.hidden, **net.log_std_kwargs())
-        return NoticeAgent(notice, inputs, outputs, n_obs, net.critic_hidden)
-    return BaseAgent(notice, inputs, outputs, n_obs, net.critic_hidden)
+    return ModularPolicy(notice, inputs, outputs, Critic(n_obs, net.critic_hidden))
+
+
+def observation_size(env: gym.vector.VectorEnv) -> int:
+    """Entries of one env's whole observation (every robot's and the task's): the critic's and the baseline's input."""
+    return sum(int(np.prod(space.shape)) for space in env.single_observation_space.values())
 
 
 def frozen_notice(config: TrainConfig, env: gym.vector.VectorEnv) -> Notice | None:
@@ -362,7 +369,7 @@ def _train_loop(
     config: TrainConfig,
     run_dir: Path,
     ppo: PPO,
-    agent: Agent,
+    agent: ModularPolicy,
     metrics: MetricsLog,
     seconds_before: float,
     progress: Any,
@@ -415,7 +422,7 @@ def _train_loop(
     return TrainResult(run_dir, ppo.global_step, seconds, summary, metrics.rows, stop)
 
 
-def _evaluation_during_training(config: TrainConfig, agent: Agent, ppo: PPO) -> dict[str, float]:
+def _evaluation_during_training(config: TrainConfig, agent: ModularPolicy, ppo: PPO) -> dict[str, float]:
     """The ``eval_*`` entries of an iteration's metrics: an evaluation when a multiple of eval_every
     was crossed (not at the last iteration, which the final evaluation covers), else NaN."""
     due = ppo.global_step // config.eval_every > (ppo.global_step - ppo.batch_size) // config.eval_every
@@ -427,14 +434,13 @@ def _evaluation_during_training(config: TrainConfig, agent: Agent, ppo: PPO) -> 
     return dict(zip(EVAL_KEYS, (float(s["successes"]), float(s["success_rate"]), float(s["mean_return"])), strict=True))
 
 
-def save_artifacts(agent: Agent, config: TrainConfig, run_dir: Path) -> None:
-    """The job's products: the notice and each robot's bases, or the baseline's networks."""
-    if isinstance(agent, (NoticeAgent, BaseAgent)):  # a bases run keeps a copy of its frozen notice
-        agent.notice.save(run_dir / "notice.pt")
-    if isinstance(agent, (NoticeAgent, BaseAgent)):
-        for k, (robot, i, o) in enumerate(zip(config.env.robots, agent.inputs, agent.outputs, strict=True)):
-            save_bases(run_dir / f"bases_{k}.pt", resolve_arm(robot), i, o)
-    if isinstance(agent, BaselineAgent):
-        atomic_torch_save(
-            {"format": BASELINE_FORMAT, "config": config.to_dict(), "state": agent.state_dict()}, run_dir / "agent.pt"
-        )
+def save_artifacts(agent: ModularPolicy, config: TrainConfig, run_dir: Path) -> None:
+    """The job's products: the notice and each robot's bases (a bases run keeps a copy of its frozen notice),
+    or the baseline's networks, which have no notice file of their own."""
+    if config.agent == "baseline":
+        payload = {"format": BASELINE_FORMAT, "config": config.to_dict(), "state": agent.state_dict()}
+        atomic_torch_save(payload, run_dir / "agent.pt")
+        return
+    agent.notice.save(run_dir / "notice.pt")
+    for k, (robot, i, o) in enumerate(zip(config.env.robots, agent.inputs, agent.outputs, strict=True)):
+        save_bases(run_dir / f"bases_{k}.pt", resolve_arm(robot), i, o)

@@ -1,11 +1,12 @@
 """A run's deployed policy as one ONNX graph: ``unn export RUN --robot ARM --onnx FILE``.
 
-The graph is the deterministic policy that `unn evaluate` runs (the Gaussian's mean): for a
-notice run, every robot's input base, the notice and every robot's output base (the paper's
-eq. 6); for a baseline run, the actor. Its inputs are the env's observation entries by name
-(``robot`` and ``task``, or ``robot_0``, ``robot_1`` and ``task``), float32 with a batch
-dimension; its output ``action`` is the env's action, float32 in [-1, 1]. The numbers follow the
-Python pipeline's dtypes: the A bases in float64, the networks in float32.
+The graph is the deterministic policy that `unn evaluate` runs (the Gaussian's mean): every
+robot's input base, the notice and every robot's output base (the paper's eq. 6); for a baseline
+run, whose bases pass observations and actions through (`unn.bases.identity`), its network. Its
+inputs are the env's observation entries by name (``robot`` and ``task``, or ``robot_0``,
+``robot_1`` and ``task``), float32 with a batch dimension; its output ``action`` is the env's
+action, float32 in [-1, 1]. The numbers follow the Python pipeline's dtypes: the A bases in
+float64, the networks in float32.
 
 Every part is a torch module of ONNX-exportable operations: the networks as they are; the type
 A input base through its mirror in `unn.export.torch_bases`; the type B input base's twist (the
@@ -35,14 +36,14 @@ from torch import nn
 from torch.nn import functional as F
 
 from unn.bases.analytical import AnalyticalInputBase, AnalyticalOutputBase, default_smoothing
-from unn.bases.interface import INSTRUCTION
+from unn.bases.identity import DirectOutput, RawObservation
 from unn.bases.learned import LearnedInputBase, LearnedOutputBase, RLOutputBase
 from unn.evaluation import Policy
 from unn.experiments.artifacts import load_policy
 from unn.experiments.train import TrainConfig
 from unn.export.torch_bases import TorchAnalyticalInputBase, saturate, smooth
 from unn.files import atomic_write
-from unn.policy.agents import BaselineAgent, ModularPolicy, robot_keys
+from unn.policy.agents import ModularPolicy, robot_keys
 from unn.robots.spec import resolve_arm
 
 TOLERANCE = 1e-5
@@ -115,12 +116,44 @@ class _RLOutput(nn.Module):
         return torch.clamp(self.base.mean(self.base.norm(x)).to(torch.float64), -1.0, 1.0)
 
 
+class _RawObservation(nn.Module):
+    """`RawObservation.features`: the robot observation as it is."""
+
+    def __init__(self, base: RawObservation) -> None:
+        super().__init__()
+
+    def forward(self, robot_obs: torch.Tensor) -> torch.Tensor:
+        return robot_obs
+
+
+class _DirectOutput(nn.Module):
+    """`DirectOutput.joint_actions`: the network's output for the joints, clipped."""
+
+    def __init__(self, base: DirectOutput) -> None:
+        super().__init__()
+
+    def forward(self, instruction: torch.Tensor, robot_obs: torch.Tensor) -> torch.Tensor:
+        return torch.clamp(instruction, -1.0, 1.0)
+
+
+INPUT_FORMS: dict[type, type[nn.Module]] = {
+    AnalyticalInputBase: TorchAnalyticalInputBase,
+    LearnedInputBase: _LearnedInput,
+    RawObservation: _RawObservation,
+}
+"""The torch form of each input base class (the class itself: a changed subclass has none)."""
+OUTPUT_FORMS: dict[type, type[nn.Module]] = {
+    LearnedOutputBase: _LearnedOutput,
+    RLOutputBase: _RLOutput,
+    DirectOutput: _DirectOutput,
+}
+"""The torch form of each output base class; the A output base has none (`A_OUTPUT_REFUSED`)."""
+
+
 def torch_input_base(base: object) -> nn.Module:
-    if type(base) is AnalyticalInputBase:
-        return TorchAnalyticalInputBase(base)
-    if type(base) is LearnedInputBase:
-        return _LearnedInput(base)
-    raise ValueError(f"no ONNX form for an input base of type {type(base).__name__}")
+    if type(base) not in INPUT_FORMS:
+        raise ValueError(f"no ONNX form for an input base of type {type(base).__name__}")
+    return INPUT_FORMS[type(base)](base)
 
 
 A_OUTPUT_REFUSED = (
@@ -131,30 +164,27 @@ A_OUTPUT_REFUSED = (
 """Why a type A output base is refused (see `unn.export.torch_bases`)."""
 
 
-def check_exportable(policy: Policy, robots: list[str] | tuple[str, ...]) -> None:
+def check_exportable(policy: ModularPolicy, robots: list[str] | tuple[str, ...]) -> None:
     """Refuse (ValueError) a policy with a part that has no ONNX form, before the export's work."""
-    if isinstance(policy, ModularPolicy):
-        for robot, base in zip(robots, policy.outputs, strict=True):
-            if type(base) is AnalyticalOutputBase:
-                raise ValueError(f"the type A output base of {robot} {A_OUTPUT_REFUSED}")
-        for base in policy.inputs:
-            torch_input_base(base)
-        for base in policy.outputs:
-            torch_output_base(base)
+    for robot, base in zip(robots, policy.outputs, strict=True):
+        if type(base) is AnalyticalOutputBase:
+            raise ValueError(f"the type A output base of {robot} {A_OUTPUT_REFUSED}")
+    for base in policy.inputs:
+        torch_input_base(base)
+    for base in policy.outputs:
+        torch_output_base(base)
 
 
 def torch_output_base(base: object) -> nn.Module:
     if type(base) is AnalyticalOutputBase:
         raise ValueError(f"a type A output base {A_OUTPUT_REFUSED}")
-    if type(base) is LearnedOutputBase:
-        return _LearnedOutput(base)
-    if type(base) is RLOutputBase:
-        return _RLOutput(base)
-    raise ValueError(f"no ONNX form for an output base of type {type(base).__name__}")
+    if type(base) not in OUTPUT_FORMS:
+        raise ValueError(f"no ONNX form for an output base of type {type(base).__name__}")
+    return OUTPUT_FORMS[type(base)](base)
 
 
-# ---------------------------------------------------------------------- the deployed policies
-class DeployedNotice(nn.Module):
+# ---------------------------------------------------------------------- the deployed policy
+class DeployedPolicy(nn.Module):
     """`ModularPolicy.act` as a module: ``a = B_out(UNN(concat[B_in(s_i), s_t]), s_i)`` per robot.
     Inputs: the robot observations in robot order, then the task observation."""
 
@@ -167,34 +197,16 @@ class DeployedNotice(nn.Module):
     def forward(self, *obs: torch.Tensor) -> torch.Tensor:
         robots, task = obs[:-1], obs[-1]
         features = [base(robot) for base, robot in zip(self.inputs, robots, strict=True)]
-        # As notice_inputs: float64 features beside the float32 task, then float32 for the notice.
+        # As the Python pipeline: the features (float64 from the A and B bases) beside the float32 task,
+        # then float32 for the notice.
         s_prime = torch.cat([*features, task.to(torch.float64)], dim=-1).to(torch.float32)
-        instruction = self.notice(s_prime)
-        width = len(INSTRUCTION)
-        actions = [
-            base(instruction[..., k * width : (k + 1) * width], robot)
-            for k, (base, robot) in enumerate(zip(self.outputs, robots, strict=True))
-        ]
+        instructions = self.notice(s_prime).split(self.notice.output_widths, dim=-1)
+        actions = [base(u, robot) for base, u, robot in zip(self.outputs, instructions, robots, strict=True)]
         return torch.cat(actions, dim=-1).to(torch.float32)
 
 
-class DeployedBaseline(nn.Module):
-    """`BaselineAgent.act` as a module: the actor's mean on the whole observation, clipped."""
-
-    def __init__(self, agent: BaselineAgent) -> None:
-        super().__init__()
-        self.norm, self.net = agent.norm, agent.net
-
-    def forward(self, *obs: torch.Tensor) -> torch.Tensor:
-        return torch.clamp(self.net(self.norm(torch.cat(obs, dim=-1))), -1.0, 1.0)
-
-
-def deployed_module(policy: Policy) -> nn.Module:
-    if isinstance(policy, ModularPolicy):
-        return DeployedNotice(policy).eval()
-    if isinstance(policy, BaselineAgent):
-        return DeployedBaseline(policy).eval()
-    raise ValueError(f"no ONNX form for a policy of type {type(policy).__name__}")
+def deployed_module(policy: ModularPolicy) -> nn.Module:
+    return DeployedPolicy(policy).eval()
 
 
 # ---------------------------------------------------------------------- ONNX
@@ -328,7 +340,7 @@ def export_run(run_dir: str | Path, robots: list[str], path: str | Path) -> Expo
     observations = rollout_observations(policy, config, CHECK_OBSERVATIONS)
     keys = robot_keys(observations) + ["task"]
     observations = {k: observations[k] for k in keys}
-    kind = f"notice ({'/'.join(config.bases.types)} bases)" if isinstance(policy, ModularPolicy) else "baseline"
+    kind = "baseline" if config.agent == "baseline" else f"notice ({'/'.join(config.bases.types)} bases)"
     metadata = {
         "unn.env_id": config.env_id,
         "unn.robots": ",".join(config.env.robots),

@@ -1,32 +1,42 @@
-"""Policies composed of parts: input base(s) -> notice -> output base(s), plus a separate critic.
+"""The modular policy: input base(s) -> notice -> output base(s), plus a separate critic for training.
 
-PPO trains an `Agent`: a composition whose trainable part carries the Gaussian. Where learning
-happens decides where the Gaussian sits:
+`ModularPolicy` is the paper's eq. (6), ``a = B_out(UNN(concat[B_in(s_i), s_t]), s_i)`` for every
+robot. Its deterministic `act` is what evaluation and deployment run. In training it is stochastic,
+and where its Gaussian sits follows from its parts, not from a choice of class:
 
-* `NoticeAgent` trains the notice through fixed bases (type A or B): the Gaussian is on the
-  instruction, and the output bases turn the sampled instruction into joint commands.
-* `BaseAgent` trains the output base(s) of type C/D under a frozen notice: the Gaussian is on
-  the joint velocities of those robots; robots with fixed bases follow the notice directly.
-* `BaselineAgent` is the paper's R_j: plain PPO from the whole observation to joint velocities.
+* when an output base says it is ``trainable`` (types C and D), the Gaussian is on those bases'
+  joint actions, under the notice, which is then frozen; robots with fixed bases follow the
+  notice's instructions;
+* when no output base is trainable (types A and B), the Gaussian is on the notice's output: the
+  instructions, which the fixed output bases turn into joint commands;
+* the paper's baseline R_j is the same composition (`baseline`): a plain network on the raw
+  observations in the notice's place, with bases that pass observations and actions through
+  (`unn.bases.identity`), so its Gaussian is on the joint actions.
 
-The critic sees the whole observation, has its own statistics and is never part of the notice.
-Every agent's `act` is its deterministic policy (the Gaussian's mean), as used in evaluation.
-The Gaussian is a `DiagonalGaussian` (torch's Normal arithmetic without its distribution
-machinery, which cost several percent of a rollout).
+The parts that carry the Gaussian (the notice, or the trainable output bases) are its *trained
+parts*: each has its input statistics, a network to the Gaussian's mean and a log-std. PPO sees
+`sample` (a rollout step), `evaluate` (log-probabilities and entropies for the update) and
+`update_statistics`; the frozen parts run once per step. The critic sees the whole observation,
+has its own statistics and is never part of the notice.
 """
 
 from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
 from torch import nn
 
-from unn.bases.interface import INSTRUCTION, InputBase, OutputBase
-from unn.bases.learned import RLOutputBase
+from unn.bases.identity import DirectOutput, RawObservation
+from unn.bases.interface import InputBase, OutputBase, TrainableOutputBase
 from unn.policy.gaussian import DiagonalGaussian
 from unn.policy.networks import mlp
 from unn.policy.normalization import RunningNorm
-from unn.policy.notice import Notice
+from unn.policy.notice import PolicyNetwork
+from unn.robots.spec import ArmSpec
 
 
 def robot_keys(obs: dict[str, np.ndarray]) -> list[str]:
@@ -54,203 +64,164 @@ class Critic(nn.Module):
         return self.net(x_normalized).squeeze(-1)
 
 
-class Agent(nn.Module):
-    """What PPO trains. Subclasses define the actor's input, its Gaussian and the env action."""
+@dataclass
+class Decision:
+    """One stochastic step of the policy for a batch of envs: what a PPO rollout keeps of it."""
 
-    critic: Critic
+    raw: torch.Tensor
+    """The trained parts' input, unnormalized (for `ModularPolicy.update_statistics`)."""
+    x: torch.Tensor
+    """That input normalized: where the update evaluates the action (`ModularPolicy.evaluate`)."""
+    dist: DiagonalGaussian
+    action: torch.Tensor
+    """The Gaussian's sample, as stored (unclipped)."""
+    env_action: np.ndarray
+    """The joint velocity commands for the env, in [-1, 1]."""
 
-    def actor_inputs(self, obs: dict[str, np.ndarray]) -> torch.Tensor:
-        """Raw input of the trainable part, computed through the frozen parts (no gradient)."""
-        raise NotImplementedError
-
-    def normalize(self, x: torch.Tensor, update: bool = False) -> torch.Tensor:
-        raise NotImplementedError
-
-    def distribution(self, x_normalized: torch.Tensor) -> DiagonalGaussian:
-        raise NotImplementedError
-
-    def env_actions(self, sample: np.ndarray, obs: dict[str, np.ndarray]) -> np.ndarray:
-        """Joint velocity commands for the env from a (possibly sampled) actor output."""
-        raise NotImplementedError
-
-    @torch.no_grad()
-    def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
-        """The deterministic policy: the Gaussian's mean through the rest of the pipeline."""
-        mean = self.distribution(self.normalize(self.actor_inputs(obs))).mean
-        return self.env_actions(mean.numpy(), obs)
+    def log_prob(self) -> torch.Tensor:
+        """The sample's log-probability (summed over its dimensions), one per env."""
+        return self.dist.log_prob(self.action).sum(-1)
 
 
-class NoticeAgent(Agent):
-    """Trains a notice through fixed input and output bases (one pair per robot)."""
+class ModularPolicy(nn.Module):
+    """``inputs`` (one input base per robot) -> ``notice`` -> ``outputs`` (one output base per robot).
 
-    def __init__(
-        self,
-        notice: Notice,
-        inputs: list[InputBase],
-        outputs: list[OutputBase],
-        n_obs: int,
-        critic_hidden: tuple[int, ...] = (64, 64),
-    ) -> None:
-        super().__init__()
-        check_bases(notice, inputs, outputs)
-        self.notice = notice
-        self.inputs = inputs
-        self.outputs = outputs
-        self.critic = Critic(n_obs, critic_hidden)
-
-    def actor_inputs(self, obs: dict[str, np.ndarray]) -> torch.Tensor:
-        return torch.as_tensor(notice_inputs(self.inputs, obs), dtype=torch.float32)
-
-    def normalize(self, x: torch.Tensor, update: bool = False) -> torch.Tensor:
-        if update:
-            self.notice.norm.update(x)
-        return self.notice.norm(x)
-
-    def distribution(self, x_normalized: torch.Tensor) -> DiagonalGaussian:
-        return DiagonalGaussian(self.notice.mean(x_normalized), self.notice.log_std)
-
-    def env_actions(self, sample: np.ndarray, obs: dict[str, np.ndarray]) -> np.ndarray:
-        return joint_actions(self.outputs, instructions(sample, len(self.outputs)), obs)
-
-
-class BaseAgent(Agent):
-    """Trains type C/D output bases under a frozen notice; other robots keep their fixed bases."""
-
-    def __init__(
-        self,
-        notice: Notice,
-        inputs: list[InputBase],
-        outputs: list[OutputBase],
-        n_obs: int,
-        critic_hidden: tuple[int, ...] = (64, 64),
-    ) -> None:
-        super().__init__()
-        check_bases(notice, inputs, outputs)
-        self.notice = notice.requires_grad_(False)
-        self.inputs = inputs
-        self.outputs = outputs
-        self.trained = nn.ModuleList([b for b in outputs if isinstance(b, RLOutputBase)])
-        if not len(self.trained):
-            raise ValueError("no output base of type C or D to train")
-        self.critic = Critic(n_obs, critic_hidden)
-
-    @torch.no_grad()
-    def instructions(self, obs: dict[str, np.ndarray]) -> list[np.ndarray]:
-        s_prime = torch.as_tensor(notice_inputs(self.inputs, obs), dtype=torch.float32)
-        return instructions(self.notice(s_prime).numpy(), len(self.outputs))
-
-    def actor_inputs(self, obs: dict[str, np.ndarray]) -> torch.Tensor:
-        keys = robot_keys(obs)
-        parts = [
-            base.inputs(u, obs[key])
-            for base, u, key in zip(self.outputs, self.instructions(obs), keys, strict=True)
-            if isinstance(base, RLOutputBase)
-        ]
-        return torch.cat(parts, dim=-1)
-
-    def _segments(self, x: torch.Tensor) -> list[torch.Tensor]:
-        return list(torch.split(x, [b.norm.mean.shape[0] for b in self.trained], dim=-1))
-
-    def normalize(self, x: torch.Tensor, update: bool = False) -> torch.Tensor:
-        parts = []
-        for base, segment in zip(self.trained, self._segments(x), strict=True):
-            if update:
-                base.norm.update(segment)
-            parts.append(base.norm(segment))
-        return torch.cat(parts, dim=-1)
-
-    def distribution(self, x_normalized: torch.Tensor) -> DiagonalGaussian:
-        widths = [b.norm.mean.shape[0] for b in self.trained]
-        segments = torch.split(x_normalized, widths, dim=-1)
-        mean = torch.cat([b.mean(s) for b, s in zip(self.trained, segments, strict=True)], dim=-1)
-        return DiagonalGaussian(mean, torch.cat([b.log_std for b in self.trained]))
-
-    def env_actions(self, sample: np.ndarray, obs: dict[str, np.ndarray]) -> np.ndarray:
-        keys = robot_keys(obs)
-        actions, start = [], 0
-        for base, u, key in zip(self.outputs, self.instructions(obs), keys, strict=True):
-            if isinstance(base, RLOutputBase):
-                n = base.arm.n_joints
-                actions.append(np.clip(sample[:, start : start + n], -1.0, 1.0))
-                start += n
-            else:
-                actions.append(base.joint_actions(u, obs[key]))
-        return np.concatenate(actions, axis=-1).astype(np.float32)
-
-
-class BaselineAgent(Agent):
-    """The paper's R_j: an MLP from the whole observation to joint velocities, no bases."""
-
-    def __init__(
-        self,
-        n_obs: int,
-        n_actions: int,
-        hidden: tuple[int, ...] = (64, 64),
-        log_std: float = -0.5,
-        critic_hidden: tuple[int, ...] = (64, 64),
-    ) -> None:
-        super().__init__()
-        self.norm = RunningNorm(n_obs)
-        self.net = mlp(n_obs, hidden, n_actions, out_gain=0.01)
-        self.log_std = nn.Parameter(torch.full((n_actions,), log_std))
-        self.critic = Critic(n_obs, critic_hidden)
-
-    def actor_inputs(self, obs: dict[str, np.ndarray]) -> torch.Tensor:
-        return torch.as_tensor(flat_obs(obs), dtype=torch.float32)
-
-    def normalize(self, x: torch.Tensor, update: bool = False) -> torch.Tensor:
-        if update:
-            self.norm.update(x)
-        return self.norm(x)
-
-    def distribution(self, x_normalized: torch.Tensor) -> DiagonalGaussian:
-        return DiagonalGaussian(self.net(x_normalized), self.log_std)
-
-    def env_actions(self, sample: np.ndarray, obs: dict[str, np.ndarray]) -> np.ndarray:
-        return np.clip(sample, -1.0, 1.0).astype(np.float32)
-
-
-def check_bases(notice: Notice, inputs: list[InputBase], outputs: list[OutputBase]) -> None:
-    """A notice drives ``n_robots`` robots: it needs one input and one output base for each."""
-    if not (len(inputs) == len(outputs) == notice.signature.n_robots):
-        raise ValueError(
-            f"the notice drives {notice.signature.n_robots} robot(s): give one input and output base each "
-            f"(got {len(inputs)} input and {len(outputs)} output bases)"
-        )
-
-
-def notice_inputs(inputs: list[InputBase], obs: dict[str, np.ndarray]) -> np.ndarray:
-    """``s' = concat[B_in(s_i) for every robot, s_t]``."""
-    features = [base.features(obs[key]) for base, key in zip(inputs, robot_keys(obs), strict=True)]
-    return np.concatenate([*features, obs["task"]], axis=-1)
-
-
-def instructions(flat: np.ndarray, n_robots: int) -> list[np.ndarray]:
-    """Split the notice's output into one instruction per robot."""
-    width = len(INSTRUCTION)
-    return [flat[:, k * width : (k + 1) * width] for k in range(n_robots)]
-
-
-def joint_actions(outputs: list[OutputBase], per_robot: list[np.ndarray], obs: dict[str, np.ndarray]) -> np.ndarray:
-    """Every robot's output base applied to its instruction, concatenated in robot order."""
-    keys = robot_keys(obs)
-    parts = [base.joint_actions(u, obs[key]) for base, u, key in zip(outputs, per_robot, keys, strict=True)]
-    return np.concatenate(parts, axis=-1).astype(np.float32)
-
-
-class ModularPolicy:
-    """The deployed pipeline of the paper's eq. (6), deterministic:
-    ``a = B_out(UNN(concat[B_in(s_i), s_t]), s_i)`` for every robot.
+    ``critic`` is given for training (PPO needs it) and left out for a deployed policy. Fixed bases
+    are not parameters of the policy (so no optimizer can reach them); the trainable output bases
+    are, as ``trained``. See the module docstring for where the Gaussian sits.
     """
 
-    def __init__(self, notice: Notice, inputs: list[InputBase], outputs: list[OutputBase]) -> None:
-        check_bases(notice, inputs, outputs)
+    def __init__(
+        self,
+        notice: PolicyNetwork,
+        inputs: Sequence[InputBase],
+        outputs: Sequence[OutputBase],
+        critic: Critic | None = None,
+    ) -> None:
+        super().__init__()
+        n_robots = len(notice.output_widths)
+        if not (len(inputs) == len(outputs) == n_robots):
+            raise ValueError(
+                f"the notice drives {n_robots} robot(s): give one input and output base each "
+                f"(got {len(inputs)} input and {len(outputs)} output bases)"
+            )
         self.notice = notice
-        self.inputs = inputs
-        self.outputs = outputs
+        self.inputs, self.outputs = tuple(inputs), tuple(outputs)
+        self.trained = nn.ModuleList([b for b in outputs if b.trainable])
+        if self.trained:
+            notice.requires_grad_(False)  # the notice is frozen under bases that learn
+        self.gaussian_on: tuple[PolicyNetwork | TrainableOutputBase, ...] = tuple(self.trained) or (notice,)
+        """The trained parts, where the Gaussian sits: the trainable output bases, or else the notice."""
+        self.critic = critic
 
+    # ------------------------------------------------------------------ deterministic
     @torch.no_grad()
     def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
-        s_prime = torch.as_tensor(notice_inputs(self.inputs, obs), dtype=torch.float32)
-        instruction = self.notice(s_prime).numpy()
-        return joint_actions(self.outputs, instructions(instruction, len(self.outputs)), obs)
+        """The deterministic policy (every Gaussian at its mean): joint actions for the env."""
+        instructions = self._instructions(self._notice_inputs(obs))
+        return self._env_actions(obs, instructions)
+
+    # ------------------------------------------------------------------ stochastic, for PPO
+    @torch.no_grad()
+    def sample(self, obs: dict[str, np.ndarray]) -> Decision:
+        """One rollout step: the frozen parts run once, the Gaussian is sampled, the env action follows."""
+        s_prime = self._notice_inputs(obs)
+        if self.trained:  # under the frozen notice: its instructions are the trained bases' inputs
+            instructions = self._instructions(s_prime)
+            raw = torch.cat([base.inputs(u, obs[key]) for base, u, key in self._trained_robots(obs, instructions)], -1)
+        else:
+            raw = s_prime
+        x = self.normalize(raw)
+        dist = self.distribution(x)
+        action = dist.sample()
+        if self.trained:
+            env_action = self._env_actions(obs, instructions, trained_actions=action.numpy())
+        else:  # the sample is the instructions
+            env_action = self._env_actions(obs, self._split(action.numpy()))
+        return Decision(raw, x, dist, action, env_action)
+
+    def evaluate(self, x: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Log-probabilities of ``actions`` and the entropies (each summed over the action's dimensions)
+        at the trained parts' normalized inputs ``x`` (`Decision.x`), with gradients."""
+        dist = self.distribution(x)
+        return dist.log_prob(actions).sum(-1), dist.entropy().sum(-1)
+
+    def normalize(self, raw: torch.Tensor) -> torch.Tensor:
+        """The trained parts' raw input normalized, each part by its own statistics."""
+        segments = raw.split(self._input_widths(), dim=-1)
+        return torch.cat([part.norm(segment) for part, segment in zip(self.gaussian_on, segments, strict=True)], -1)
+
+    def distribution(self, x: torch.Tensor) -> DiagonalGaussian:
+        segments = x.split(self._input_widths(), dim=-1)
+        mean = torch.cat([part.mean(segment) for part, segment in zip(self.gaussian_on, segments, strict=True)], -1)
+        return DiagonalGaussian(mean, torch.cat([part.log_std for part in self.gaussian_on]))
+
+    def update_statistics(self, raw: torch.Tensor) -> None:
+        """The trained parts' input statistics absorb a rollout's raw inputs (frozen parts keep theirs)."""
+        for part, segment in zip(self.gaussian_on, raw.split(self._input_widths(), dim=-1), strict=True):
+            part.norm.update(segment)
+
+    # ------------------------------------------------------------------ the pipeline
+    def _notice_inputs(self, obs: dict[str, np.ndarray]) -> torch.Tensor:
+        """``s' = concat[B_in(s_i) for every robot, s_t]``."""
+        features = [base.features(obs[key]) for base, key in zip(self.inputs, robot_keys(obs), strict=True)]
+        return torch.as_tensor(np.concatenate([*features, obs["task"]], axis=-1), dtype=torch.float32)
+
+    def _instructions(self, s_prime: torch.Tensor) -> list[np.ndarray]:
+        return self._split(self.notice(s_prime).numpy())
+
+    def _split(self, flat: np.ndarray) -> list[np.ndarray]:
+        """The notice's output, one robot's share each."""
+        return np.split(flat, np.cumsum(self.notice.output_widths)[:-1], axis=-1)
+
+    def _trained_robots(self, obs: dict[str, np.ndarray], instructions: list[np.ndarray]) -> list[tuple]:
+        """``(base, instruction, robot key)`` of every robot whose output base is trained."""
+        robots = zip(self.outputs, instructions, robot_keys(obs), strict=True)
+        return [(base, u, key) for base, u, key in robots if base.trainable]
+
+    def _env_actions(
+        self, obs: dict[str, np.ndarray], instructions: list[np.ndarray], trained_actions: np.ndarray | None = None
+    ) -> np.ndarray:
+        """Every robot's output base on its instruction, concatenated in robot order; with
+        ``trained_actions`` (a sample), the trainable bases' joint actions are its entries instead, clipped."""
+        parts, start = [], 0
+        for base, u, key in zip(self.outputs, instructions, robot_keys(obs), strict=True):
+            if base.trainable and trained_actions is not None:
+                n = base.log_std.shape[0]
+                parts.append(np.clip(trained_actions[:, start : start + n], -1.0, 1.0))
+                start += n
+            else:
+                parts.append(base.joint_actions(u, obs[key]))
+        return np.concatenate(parts, axis=-1).astype(np.float32)
+
+    def _input_widths(self) -> list[int]:
+        return [part.norm.mean.shape[0] for part in self.gaussian_on]
+
+    # ------------------------------------------------------------------ files
+    def load_state_dict(self, state_dict: Mapping[str, Any], strict: bool = True, assign: bool = False):
+        """torch's, also reading the layout of baselines saved before they were modular policies."""
+        return super().load_state_dict(baseline_state_of_layout_1(state_dict), strict, assign)
+
+
+def baseline(
+    arms: Sequence[ArmSpec],
+    n_obs: int,
+    hidden: tuple[int, ...] = (64, 64),
+    critic_hidden: tuple[int, ...] = (64, 64),
+    log_std: float = -0.5,
+) -> ModularPolicy:
+    """The paper's R_j, with its critic: a network from the whole observation to every robot's joint
+    velocities (initial std e^-0.5 of the joint speed) in the notice's place, on the raw observations
+    (`RawObservation`), its output the joint actions (`DirectOutput`)."""
+    network = PolicyNetwork(n_obs, hidden, tuple(arm.n_joints for arm in arms), log_std)
+    inputs, outputs = [RawObservation(arm) for arm in arms], [DirectOutput(arm) for arm in arms]
+    return ModularPolicy(network, inputs, outputs, Critic(n_obs, critic_hidden))
+
+
+def baseline_state_of_layout_1(state: Mapping[str, Any]) -> Mapping[str, Any]:
+    """A state dict in today's layout. Baselines saved before they were modular policies (files
+    ``unn-baseline/1`` and their checkpoints) held their network's entries at the top (``norm.*``,
+    ``net.*``, ``log_std``), which are now the notice's (``notice.*``); other states are returned as they are."""
+    if "log_std" not in state:
+        return state
+    return {key if key.startswith("critic.") else f"notice.{key}": value for key, value in state.items()}

@@ -3,7 +3,8 @@
 The notice maps ``s' = concat[s'_1, ..., s'_k, s_t]`` (every robot's features from its input base,
 then the task observation) to one instruction per robot. Its input statistics are part of it.
 Its interface signature says what those vectors mean; loading a notice where the interface
-differs fails with a message naming the difference.
+differs fails with a message naming the difference. A notice is a `PolicyNetwork`, the kind of
+network that carries a policy's Gaussian (the baseline's network is another).
 """
 
 from __future__ import annotations
@@ -58,7 +59,35 @@ class NoticeSignature:
         return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
 
 
-class Notice(nn.Module):
+class PolicyNetwork(nn.Module):
+    """A network that carries a policy's Gaussian: running statistics of its input, an MLP to the
+    Gaussian's mean and a state-independent log-std. The notice is one; the baseline's network on
+    the raw observations is another (`unn.policy.agents.baseline`).
+
+    ``output_widths`` says how the output divides among the robots, in order: one instruction each
+    for a notice, each robot's joint actions for the baseline.
+    """
+
+    def __init__(
+        self, n_inputs: int, hidden: tuple[int, ...], output_widths: tuple[int, ...], log_std: float = -0.5
+    ) -> None:
+        super().__init__()
+        self.hidden = tuple(hidden)
+        self.output_widths = tuple(output_widths)
+        n_outputs = sum(self.output_widths)
+        self.norm = RunningNorm(n_inputs)
+        self.net = mlp(n_inputs, self.hidden, n_outputs, out_gain=0.01)
+        self.log_std = nn.Parameter(torch.full((n_outputs,), log_std))
+
+    def mean(self, x_normalized: torch.Tensor) -> torch.Tensor:
+        return self.net(x_normalized)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """The deterministic output (the Gaussian's mean) for a raw (unnormalized) input."""
+        return self.net(self.norm(x))
+
+
+class Notice(PolicyNetwork):
     """``s'`` -> mean instruction (one per robot), with a state-independent log-std for training.
 
     The initial std, e^-2 = 0.135 of the instruction range (about 1.1 m/s), is about the physical
@@ -66,19 +95,8 @@ class Notice(nn.Module):
     """
 
     def __init__(self, signature: NoticeSignature, hidden: tuple[int, ...] = (64, 64), log_std: float = -2.0) -> None:
-        super().__init__()
+        super().__init__(signature.n_inputs, hidden, (len(signature.instruction),) * signature.n_robots, log_std)
         self.signature = signature
-        self.hidden = tuple(hidden)
-        self.norm = RunningNorm(signature.n_inputs)
-        self.net = mlp(signature.n_inputs, self.hidden, signature.n_outputs, out_gain=0.01)
-        self.log_std = nn.Parameter(torch.full((signature.n_outputs,), log_std))
-
-    def mean(self, x_normalized: torch.Tensor) -> torch.Tensor:
-        return self.net(x_normalized)
-
-    def forward(self, s_prime: torch.Tensor) -> torch.Tensor:
-        """The deterministic instruction for raw (unnormalized) ``s'``."""
-        return self.net(self.norm(s_prime))
 
     # ------------------------------------------------------------------ files
     def save(self, path: str | Path) -> Path:
