@@ -10,13 +10,16 @@ the file and the field); ranges and cross-field rules are each dataclass's own
 
 Supported field types: ``bool``, ``int`` (an integral float such as ``3e6`` is accepted),
 ``float`` (finite), ``str``, ``Literal[...]`` of strings, ``X | None`` (None is "absent": TOML
-has no null), ``tuple[X, ...]`` and nested config dataclasses.
+has no null), ``X | Y`` (the first that fits), ``tuple[X, ...]``, ``Any`` (kept as read) and nested
+config dataclasses: as a section, as an array of tables (``tuple[Config, ...]``) or as a table of
+named sections (``dict[str, Config]``). A field without a default must be given.
 """
 
 from __future__ import annotations
 
 import argparse
 import ast
+import contextlib
 import dataclasses
 import inspect
 import json
@@ -69,13 +72,21 @@ def _fields(cls: type) -> list[dataclasses.Field]:
     return [f for f in dataclasses.fields(cls) if f.init]
 
 
+def _union_members(tp: Any) -> tuple[Any, ...] | None:
+    """The members of a union type other than None (None when ``tp`` is not a union)."""
+    if typing.get_origin(tp) in (typing.Union, types.UnionType):
+        return tuple(a for a in typing.get_args(tp) if a is not type(None))
+    return None
+
+
 def _optional_inner(tp: Any) -> Any:
     """``X`` for ``X | None``, else ``tp``."""
-    if typing.get_origin(tp) in (typing.Union, types.UnionType):
-        inner = [a for a in typing.get_args(tp) if a is not type(None)]
-        if len(inner) == 1:
-            return inner[0]
-    return tp
+    members = _union_members(tp)
+    return members[0] if members is not None and len(members) == 1 else tp
+
+
+def _required(f: dataclasses.Field) -> bool:
+    return f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
 
 
 def _default(f: dataclasses.Field) -> Any:
@@ -87,9 +98,17 @@ def _default(f: dataclasses.Field) -> Any:
 # ---------------------------------------------------------------------- values from files and options
 def convert(value: Any, tp: Any, where: str) -> Any:
     """``value`` (as TOML or argparse gives it) as a value of field type ``tp``; ValueError naming ``where``."""
-    if value is None and _optional_inner(tp) is not tp:
+    members = _union_members(tp)
+    if value is None and members is not None and len(members) < len(typing.get_args(tp)):
         return None  # from a JSON table (job specs): TOML itself has no null
+    if members is not None and len(members) > 1:
+        for member in members:
+            with contextlib.suppress(ValueError):
+                return convert(value, member, where)
+        raise ValueError(f"{where}: expected {' or '.join(map(_describe, members))}, got {value!r}")
     tp = _optional_inner(tp)
+    if tp is Any:
+        return value
     origin, args = typing.get_origin(tp), typing.get_args(tp)
     if origin is tuple:
         if not isinstance(value, list | tuple):
@@ -122,27 +141,63 @@ def convert(value: Any, tp: Any, where: str) -> Any:
     raise TypeError(f"unsupported config field type {tp!r} at {where}")
 
 
+def _describe(tp: Any) -> str:
+    """What a value of field type ``tp`` is, for an error message."""
+    origin = typing.get_origin(tp)
+    if origin is tuple:
+        return "an array"
+    if origin is Literal:
+        return f"one of {list(typing.get_args(tp))}"
+    return {bool: "true or false", int: "an integer", float: "a number", str: "a string"}.get(tp, str(tp))
+
+
 def from_table(cls: type[T], data: Any, where: str, section: str = "") -> T:
     """Build config ``cls`` from a (TOML) table, nested tables for its sections.
 
-    Missing fields take their defaults. ``where`` (a file name, or "command line") and the
-    dotted field name start every error message.
+    Missing fields take their defaults (a field without one is an error). ``where`` (a file name,
+    or "command line") and the dotted field name start every error message.
     """
     if not isinstance(data, dict):
         raise ValueError(f"{where}: {section or 'config'}: expected a table, got {data!r}")
     names = [f.name for f in _fields(cls)]
+    place = _place(section) if section else "the top level"
     unknown = sorted(set(data) - set(names))
     if unknown:
-        place = f"[{section}]" if section else "the top level"
         raise ValueError(f"{where}: unknown field(s) {unknown} in {place}; known fields are {names}")
+    missing = [f.name for f in _fields(cls) if _required(f) and f.name not in data]
+    if missing:
+        raise ValueError(f"{where}: missing field {missing[0]!r} in {place}")
     values = {}
     for name, value in data.items():
-        tp, path = _hints(cls)[name], f"{section}.{name}" if section else name
-        values[name] = from_table(tp, value, where, path) if is_config(tp) else convert(value, tp, f"{where}: {path}")
+        values[name] = _field_value(value, _hints(cls)[name], where, f"{section}.{name}" if section else name)
     try:
         return cls(**values)
     except ValueError as e:  # the dataclass's own range and consistency checks
-        raise ValueError(f"{where}: [{section}]: {e}" if section else f"{where}: {e}") from None
+        raise ValueError(f"{where}: {_place(section)}: {e}" if section else f"{where}: {e}") from None
+
+
+def _place(section: str) -> str:
+    """A section as TOML writes it: ``[ppo]``, ``[presets.full]``, or ``rows[2]`` for an array's table."""
+    return section if section.endswith("]") else f"[{section}]"
+
+
+def _field_value(value: Any, tp: Any, where: str, path: str) -> Any:
+    """A field's value read from a table: a section, an array of tables, a table of sections, or a value."""
+    inner = _optional_inner(tp)
+    if value is None and inner is not tp:
+        return None
+    if is_config(inner):
+        return from_table(inner, value, where, path)
+    origin, args = typing.get_origin(inner), typing.get_args(inner)
+    if origin is tuple and is_config(args[0]):
+        if not isinstance(value, list | tuple):
+            raise ValueError(f"{where}: {path}: expected an array of tables, got {value!r}")
+        return tuple(from_table(args[0], v, where, f"{path}[{i}]") for i, v in enumerate(value))
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise ValueError(f"{where}: {path}: expected a table, got {value!r}")
+        return {key: _field_value(v, args[1], where, f"{path}.{key}") for key, v in value.items()}
+    return convert(value, tp, f"{where}: {path}")
 
 
 def read_toml(path: str | Path, what: str = "config") -> dict[str, Any]:
