@@ -32,16 +32,10 @@ import unn  # noqa: F401  (registers the envs)
 from unn.bases.analytical import AnalyticalOutputBase
 from unn.bases.interface import OutputBase
 from unn.bases.learned import LearnedOutputBase
-from unn.control import CatcherOracle
-from unn.control.double_oracle import DoubleCatcherOracle
 from unn.control.routing import ThroughOutputBases
+from unn.envs.tasks import CATCHER, get_task, task_names
 from unn.evaluation import evaluate
-from unn.experiments.train import TASK_IDS, task_env_kwargs
 from unn.robots.spec import ArmSpec
-
-
-def make_oracle(task: str, arms: list[ArmSpec]):
-    return DoubleCatcherOracle(tuple(arms)) if task == "double-catcher" else CatcherOracle(arms[0])
 
 
 def output_base(kind: str, arm: ArmSpec, seed: int = 0) -> OutputBase:
@@ -56,19 +50,20 @@ def ceiling(
     task: str, robots: list[str], presets: int, kinds: list[str], num_envs: int = 50, phases: str = "all"
 ) -> dict[str, dict]:
     """Summaries of the oracle and of the oracle through each base kind in ``kinds``."""
-    env_kwargs = task_env_kwargs(task, robots)
-    arms = list(env_kwargs["robots"]) if task == "double-catcher" else [env_kwargs["robot"]]
-    env_id = TASK_IDS[task]
-    out = {"oracle": evaluate(env_id, make_oracle(task, arms), presets, num_envs=num_envs, **env_kwargs).summary()}
+    spec = get_task(task)
+    arms = spec.arms(robots)
+    env_id, env_kwargs = spec.env_id, spec.env_kwargs(arms)
+    out = {"oracle": evaluate(env_id, spec.make_oracle(arms), presets, num_envs=num_envs, **env_kwargs).summary()}
     for kind in kinds:
-        policy = ThroughOutputBases(make_oracle(task, arms), arms, [output_base(kind, arm) for arm in arms], phases)
+        bases = [output_base(kind, arm) for arm in arms]
+        policy = ThroughOutputBases(spec.make_oracle(arms), list(arms), bases, phases)
         out[kind] = evaluate(env_id, policy, presets, num_envs=num_envs, **env_kwargs).summary()
     return out
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--task", choices=sorted(TASK_IDS), default="catcher")
+    parser.add_argument("--task", choices=task_names(), default=CATCHER.name)
     parser.add_argument("--robots", nargs="+", default=None, help="arm3 (catcher) or arm3 arm3 (double-catcher)")
     parser.add_argument("--presets", type=int, default=None, help="presets 0 .. N-1 (default: all of the task's)")
     parser.add_argument("--bases", nargs="+", choices=["A", "B"], default=["A"])
@@ -76,9 +71,9 @@ def main() -> None:
     parser.add_argument("--phases", choices=["all", "hold"], default="all", help="hold: route only the holding phase")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    double = args.task == "double-catcher"
-    robots = args.robots or (["arm3", "arm3"] if double else ["arm3"])
-    presets = args.presets or (1500 if double else 2000)
+    spec = get_task(args.task)
+    robots = args.robots or list(spec.default_robots)
+    presets = args.presets or spec.n_presets
     try:
         results = ceiling(args.task, robots, presets, args.bases, args.num_envs, args.phases)
     except ValueError as error:

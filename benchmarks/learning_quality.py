@@ -15,12 +15,10 @@ import argparse
 import json
 from pathlib import Path
 
-from unn.control import CatcherOracle
-from unn.envs import CATCHER_ID
+from unn.envs.tasks import CATCHER
 from unn.evaluation import evaluate
 from unn.experiments.artifacts import load_policy, transfer_policy
 from unn.experiments.train import EnvConfig, TrainConfig, train
-from unn.robots import preset_arm
 
 
 def trained(out: Path, name: str, config: TrainConfig) -> tuple[Path, float]:
@@ -47,14 +45,14 @@ def main() -> None:
     runs["baseline_arm3"] = trained(out, "baseline_arm3", config("arm3", "baseline"))
 
     def successes(policy, robot: str) -> int:
-        return int(evaluate(CATCHER_ID, policy, args.presets, robot=preset_arm(robot)).success.sum())
+        return int(evaluate(CATCHER.env_id, policy, args.presets, **CATCHER.env_kwargs([robot])).success.sum())
 
     rows = []
     notice_file = runs["notice_arm3"][0] / "notice.pt"
     for robot in ("arm3", "arm4", "arm5", "arm6"):
-        oracle = successes(CatcherOracle(robot), robot)
+        oracle = successes(CATCHER.make_oracle([robot]), robot)
         native = successes(load_policy(runs[f"notice_{robot}"][0])[0], robot)
-        moved = successes(transfer_policy(notice_file, "catcher", [preset_arm(robot)], ["A"]), robot)
+        moved = successes(transfer_policy(notice_file, CATCHER.name, [robot], ["A"]), robot)
         rows.append((robot, oracle, native, moved, runs[f"notice_{robot}"][1]))
     baseline = successes(load_policy(runs["baseline_arm3"][0])[0], "arm3")
 

@@ -264,7 +264,7 @@ CLI_CASES = [
     ("bases-too-many", ["train", "--bases", "A", "A"], "give one base type per robot (1)"),
     ("agent-unknown", ["train", "--agent", "nobody"], "invalid choice: 'nobody'"),
     ("option-unknown", ["train", "--bogus"], "unrecognized arguments: --bogus"),
-    ("task-unknown", ["train", "--task", "juggler"], "invalid choice: 'juggler'"),
+    ("task-unknown", ["train", "--task", "juggler"], "unknown task 'juggler'; tasks are"),
     # evaluate / compare
     ("evaluate-nowhere", ["evaluate", "{I}/nowhere"], "{I}/nowhere is not a run folder (no config.toml"),
     ("evaluate-broken-config", ["evaluate", "{I}/run_broken_config"], "config.toml is not a readable run config"),
@@ -274,10 +274,11 @@ CLI_CASES = [
     (
         "evaluate-double-presets",
         ["evaluate", "{I}/run_double", "--presets", "1800"],
-        "unn/DoubleCatcher-v1 has 1500 presets (0 .. 1499), asked for presets 0 .. 1799",
+        "there are at most 1500 presets on the double-catcher, got 1800",
     ),
     ("evaluate-presets-5000", ["evaluate", "{I}/run", "--presets", "5000"], "there are at most 2000 presets"),
     ("compare-nowhere", ["compare", "{I}/run", "{I}/nowhere"], "{I}/nowhere is not a run folder"),
+    ("compare-two-tasks", ["compare", "{I}/run", "{I}/run_double"], "a double-catcher run: compare runs of one task"),
     # transfer
     (
         "transfer-two-bases-one-robot",
@@ -308,7 +309,7 @@ CLI_CASES = [
     ("render-preset-negative", ["render", "--preset", "-1"], "preset -1 is out of range"),
     ("render-agent-nowhere", ["render", "--agent", "{I}/nowhere"], "is not a run folder"),
     ("render-robot", ["render", "--robot", "arm9"], "unknown robot preset 'arm9'"),
-    ("render-double-one-robot", ["render", "--task", "double-catcher", "--robot", "arm3"], "takes two robots"),
+    ("render-double-one-robot", ["render", "--task", "double-catcher", "--robot", "arm3"], "takes 2 robot(s)"),
     ("oracle-gif-below-file", ["oracle", "--gif", "{I}/afile/x.gif"], "cannot be written: folder {I}/afile is a file"),
     ("oracle-robot-folder", ["oracle", "--robots", "{I}/folder.toml"], "is a folder, not a TOML file"),
     ("oracle-presets-0", ["oracle", "--presets", "0"], "must be a positive integer"),

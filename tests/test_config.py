@@ -112,7 +112,7 @@ BAD_FILES = [
     ("[network]\nlog_std = 9\n", "[network]: NetworkConfig.log_std must be in [-5, 2], got 9.0"),
     ("[bases]\nfit_steps = 0\n", "[bases]: BasesConfig.fit_steps must be in 1 .. 10,000,000, got 0"),
     ("[bases]\ntypes = ['E']\n", "[bases]: unknown base type 'E'"),
-    ("[env]\ntask = 'ping-pong'\n", "env.task: must be one of ['catcher', 'double-catcher'], got 'ping-pong'"),
+    ("[env]\ntask = 'ping-pong'\n", "[env]: unknown task 'ping-pong'; tasks are ['catcher', 'double-catcher']"),
     ("[env]\nrobots = ['arm3', 'arm4']\n", "the catcher takes 1 robot(s), got ['arm3', 'arm4']"),
     ("[env]\nnum_envs = 0\n", "[env]: EnvConfig.num_envs must be in 1 .. 6400, got 0"),
     ("agent = 'bases'\n[bases]\ntypes = ['C']\n", "agent=bases needs notice_path"),

@@ -22,15 +22,13 @@ from rich.table import Table
 from rich.text import Text
 
 from unn.config import add_options, from_table, merge, option_values, read_toml
-from unn.envs import CATCHER_ID, DOUBLE_CATCHER_ID
-from unn.envs.presets import CATCHER_PRESETS
+from unn.envs.tasks import CATCHER, TaskSpec, get_task, task_names
 from unn.evaluation import EvalResult, RandomPolicy, ZeroPolicy, compare, evaluate, record_episode
 from unn.experiments.train import MAX_SEED, MAX_TOTAL_STEPS, TrainConfig
 from unn.files import FolderBusy, check_writable_file
 from unn.robots.spec import PRESET_NAMES, resolve_arm
 from unn.ui import progress_bar
 
-TASKS = {"catcher": CATCHER_ID, "double-catcher": DOUBLE_CATCHER_ID}
 POLICIES = ("oracle", "zero", "random")
 
 
@@ -38,10 +36,6 @@ POLICIES = ("oracle", "zero", "random")
 USAGE, FAULT, INTERRUPTED = 2, 1, 130
 """Exit codes: a refused command (bad input; nothing written), a fault while running (a full
 disk, a failed job), Ctrl-C (128 + SIGINT, as shells report it)."""
-
-
-def default_robots(task: str) -> list[str]:
-    return ["arm3"] if task == "catcher" else ["arm3", "arm3"]
 
 
 def print_error(message: str, label: str = "error: ") -> None:
@@ -58,19 +52,13 @@ def os_error(e: OSError) -> str:
     return f"cannot write {e.filename}: {reason}" if e.filename else reason
 
 
-def make_policy(name: str, task: str, robots: list[str]):
-    """A reference controller by name, for the given task and robot(s)."""
+def make_policy(name: str, task: TaskSpec, robots: list[str]):
+    """A reference controller by name (`POLICIES`), for the given task and robot(s)."""
     if name == "zero":
         return ZeroPolicy()
     if name == "random":
         return RandomPolicy(seed=0)
-    if task == "catcher":
-        from unn.control import CatcherOracle
-
-        return CatcherOracle(robots[0])
-    from unn.control.double_oracle import DoubleCatcherOracle
-
-    return DoubleCatcherOracle(tuple(robots))
+    return task.make_oracle(robots)
 
 
 def run_evaluation(console: Console, label: str, env_id: str, policy, presets: int, **kwargs) -> EvalResult:
@@ -186,7 +174,8 @@ def cmd_evaluate(args: argparse.Namespace, console: Console) -> int:
     from unn.experiments.artifacts import load_policy
 
     policy, config = load_policy(args.run)
-    result = run_evaluation(console, args.run, config.env_id, policy, args.presets, **config.env_kwargs())
+    presets = config.env.spec.preset_count(args.presets)
+    result = run_evaluation(console, args.run, config.env_id, policy, presets, **config.env_kwargs())
     console.print(summary_line(str(args.run), result))
     if args.json:
         print(json.dumps(result.summary()))
@@ -197,32 +186,37 @@ def cmd_compare(args: argparse.Namespace, console: Console) -> int:
     from unn.experiments.artifacts import load_policy
 
     loaded = [load_policy(run) for run in (args.first, args.second)]  # both, before the long evaluations
+    tasks = [config.env.task for _, config in loaded]
+    if tasks[0] != tasks[1]:
+        raise ValueError(f"{args.first} is a {tasks[0]} run, {args.second} a {tasks[1]} run: compare runs of one task")
+    presets = loaded[0][1].env.spec.preset_count(args.presets)
     results = []
     for run, (policy, config) in zip((args.first, args.second), loaded, strict=True):
-        results.append(run_evaluation(console, run, config.env_id, policy, args.presets, **config.env_kwargs()))
+        results.append(run_evaluation(console, run, config.env_id, policy, presets, **config.env_kwargs()))
     for run, result in zip((args.first, args.second), results, strict=True):
         console.print(summary_line(run, result))
-    rows = [(f"{args.presets} presets", compare(*results))]
+    rows = [(f"{presets} presets", compare(*results))]
     console.print(comparison_table("episode-by-episode comparison", "first", "second", rows))
     return 0
 
 
 def cmd_transfer(args: argparse.Namespace, console: Console) -> int:
     from unn.experiments.artifacts import load_policy, transfer_policy
-    from unn.experiments.train import task_env_kwargs
 
-    robots = args.robot or default_robots(args.task)
-    kwargs = task_env_kwargs(args.task, robots)
-    arms = [kwargs["robot"]] if args.task == "catcher" else list(kwargs["robots"])
+    task = args.task
+    robots = args.robot or list(task.default_robots)
+    arms = task.arms(robots)
+    presets = task.preset_count(args.presets)
     bases = args.bases * len(arms) if len(args.bases) == 1 else args.bases
     if len(bases) != len(arms):
         raise ValueError(f"give one base type (or one for all) per robot: {len(arms)} robot(s), bases {args.bases}")
-    policy = transfer_policy(args.notice, args.task, arms, bases)
-    result = run_evaluation(console, f"{args.notice} on {robots}", TASKS[args.task], policy, args.presets, **kwargs)
+    policy = transfer_policy(args.notice, task.name, arms, bases)
+    kwargs = task.env_kwargs(arms)
+    result = run_evaluation(console, f"{args.notice} on {robots}", task.env_id, policy, presets, **kwargs)
     console.print(summary_line(f"notice {args.notice} -> {robots} ({'/'.join(bases)} bases, zero-shot)", result))
     if args.against:
         native, config = load_policy(args.against)
-        reference = run_evaluation(console, args.against, config.env_id, native, args.presets, **config.env_kwargs())
+        reference = run_evaluation(console, args.against, config.env_id, native, presets, **config.env_kwargs())
         console.print(summary_line(f"native {args.against}", reference))
         c = compare(reference, result)
         console.print(comparison_table("transfer vs native", "native", "transferred", [(str(robots), c)]))
@@ -252,8 +246,8 @@ def cmd_oracle(args: argparse.Namespace, console: Console) -> int:
         )
     console.print(table)
     if args.gif:
-        oracle = make_policy("oracle", "catcher", args.robots[:1])
-        out = record_episode(CATCHER_ID, oracle, args.gif, robot=args.robots[0])
+        oracle = make_policy("oracle", CATCHER, args.robots[:1])
+        out = record_episode(CATCHER.env_id, oracle, args.gif, **CATCHER.env_kwargs(args.robots[:1]))
         console.print(f"wrote {out['path']} (oracle, {args.robots[0]}, preset 0, held {out['held']} steps)")
     return 0
 
@@ -265,11 +259,10 @@ def cmd_render(args: argparse.Namespace, console: Console) -> int:
         policy, config = load_policy(args.agent)
         env_id, kwargs, label = config.env_id, config.env_kwargs(), args.agent
     else:
-        from unn.experiments.train import task_env_kwargs
-
-        robots = args.robot or default_robots(args.task)
-        kwargs = task_env_kwargs(args.task, robots)
-        policy, env_id, label = make_policy(args.policy, args.task, robots), TASKS[args.task], f"{args.policy} {robots}"
+        task = args.task
+        robots = args.robot or list(task.default_robots)
+        kwargs = task.env_kwargs(robots)
+        policy, env_id, label = make_policy(args.policy, task, robots), task.env_id, f"{args.policy} {robots}"
     out = record_episode(env_id, policy, args.out, preset=args.preset, **kwargs)
     console.print(
         f"wrote {out['path']}: {label}, preset {args.preset}, {out['steps']} steps, "
@@ -328,7 +321,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("demo", help="the main job: notice on arm3, oracle and baseline beside it, transfer, C bases")
     p.add_argument("--out", default="runs/demo", help="folder for the runs, tables and GIF")
     p.add_argument("--steps", type=_steps, default=3_000_000, help="training budget of the notice and the baseline")
-    p.add_argument("--presets", type=_presets, default=CATCHER_PRESETS, help="evaluate on presets 0 .. N-1")
+    p.add_argument(
+        "--presets", type=_presets(CATCHER), default=CATCHER.n_presets, help="evaluate on catcher presets 0 .. N-1"
+    )
     p.add_argument("--seed", type=_whole(0, MAX_SEED), default=0)
     p.set_defaults(func=cmd_demo)
 
@@ -363,22 +358,22 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("evaluate", help="evaluate a run's agent on the presets")
     p.add_argument("run", help="run folder")
-    p.add_argument("--presets", type=_presets, default=CATCHER_PRESETS)
+    p.add_argument("--presets", type=_positive, help=ALL_PRESETS)
     p.add_argument("--json", action="store_true", help="also print the summary as JSON")
     p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("compare", help="compare two runs' agents episode by episode (the paper's layout)")
     p.add_argument("first")
     p.add_argument("second")
-    p.add_argument("--presets", type=_presets, default=CATCHER_PRESETS)
+    p.add_argument("--presets", type=_positive, help=ALL_PRESETS)
     p.set_defaults(func=cmd_compare)
 
     p = sub.add_parser("transfer", help="evaluate a notice zero-shot on other robot(s) through A or B bases")
     p.add_argument("notice", help="notice file (notice.pt)")
-    p.add_argument("--task", choices=sorted(TASKS), default="catcher")
-    p.add_argument("--robot", nargs="+", help="target robot(s)")
+    p.add_argument("--task", type=_task, default=CATCHER, metavar="TASK", help=task_help())
+    p.add_argument("--robot", nargs="+", help="target robot(s) (default: the task's)")
     p.add_argument("--bases", nargs="+", default=["A"], help="A, B or a bases .pt file, per robot")
-    p.add_argument("--presets", type=_presets, default=CATCHER_PRESETS)
+    p.add_argument("--presets", type=_positive, help=ALL_PRESETS)
     p.add_argument("--against", help="a native run folder on the same robot(s) to compare with")
     p.set_defaults(func=cmd_transfer)
 
@@ -393,15 +388,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("oracle", help="evaluate the scripted oracle (and zero/random policies) on the catcher presets")
     p.add_argument("--robots", nargs="+", default=list(PRESET_NAMES), help="preset names or .toml arm files")
-    p.add_argument("--presets", type=_presets, default=CATCHER_PRESETS, help="evaluate presets 0 .. N-1")
+    p.add_argument("--presets", type=_presets(CATCHER), default=CATCHER.n_presets, help="evaluate presets 0 .. N-1")
     p.add_argument("--num-envs", type=_positive, default=64, help="episodes simulated together")
     p.add_argument("--gif", default="runs/oracle/catcher_oracle.gif", help="write one oracle episode here ('' to skip)")
     p.set_defaults(func=cmd_oracle)
 
     p = sub.add_parser("render", help="write one episode of an agent or a reference controller as a GIF")
     p.add_argument("--agent", help="run folder of a trained agent")
-    p.add_argument("--task", choices=sorted(TASKS), default="catcher")
-    p.add_argument("--robot", nargs="+", help="robot(s): one for catcher, two for double-catcher")
+    p.add_argument("--task", type=_task, default=CATCHER, metavar="TASK", help=task_help())
+    p.add_argument("--robot", nargs="+", help="robot(s): one for catcher, two for double-catcher (default: the task's)")
     p.add_argument("--policy", choices=POLICIES, default="oracle", help="reference controller when no --agent")
     p.add_argument("--preset", type=int, default=0)
     p.add_argument("--out", default="runs/episode.gif")
@@ -469,14 +464,40 @@ def _steps(text: str) -> int:
     return int(value)
 
 
-def _presets(text: str) -> int:
-    value = _positive(text)
-    if value > CATCHER_PRESETS:
-        raise argparse.ArgumentTypeError(f"there are at most {CATCHER_PRESETS} presets, got {text}")
-    return value
+def _presets(task: TaskSpec) -> Callable[[str], int]:
+    """An argparse type: a number of ``task``'s presets, 1 .. all of them."""
+
+    def parse(text: str) -> int:
+        try:
+            return task.preset_count(_positive(text))
+        except ValueError as e:
+            raise argparse.ArgumentTypeError(str(e)) from None
+
+    return parse
+
+
+def _task(text: str) -> TaskSpec:
+    """An argparse type: a registered task's name (the registry at the time the command is read)."""
+    try:
+        return get_task(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def _task_name(text: str) -> str:
+    return _task(text).name
+
+
+ALL_PRESETS = "evaluate on presets 0 .. N-1 (default: all of the task's)"
+
+
+def task_help() -> str:
+    """The ``--task`` help: the tasks registered when the parser is built."""
+    return f"a task of the registry (unn.envs.tasks): {', '.join(task_names())} (default: {CATCHER.name})"
 
 
 TRAIN_TYPES = {
+    "env.task": _task_name,
     "total_steps": _steps,
     "seed": _whole(0, MAX_SEED),
     "eval_presets": _whole(0),

@@ -2,24 +2,19 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 
 import gymnasium as gym
 
 from unn.bases.files import load_bases, make_bases
+from unn.envs.tasks import Robot, get_task
 from unn.experiments.run_folder import CONFIG, LEGACY_CONFIG, read_run_config
-from unn.experiments.train import (
-    BASELINE_FORMATS,
-    TASK_IDS,
-    TrainConfig,
-    observation_size,
-    signature_for,
-    task_env_kwargs,
-)
+from unn.experiments.train import BASELINE_FORMATS, TrainConfig, observation_size, signature_for
 from unn.files import read_torch_file
 from unn.policy.agents import ModularPolicy, baseline
 from unn.policy.notice import Notice
-from unn.robots.spec import ArmSpec, resolve_arm
+from unn.robots.spec import resolve_arm
 
 
 def run_config(run_dir: str | Path) -> TrainConfig:
@@ -57,14 +52,15 @@ def load_policy(run_dir: str | Path) -> tuple[ModularPolicy, TrainConfig]:
 
 
 def transfer_policy(
-    notice_path: str | Path, task: str, robots: list[ArmSpec], bases: list[str], seed: int = 0
+    notice_path: str | Path, task: str, robots: Sequence[Robot], bases: Sequence[str], seed: int = 0
 ) -> ModularPolicy:
     """A notice plugged zero-shot into other robots through new bases of type A or B (or saved bases files)."""
-    env_kwargs = task_env_kwargs(task, robots)
-    expected = signature_for(_env(TASK_IDS[task], env_kwargs), TASK_IDS[task])
+    spec = get_task(task)
+    arms = spec.arms(robots)
+    expected = signature_for(_env(spec.env_id, spec.env_kwargs(arms)), spec.env_id)
     notice = Notice.load(notice_path, expected=expected)
     inputs, outputs = [], []
-    for k, (arm, kind) in enumerate(zip(robots, bases, strict=True)):
+    for k, (arm, kind) in enumerate(zip(arms, bases, strict=True)):
         if kind.endswith(".pt"):
             _, i, o = load_bases(kind, arm)
         elif kind in ("A", "B"):

@@ -20,12 +20,11 @@ from rich.table import Table
 
 from unn.algorithm.ppo import PPOConfig
 from unn.bases.files import BasesConfig
-from unn.envs import CATCHER_ID
+from unn.envs.tasks import CATCHER
 from unn.evaluation import EvalResult, compare, evaluate, record_episode
 from unn.experiments.artifacts import load_policy, transfer_policy
 from unn.experiments.train import EnvConfig, TrainConfig, train
 from unn.files import check_writable_folder
-from unn.robots.spec import preset_arm
 from unn.ui import progress_bar
 
 
@@ -80,25 +79,24 @@ def run_demo(demo: DemoConfig, console: Console) -> dict:
     _train(c_config, out / "bases_arm5_C", console)
 
     console.rule(f"3. evaluation on {demo.presets} catcher presets")
-    from unn.control import CatcherOracle
-
     results: dict[str, EvalResult] = {}
 
     def run(name: str, policy, robot: str) -> None:
         with progress_bar(console) as bar:
             job = bar.add_task(f"  evaluating {name}", total=demo.presets)
             progress = lambda done: bar.update(job, completed=done)  # noqa: E731
-            results[name] = evaluate(CATCHER_ID, policy, demo.presets, progress=progress, robot=preset_arm(robot))
+            kwargs = CATCHER.env_kwargs([robot])
+            results[name] = evaluate(CATCHER.env_id, policy, demo.presets, progress=progress, **kwargs)
         s = results[name].summary()
         console.print(
             f"  {name:28s} {s['successes']:5d} successes ({s['success_rate']:.1%}), mean return {s['mean_return']:.1f}"
         )
 
-    run("oracle arm3", CatcherOracle("arm3"), "arm3")
+    run("oracle arm3", CATCHER.make_oracle(["arm3"]), "arm3")
     run("baseline R3", load_policy(runs["baseline"][1])[0], "arm3")
     run("notice R3A", load_policy(runs["notice"][1])[0], "arm3")
     for robot in ("arm5", "arm6"):
-        run(f"notice R3A -> {robot} A", transfer_policy(notice_file, "catcher", [preset_arm(robot)], ["A"]), robot)
+        run(f"notice R3A -> {robot} A", transfer_policy(notice_file, CATCHER.name, [robot], ["A"]), robot)
     run("notice R3A -> arm5 C", load_policy(out / "bases_arm5_C")[0], "arm5")
 
     table = Table(title=f"catcher, {demo.presets} presets: successes (ball held > 450 of 500 steps)")
@@ -122,7 +120,9 @@ def run_demo(demo: DemoConfig, console: Console) -> dict:
     summary["table1_arm3"] = c
 
     c_policy = load_policy(out / "bases_arm5_C")[0]
-    gif = record_episode(CATCHER_ID, c_policy, out / "notice_arm3_on_arm5_C.gif", preset=3, robot=preset_arm("arm5"))
+    gif = record_episode(
+        CATCHER.env_id, c_policy, out / "notice_arm3_on_arm5_C.gif", preset=3, **CATCHER.env_kwargs(["arm5"])
+    )
     console.print(
         f"wrote {gif['path']} (notice trained on arm3, on arm5 through C bases, preset 3, held {gif['held']} steps)"
     )

@@ -100,8 +100,9 @@ import numpy as np
 from unn.algorithm.ppo import PPOConfig
 from unn.bases.files import BasesConfig, check_base_type
 from unn.config import from_table, read_toml
+from unn.envs.tasks import get_task
 from unn.evaluation import EvalResult, compare
-from unn.experiments.train import TASK_IDS, EnvConfig, TrainConfig, task_env_kwargs
+from unn.experiments.train import EnvConfig, TrainConfig
 from unn.files import FolderBusy, atomic_write, folder_lock
 from unn.policy.networks import NetworkConfig
 from unn.robots.spec import resolve_arm
@@ -272,15 +273,16 @@ def parse_target(data: dict[str, Any], path: Path) -> Target:
     name, kind, task = data["target"], data["kind"], data["task"]
     if kind not in KINDS:
         raise ValueError(f"{where}: unknown kind {kind!r}; kinds are {list(KINDS)}")
-    if task not in TASK_IDS:
-        raise ValueError(f"{where}: unknown task {task!r}; tasks are {sorted(TASK_IDS)}")
+    try:
+        n_robots = get_task(task).n_robots
+    except ValueError as e:
+        raise ValueError(f"{where}: {e}") from None
     presets = {
         key: _parse_budget(value, f"{where} [presets.{key}]", kind, path.parent)
         for key, value in data["presets"].items()
     }
     if not presets:
         raise ValueError(f"{where}: [presets] defines no preset")
-    n_robots = 1 if task == "catcher" else 2
     notice = (
         _robots(data.get("notice_robots", []), f"{where} notice_robots", n_robots, allow_empty=True),
         _bases(data.get("notice_bases", []), f"{where} notice_bases", n_robots, allow_empty=True),
@@ -403,7 +405,8 @@ def _parse_row(kind: str, task: str, top: dict[str, Any], data: Any, notice: tup
     for key in _REQUIRED_ROW[kind]:
         if key not in data:
             raise ValueError(f"{where}: missing field {key!r}")
-    n = 1 if task == "catcher" else 2
+    spec = get_task(task)
+    n = spec.n_robots
     name = data["name"]
     paper = _paper(data.get("paper", []), kind, f"{where} paper")
     if kind == "versus":
@@ -416,7 +419,7 @@ def _parse_row(kind: str, task: str, top: dict[str, Any], data: Any, notice: tup
         return Row(
             name,
             {"first": PolicySpec(robots, None), "second": PolicySpec(robots, bases, robots, bases)},
-            oracle=robots if task == "catcher" else None,
+            oracle=robots if spec.has_oracle else None,
             paper=paper,
         )
     if kind == "transfer":
@@ -582,7 +585,7 @@ def plan_target(planner: Planner, target: Target, preset: str) -> Plan:
     if preset not in target.presets:
         raise ValueError(f"{target.path}: no preset {preset!r}; presets are {sorted(target.presets)}")
     budget = target.presets[preset]
-    if budget.eval_presets > (n := _n_presets(target.task)):
+    if budget.eval_presets > (n := get_task(target.task).n_presets):
         raise ValueError(f"{target.path} [presets.{preset}]: eval_presets {budget.eval_presets} > the task's {n}")
     cells, oracle = {}, {}
     for row in target.rows:
@@ -593,12 +596,6 @@ def plan_target(planner: Planner, target: Target, preset: str) -> Plan:
         if row.oracle:
             oracle[row.name] = planner.oracle_job(target, budget, row.oracle)
     return Plan(target, budget, preset, cells, oracle)
-
-
-def _n_presets(task: str) -> int:
-    from unn.envs.presets import CATCHER_PRESETS, DOUBLE_CATCHER_PRESETS
-
-    return CATCHER_PRESETS if task == "catcher" else DOUBLE_CATCHER_PRESETS
 
 
 def _short(robots: Iterable[str], bases: Iterable[str] | None = None) -> str:
@@ -691,22 +688,16 @@ def _run_evaluation(kind: str, spec: dict[str, Any], folder: Path, root: Path) -
         policy, config = load_policy(root / f"train-{spec['train_job']}" / "run")
         env_id, env_kwargs = config.env_id, config.env_kwargs()
     else:
-        arms = [resolve_arm(r) for r in spec["robots"]]
-        env_id = TASK_IDS[spec["task"]]
-        env_kwargs = task_env_kwargs(spec["task"], arms)
+        task = get_task(spec["task"])
+        arms = task.arms(spec["robots"])
+        env_id, env_kwargs = task.env_id, task.env_kwargs(arms)
         if kind == "transfer":
             from unn.experiments.artifacts import transfer_policy
 
             notice = root / f"train-{spec['notice_job']}" / "run" / "notice.pt"
-            policy = transfer_policy(notice, spec["task"], arms, spec["bases"], seed=spec["seed"])
-        elif spec["task"] == "catcher":
-            from unn.control import CatcherOracle
-
-            policy = CatcherOracle(arms[0])
+            policy = transfer_policy(notice, task.name, arms, spec["bases"], seed=spec["seed"])
         else:
-            from unn.control.double_oracle import DoubleCatcherOracle
-
-            policy = DoubleCatcherOracle(tuple(arms))
+            policy = task.make_oracle(arms)
     result = evaluate(env_id, policy, spec["presets"], num_envs=spec["num_envs"], **env_kwargs)
     buffer = io.BytesIO()
     np.savez(

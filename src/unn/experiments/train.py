@@ -34,10 +34,8 @@ import torch
 from unn.algorithm.ppo import PPO, PPOConfig
 from unn.bases.files import BasesConfig, load_bases, make_bases, save_bases
 from unn.config import from_table, to_toml
-from unn.envs import CATCHER_ID, DOUBLE_CATCHER_ID
-from unn.envs.catcher import CatcherTask
-from unn.envs.double_catcher import DoubleCatcherTask
 from unn.envs.physics import MAX_WORLDS
+from unn.envs.tasks import CATCHER, TaskSpec, get_task
 from unn.evaluation import evaluate
 from unn.experiments.run_folder import (
     CHECKPOINT,
@@ -54,9 +52,6 @@ from unn.policy.networks import NetworkConfig
 from unn.policy.notice import Notice, NoticeSignature
 from unn.robots.spec import resolve_arm
 
-TASK_IDS = {"catcher": CATCHER_ID, "double-catcher": DOUBLE_CATCHER_ID}
-TASK_PRESETS = {"catcher": CatcherTask.n_presets, "double-catcher": DoubleCatcherTask.n_presets}
-"""Evaluation presets of each task: 2000 for the catcher, 1500 for the double-catcher."""
 MAX_TOTAL_STEPS = 10**10
 """Largest training budget accepted (env steps): 2000 times the paper's longest runs (5M steps).
 A budget beyond it is a typo (``--steps 1e30`` would otherwise train without end)."""
@@ -64,19 +59,6 @@ MAX_SEED = 2**32 - 1
 """Seeds are 0 .. 2^32 - 1, the range every generator here (numpy, torch, Gymnasium) takes."""
 MAX_BATCH = 2**20
 """Largest rollout batch (num_envs x rollout steps): its stored inputs take about a gigabyte."""
-
-
-def task_env_kwargs(task: str, robots: list | tuple) -> dict[str, Any]:
-    """The env keyword arguments of ``task`` for ``robots`` (preset names, .toml paths or ArmSpecs)."""
-    if task not in TASK_IDS:
-        raise ValueError(f"unknown task {task!r}; tasks are {sorted(TASK_IDS)}")
-    if task == "catcher":
-        if len(robots) != 1:
-            raise ValueError(f"the catcher takes one robot, got {list(robots)}")
-        return {"robot": resolve_arm(robots[0])}
-    if len(robots) != 2:
-        raise ValueError(f"the double-catcher takes two robots, got {list(robots)}")
-    return {"robots": tuple(resolve_arm(r) for r in robots)}
 
 
 AGENTS = ("notice", "baseline", "bases")
@@ -91,30 +73,31 @@ BASELINE_FORMATS = (BASELINE_FORMAT, "unn-baseline/1")
 class EnvConfig:
     """The task and its robots (the ``[env]`` table of a train config)."""
 
-    task: Literal["catcher", "double-catcher"] = "catcher"
-    """catcher or double-catcher."""
+    task: str = CATCHER.name
+    """A task of the registry (`unn.envs.tasks`): catcher or double-catcher, or one you registered."""
     robots: tuple[str, ...] = ()
-    """Robot presets or .toml arm files: one for the catcher, two for the double-catcher (default: arm3 for each)."""
+    """Robot presets or .toml arm files: one for the catcher, two for the double-catcher (default: the task's,
+    arm3 for each)."""
     num_envs: int = 64
     """Episodes simulated together, in training and in evaluation."""
 
     def __post_init__(self) -> None:
-        if self.task not in TASK_IDS:
-            raise ValueError(f"unknown task {self.task!r}; tasks are {sorted(TASK_IDS)}")
-        expected = 1 if self.task == "catcher" else 2
-        self.robots = tuple(self.robots) or ("arm3",) * expected
-        if len(self.robots) != expected:
-            raise ValueError(f"the {self.task} takes {expected} robot(s), got {list(self.robots)}")
-        for robot in self.robots:
-            resolve_arm(robot)
+        spec = get_task(self.task)
+        self.robots = tuple(self.robots) or spec.default_robots
+        spec.arms(self.robots)  # the count, and every robot resolves
         self.num_envs = _whole("EnvConfig.num_envs", self.num_envs, 1, MAX_WORLDS)
 
     @property
+    def spec(self) -> TaskSpec:
+        """The task's registry entry."""
+        return get_task(self.task)
+
+    @property
     def env_id(self) -> str:
-        return TASK_IDS[self.task]
+        return self.spec.env_id
 
     def env_kwargs(self) -> dict[str, Any]:
-        return task_env_kwargs(self.task, self.robots)
+        return self.spec.env_kwargs(self.robots)
 
 
 @dataclass
@@ -162,7 +145,7 @@ class TrainConfig:
                 raise ValueError("agent=bases needs notice_path: the frozen notice to train bases under")
             if not set(self.bases.types) & {"C", "D"}:
                 raise ValueError(f"agent=bases trains C or D bases, got {list(self.bases.types)}")
-        n_presets = TASK_PRESETS[self.env.task]
+        n_presets = self.env.spec.n_presets
         if self.eval_presets is None:
             self.eval_presets = n_presets
         self.total_steps = _whole("TrainConfig.total_steps", self.total_steps, 1, MAX_TOTAL_STEPS)

@@ -38,7 +38,6 @@ from typing import Any
 import numpy as np
 
 from unn.config import from_table, read_toml, set_path, to_toml
-from unn.envs.presets import CATCHER_PRESETS, DOUBLE_CATCHER_PRESETS
 from unn.experiments.reproduce import JobBusy, connect_ray, job_lock
 from unn.experiments.train import TrainConfig, train
 from unn.files import atomic_write
@@ -149,7 +148,7 @@ class StudySpec:
     def __post_init__(self) -> None:
         if self.train.agent not in TUNED_AGENTS:
             raise ValueError(f"unn tune tunes agent notice or baseline, got {self.train.agent!r}")
-        presets = CATCHER_PRESETS if self.train.env.task == "catcher" else DOUBLE_CATCHER_PRESETS
+        presets = self.train.env.spec.n_presets
         if self.tune.eval_presets > presets:
             raise ValueError(
                 f"TuneConfig.eval_presets {self.tune.eval_presets} > the {self.train.env.task}'s {presets} presets"

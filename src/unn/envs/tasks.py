@@ -1,0 +1,185 @@
+"""The task registry: every task's name, env id, robots, presets and oracle, in one place.
+
+The command line, training, the run folders, ``unn reproduce`` and the benchmarks know a task
+only through its `TaskSpec` here: ``get_task("double-catcher").n_robots``, never a string check
+of its name. Adding a task is one `TaskSpec` plus its env module (see the README, "Add a task")::
+
+    register_task(TaskSpec(
+        name="reach", env_id="me/Reach-v0",
+        entry_point="my_tasks.reach:ReachEnv", vector_entry_point="my_tasks.reach:ReachVectorEnv",
+        n_robots=1, n_presets=100, default_robots=("arm3",), oracle="my_tasks.reach:ReachOracle",
+    ))
+
+Conventions every task follows, so that the rest of the code needs no per-task branch: its env
+takes its arm as ``robot=`` when it has one robot and as ``robots=`` (a tuple) when it has
+several; its oracle is built the same way, from the arm or the tuple of arms.
+
+The oracle is named, not imported: a scripted controller lives in `unn.control`, a layer above
+the envs (it reads the envs' geometry), so the registry holds its ``"module:attribute"`` path, as
+Gymnasium does for entry points, and imports it only when a caller (the CLI, an experiment, a
+benchmark: layers above `unn.control`) asks for one with `TaskSpec.make_oracle`. Nothing in
+`unn.envs` imports `unn.control`.
+"""
+
+from __future__ import annotations
+
+import importlib
+import re
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from gymnasium.envs.registration import register, registry
+
+from unn.envs.base import MAX_EPISODE_STEPS
+from unn.envs.presets import CATCHER_PRESETS, DOUBLE_CATCHER_PRESETS
+from unn.robots.spec import ArmSpec, resolve_arm
+
+Robot = str | Path | ArmSpec
+"""A robot as users give it: a preset name (``arm3``), a TOML arm file, or an `ArmSpec`."""
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """One task: what the CLI, training, experiments and benchmarks need to know about it."""
+
+    name: str
+    """The task's name in configs and on the command line (``--task NAME``)."""
+    env_id: str
+    """Its Gymnasium id, versioned (``unn/Catcher-v1``): results name it."""
+    entry_point: str | Callable[..., Any]
+    """The single env (Gymnasium's ``entry_point``: ``"module:Class"`` or the class)."""
+    vector_entry_point: str | Callable[..., Any]
+    """The native vector env (Gymnasium's ``vector_entry_point``)."""
+    n_robots: int
+    """Arms in one episode."""
+    n_presets: int
+    """Fixed evaluation episodes, ``reset(options={"preset": i})`` for ``0 <= i < n_presets``."""
+    default_robots: tuple[str, ...]
+    """The robots when none are given (one per arm)."""
+    oracle: str | Callable[..., Any] | None = None
+    """The scripted controller that gives the ceiling on the presets: ``"module:attribute"`` (imported
+    when first asked for) or a callable, called with the arm (one robot) or the tuple of arms; None if
+    the task has none."""
+    max_episode_steps: int = MAX_EPISODE_STEPS
+    """The registered time limit (steps)."""
+
+    def __post_init__(self) -> None:
+        if not re.fullmatch(r"[a-z][a-z0-9-]*", self.name):
+            raise ValueError(f"a task name is lower-case letters, digits and '-', got {self.name!r}")
+        if not re.search(r"-v\d+$", self.env_id):
+            raise ValueError(f"task {self.name}: env_id must end in its version (-v1), got {self.env_id!r}")
+        for field, value in (("n_robots", self.n_robots), ("n_presets", self.n_presets)):
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"task {self.name}: {field} must be a positive integer, got {value!r}")
+        object.__setattr__(self, "default_robots", tuple(self.default_robots))  # a list given is kept as a tuple
+        if len(self.default_robots) != self.n_robots:
+            raise ValueError(
+                f"task {self.name}: give {self.n_robots} default robot(s), got {list(self.default_robots)}"
+            )
+
+    @property
+    def has_oracle(self) -> bool:
+        return self.oracle is not None
+
+    def arms(self, robots: Sequence[Robot] | None = None) -> tuple[ArmSpec, ...]:
+        """The task's arms for ``robots`` (default: `default_robots`); a wrong count is a ValueError."""
+        robots = self.default_robots if robots is None or len(robots) == 0 else tuple(robots)
+        if len(robots) != self.n_robots:
+            shown = [r.name if isinstance(r, ArmSpec) else str(r) for r in robots]
+            raise ValueError(f"the {self.name} takes {self.n_robots} robot(s), got {shown}")
+        return tuple(resolve_arm(r) for r in robots)
+
+    def env_kwargs(self, robots: Sequence[Robot] | None = None) -> dict[str, Any]:
+        """The keyword arguments of `gym.make` / `gym.make_vec` for ``robots``."""
+        return {"robot" if self.n_robots == 1 else "robots": self._robot_argument(self.arms(robots))}
+
+    def make_oracle(self, robots: Sequence[Robot] | None = None) -> Any:
+        """The task's scripted oracle for ``robots``; a task without one is a ValueError."""
+        if self.oracle is None:
+            raise ValueError(f"the {self.name} has no scripted oracle")
+        factory = _load(self.oracle) if isinstance(self.oracle, str) else self.oracle
+        return factory(self._robot_argument(self.arms(robots)))
+
+    def preset_count(self, requested: int | None = None) -> int:
+        """``requested`` presets (all of them when None), refused beyond the task's own."""
+        if requested is None:
+            return self.n_presets
+        if requested > self.n_presets:
+            raise ValueError(f"there are at most {self.n_presets} presets on the {self.name}, got {requested}")
+        return requested
+
+    def _robot_argument(self, arms: tuple[ArmSpec, ...]) -> ArmSpec | tuple[ArmSpec, ...]:
+        return arms[0] if self.n_robots == 1 else arms
+
+
+def _load(path: str) -> Callable[..., Any]:
+    module, _, attribute = path.partition(":")
+    return getattr(importlib.import_module(module), attribute)
+
+
+CATCHER = TaskSpec(
+    name="catcher",
+    env_id="unn/Catcher-v1",
+    entry_point="unn.envs.catcher:CatcherEnv",
+    vector_entry_point="unn.envs.catcher:CatcherVectorEnv",
+    n_robots=1,
+    n_presets=CATCHER_PRESETS,
+    default_robots=("arm3",),
+    oracle="unn.control.oracle:CatcherOracle",
+)
+"""The paper's catcher (section IV-B): an arm catches a falling ball on its bar."""
+DOUBLE_CATCHER = TaskSpec(
+    name="double-catcher",
+    env_id="unn/DoubleCatcher-v1",
+    entry_point="unn.envs.double_catcher:DoubleCatcherEnv",
+    vector_entry_point="unn.envs.double_catcher:DoubleCatcherVectorEnv",
+    n_robots=2,
+    n_presets=DOUBLE_CATCHER_PRESETS,
+    default_robots=("arm3", "arm3"),
+    oracle="unn.control.double_oracle:DoubleCatcherOracle",
+)
+"""The paper's double-catcher (section IV-D): two arms catch a falling beam and carry it to a target."""
+
+_TASKS: dict[str, TaskSpec] = {}
+
+
+def register_task(spec: TaskSpec) -> TaskSpec:
+    """Add a task to the registry and its env id to Gymnasium's; a name or id taken by another task is refused."""
+    same = _TASKS.get(spec.name)
+    if same is not None and same != spec:
+        raise ValueError(f"task {spec.name!r} is registered already (as {same.env_id})")
+    for other in _TASKS.values():
+        if other.env_id == spec.env_id and other.name != spec.name:
+            raise ValueError(f"env id {spec.env_id} is task {other.name!r}'s already")
+    _TASKS[spec.name] = spec
+    if spec.env_id not in registry:
+        register(
+            spec.env_id,
+            entry_point=spec.entry_point,
+            vector_entry_point=spec.vector_entry_point,
+            max_episode_steps=spec.max_episode_steps,
+        )
+    return spec
+
+
+def get_task(name: str) -> TaskSpec:
+    """The registered task called ``name``; an unknown name is a ValueError listing the tasks."""
+    try:
+        return _TASKS[name]
+    except (KeyError, TypeError):
+        raise ValueError(f"unknown task {name!r}; tasks are {task_names()}") from None
+
+
+def task_names() -> list[str]:
+    """The registered tasks' names, sorted."""
+    return sorted(_TASKS)
+
+
+def task_of_env(env_id: str) -> TaskSpec:
+    """The registered task whose env id is ``env_id``."""
+    for spec in _TASKS.values():
+        if spec.env_id == env_id:
+            return spec
+    raise ValueError(f"no registered task has env id {env_id!r}; tasks are {task_names()}")
