@@ -7,7 +7,9 @@ import io
 import json
 import re
 import tomllib
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -203,6 +205,40 @@ def test_a_run_folder_of_the_older_flat_config_json_still_loads(tmp_path):
         read_run_config(run)
 
 
+@dataclass(frozen=True)
+class _Leg:
+    name: str
+    length: float = 1.0
+
+
+@dataclass(frozen=True)
+class _Trip:
+    legs: tuple[_Leg, ...]
+    stops: dict[str, _Leg] = field(default_factory=dict)
+    label: str | tuple[str, ...] = ""
+    extra: Any = None
+
+
+def test_tables_of_sections_arrays_of_tables_unions_and_required_fields():
+    """What experiment files use: read from the dataclass, every error naming the file and the key."""
+    data = {"legs": [{"name": "a"}, {"name": "b", "length": 2}], "stops": {"x": {"name": "c"}}, "label": ["p", "q"]}
+    trip = from_table(_Trip, {**data, "extra": {"any": [1]}}, "f.toml")
+    assert trip == _Trip((_Leg("a"), _Leg("b", 2.0)), {"x": _Leg("c")}, ("p", "q"), {"any": [1]})
+    assert from_table(_Trip, {**data, "label": "p"}, "f.toml").label == "p"
+    for bad, message in [
+        ({}, "f.toml: missing field 'legs' in the top level"),
+        ({"legs": [{"length": 2}]}, "f.toml: missing field 'name' in legs[0]"),
+        ({"legs": [{"name": "a", "colour": 1}]}, "f.toml: unknown field(s) ['colour'] in legs[0]; known fields are"),
+        ({"legs": {"name": "a"}}, "f.toml: legs: expected an array of tables"),
+        ({**data, "stops": {"x": {"name": 3}}}, "f.toml: stops.x.name: expected a string, got 3"),
+        ({**data, "stops": 3}, "f.toml: stops: expected a table, got 3"),
+        ({**data, "label": 3}, "f.toml: label: expected a string or an array, got 3"),
+    ]:
+        with pytest.raises(ValueError) as error:
+            from_table(_Trip, bad, "f.toml")
+        assert str(error.value).startswith(message), str(error.value)
+
+
 def test_experiment_presets_take_the_train_config_sections(tmp_path: Path):
     text = """
 target = "t"
@@ -276,8 +312,9 @@ robot = "arm3"
         ("notice = ", "bases = ", "unknown field(s) ['bases']"),
     ]:
         (tmp_path / "bad.toml").write_text(text.replace(old, new, 1))
-        with pytest.raises(ValueError, match="presets.quick.*" + re.escape(message)):
+        with pytest.raises(ValueError, match=re.escape(message)) as error:
             load_target(tmp_path / "bad.toml")
+        assert "presets.quick" in str(error.value)  # names the preset too
 
 
 def test_an_unset_network_log_std_keeps_each_modules_own_default(tmp_path):

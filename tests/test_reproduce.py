@@ -10,7 +10,6 @@ from pathlib import Path
 import pytest
 
 from unn.cli import main
-from unn.experiments import reproduce as rp
 from unn.experiments.reproduce import (
     TARGETS,
     Job,
@@ -19,7 +18,10 @@ from unn.experiments.reproduce import (
     config_hash,
     load_target,
     plan_target,
+    provenance,
     reproduce,
+    runner,
+    tables,
 )
 
 TINY_BUDGET = """
@@ -143,8 +145,12 @@ def test_unknown_target_is_a_value_error_naming_it():
         ('kind = "versus"', 'kind = "versus"\ncolour = "red"', r"unknown field\(s\) \['colour'\]"),
         ('robot = "arm3"', 'robot = "arm3"\njoints = 3', r"unknown field\(s\) \['joints'\]"),
         ("num_envs = 8", "num_envs = 8\nepochs = 2", r"unknown field\(s\) \['epochs'\]"),
-        ("update_epochs = 1", "update_epoch = 1", r"unknown field\(s\) \['update_epoch'\] in \[ppo\]"),
-        ("update_epochs = 1", "update_epochs = 0", r"\[ppo\]: PPOConfig.update_epochs must be at least 1"),
+        ("update_epochs = 1", "update_epoch = 1", r"unknown field\(s\) \['update_epoch'\] in \[presets.quick.ppo\]"),
+        (
+            "update_epochs = 1",
+            "update_epochs = 0",
+            r"\[presets.quick.ppo\]: PPOConfig.update_epochs must be at least 1",
+        ),
         ("num_envs = 8", "num_envs = 8\nnetwork = { hidden = [0] }", "NetworkConfig.hidden must be layer widths"),
         ("num_envs = 8", "num_envs = 8\nbases = { types = ['B'] }", "bases.types: the rows give"),
         ("num_envs = 8", "num_envs = 8\nbases = { fit_steps = 1.5 }", "bases.fit_steps: expected an integer"),
@@ -152,19 +158,37 @@ def test_unknown_target_is_a_value_error_naming_it():
         ('kind = "versus"', 'kind = "bar-chart"', "unknown kind 'bar-chart'"),
         ('bases = "A"', 'bases = "E"', "unknown base type 'E'"),
         ('bases = "A"', 'bases = "C"', "bases: the notice is trained through A or B"),
-        ("total_steps = 256", 'total_steps = "many"', "field 'total_steps' has the wrong type"),
+        ("total_steps = 256", 'total_steps = "many"', "presets.quick.total_steps: expected an integer, got 'many'"),
         ("seeds = [0, 1, 2]", "seeds = [0, 0]", "seeds must be distinct"),
         ("eval_presets = 12", "eval_presets = 5000", "eval_presets 5000"),
         ('task = "catcher"\n', "", "missing field 'task'"),
         ('robot = "arm3"', 'robot = "arm3"\npaper = [1, 2, 3]', "expected 4 numbers"),
-        ('robot = "arm3"', 'robot = "arm3"\npaper = [1, 2, 3, "4"]', "expected 4 numbers"),
+        (
+            'robot = "arm3"',
+            'robot = "arm3"\npaper = [1, 2, 3, "4"]',
+            r"rows\[0\].paper\[3\]: expected a number, got '4'",
+        ),
+        # keys of another kind's schema, and what the schema's types and defaults require
+        ('kind = "versus"', 'kind = "versus"\nnative_seed_offset = 1', r"unknown field\(s\) \['native_seed_offset'\]"),
+        ('robot = "arm3"', 'robot = "arm3"\nbases = "A"', r"unknown field\(s\) \['bases'\] in rows\[0\]"),
+        ('bases = "A"\n', "", "missing field 'bases' in the top level"),
+        ('task = "catcher"', 'task = "juggler"', r"unknown task 'juggler'; tasks are \['catcher', 'double-catcher'\]"),
+        ("seeds = [0, 1, 2]\n", "", r"missing field 'seeds' in \[presets.quick\]"),
+        ("eval_presets = 12\n", "", r"\[presets.quick\]: a versus target needs eval_presets >= 1"),
+        ('kind = "versus"', 'kind = "versus"\ncolumns = ["baseline"]', "columns must name the two compared policies"),
+        ('robot = "arm3"', 'robot = ["arm3", "arm4"]', r"rows\[0\].robot: the catcher takes 1 robot\(s\)"),
+        ('name = "3 joints"', "name = 3", r"rows\[0\].name: expected a string, got 3"),
+        ('[[rows]]\nname = "3 joints"\nrobot = "arm3"\n', "", "missing field 'rows' in the top level"),
+        ("seeds = [0, 1, 2]", "seeds = [0, true]", r"presets.quick.seeds\[1\]: expected an integer, got True"),
     ],
 )
 def test_bad_definition_is_a_value_error_naming_the_field(tmp_path, old, new, message):
+    """Every mistake is one line that starts with the file and names the key."""
     assert old in TABLE
     path = write(tmp_path, TABLE.replace(old, new, 1))
-    with pytest.raises(ValueError, match=message):
+    with pytest.raises(ValueError, match=message) as error:
         plan_target(Planner(), load_target(path), "quick")
+    assert str(error.value).startswith(str(path)) and "\n" not in str(error.value)
 
 
 def test_the_papers_numbers_are_printed_beside_ours_and_change_no_job(tmp_path):
@@ -173,7 +197,7 @@ def test_the_papers_numbers_are_printed_beside_ours_and_change_no_job(tmp_path):
     annotated = plan_target(Planner(), load_target(write(tmp_path, with_paper, "paper.toml")), "quick")
     assert annotated.target.rows[0].paper == (521, 441, 362, 676) and plain.target.rows[0].paper == ()
     assert annotated.cells == plain.cells  # same job hashes: the paper's numbers are not a config
-    lines = rp.write_table(annotated, [fake_row(paper="521 / 441 / 362 / 676")], tmp_path, FAKE_PROVENANCE)
+    lines = tables.write_table(annotated, [fake_row(paper="521 / 441 / 362 / 676")], tmp_path, FAKE_PROVENANCE)
     markdown = lines[0].read_text()
     assert "paper (common success, common fail, success baseline only, success notice only)" in markdown
     assert markdown.splitlines()[-3].endswith("| 521 / 441 / 362 / 676 |")
@@ -186,7 +210,7 @@ FAKE_PROVENANCE = {"command": "unn reproduce test", "git_commit": "0" * 40, "fin
 
 def fake_row(**extra) -> dict:
     """A table row as `table_rows` makes it: every column's mean and std."""
-    keys = [*rp.COMPARISON_KEYS, "first_successes", "second_successes"]
+    keys = [*tables.COMPARISON_KEYS, "first_successes", "second_successes"]
     values = {f"{k}_{s}": 1.0 for k in keys for s in ("mean", "std")}
     return {"row": "3 joints", "seeds": 3, "presets": 12, **values, **extra}
 
@@ -199,14 +223,14 @@ def test_unknown_preset_is_a_value_error(tmp_path):
 
 
 def test_a_failed_job_is_reported_and_its_dependents_not_run(tmp_path, monkeypatch):
-    real = rp.run_job
+    real = runner.run_job
 
     def flaky(kind, spec, job_hash, jobs_root):
         if kind == "train" and spec["config"]["agent"] == "baseline":
             raise RuntimeError("simulated crash")
         return {"hash": job_hash} if kind != "train" else real(kind, spec, job_hash, jobs_root)
 
-    monkeypatch.setattr(rp, "run_job", flaky)
+    monkeypatch.setattr(runner, "run_job", flaky)
     text = TABLE.replace("seeds = [0, 1, 2]", "seeds = [0]").replace("total_steps = 256", "total_steps = 128")
     with pytest.raises(JobFailed, match=r"2 job\(s\) failed(.|\n)*simulated crash(.|\n)*a job it depends on failed"):
         reproduce(write(tmp_path, text), out=tmp_path / "out", workers=1, log=lambda _: None)
@@ -224,10 +248,10 @@ def check_comparison_table(out: Path, name: str, presets: int, seeds: int) -> li
     per_seed = json.loads((out / f"{name}.json").read_text())["rows"]
     assert rows and len(rows) == len(per_seed)
     for row, raw in zip(rows, per_seed, strict=True):
-        means = [float(row[f"{k}_mean"]) for k in rp.COMPARISON_KEYS]
+        means = [float(row[f"{k}_mean"]) for k in tables.COMPARISON_KEYS]
         assert sum(means) == pytest.approx(presets), row
         for s in range(seeds):
-            assert sum(raw[f"{k}_per_seed"][s] for k in rp.COMPARISON_KEYS) == presets
+            assert sum(raw[f"{k}_per_seed"][s] for k in tables.COMPARISON_KEYS) == presets
         assert int(row["presets"]) == presets and int(row["seeds"]) == seeds
     return rows
 
@@ -362,25 +386,25 @@ def test_a_job_another_process_is_running_is_refused_until_that_process_exits(tm
     try:
         assert child.stdout.readline().strip() == "locked"
         with pytest.raises(
-            rp.JobBusy, match=rf"oracle-abc is being run by another process \(pid {child.pid} on test\)"
+            runner.JobBusy, match=rf"oracle-abc is being run by another process \(pid {child.pid} on test\)"
         ):
-            rp.run_job("oracle", spec, "abc", str(tmp_path / "jobs"))
+            runner.run_job("oracle", spec, "abc", str(tmp_path / "jobs"))
         assert not (folder / "result.json").exists()
     finally:
         child.stdin.close()
         child.wait(timeout=30)
     # The holder is gone, and with it its lock: the job runs.
-    result = rp.run_job("oracle", spec, "abc", str(tmp_path / "jobs"))
+    result = runner.run_job("oracle", spec, "abc", str(tmp_path / "jobs"))
     assert result["hash"] == "abc" and (folder / "result.json").is_file()
 
 
 def test_a_job_finished_meanwhile_is_not_run_again(tmp_path, monkeypatch):
     spec = {"task": "catcher", "robots": ["arm3"], "presets": 2, "num_envs": 2}
-    first = rp.run_job("oracle", spec, "abc", str(tmp_path))
+    first = runner.run_job("oracle", spec, "abc", str(tmp_path))
     calls = []
-    monkeypatch.setattr(rp, "_run_evaluation", lambda *args: calls.append(args) or {})
+    monkeypatch.setattr(runner, "_run_evaluation", lambda *args: calls.append(args) or {})
     # A second reproduction that planned the job before the first finished it gets its result.
-    assert rp.run_job("oracle", spec, "abc", str(tmp_path)) == first and calls == []
+    assert runner.run_job("oracle", spec, "abc", str(tmp_path)) == first and calls == []
 
 
 def test_git_dirty_looks_at_the_code_not_at_results(tmp_path):
@@ -400,12 +424,12 @@ def test_git_dirty_looks_at_the_code_not_at_results(tmp_path):
     git("init", "-q")
     git("add", ".")
     git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "init")
-    assert rp.git_dirty(tmp_path) is False
+    assert provenance.git_dirty(tmp_path) is False
     (tmp_path / "results" / "table.md").write_text("| b |\n")  # a reproduction rewrote its table
-    assert rp.git_dirty(tmp_path) is False
+    assert provenance.git_dirty(tmp_path) is False
     (tmp_path / "src" / "new.py").write_text("y = 2\n")  # a new module is code too
-    assert rp.git_dirty(tmp_path) is True
+    assert provenance.git_dirty(tmp_path) is True
     (tmp_path / "src" / "new.py").unlink()
     (tmp_path / "src" / "code.py").write_text("x = 2\n")
-    assert rp.git_dirty(tmp_path) is True
-    assert rp.git_dirty(tmp_path / "src" / "code.py") is None  # not a folder: unknown
+    assert provenance.git_dirty(tmp_path) is True
+    assert provenance.git_dirty(tmp_path / "src" / "code.py") is None  # not a folder: unknown

@@ -2,7 +2,8 @@
 
 Each curve is one policy trained with several seeds: its ``return_mean`` (the mean cumulative
 reward of the episodes that ended in an iteration) against the env step, averaged over seeds,
-with the min-max band over seeds shaded. The numbers plotted are also written as CSV.
+with the min-max band over seeds shaded. The numbers plotted are also written as CSV. It reads
+run folders only, so it draws any runs' curves, not only ``unn reproduce``'s.
 """
 
 from __future__ import annotations
@@ -10,12 +11,11 @@ from __future__ import annotations
 import csv
 import io
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
-if TYPE_CHECKING:
-    from unn.experiments.reproduce import Job, Plan
+from unn.files import atomic_write
 
 
 def read_curve(run_dir: Path, key: str = "return_mean") -> tuple[np.ndarray, np.ndarray]:
@@ -48,36 +48,35 @@ def seed_band(curves: list[tuple[np.ndarray, np.ndarray]]) -> dict[str, np.ndarr
 
 
 def write_figure(
-    plan: Plan, jobs: dict[str, Job], jobs_root: Path, out: Path
+    name: str, title: str, curves: dict[str, list[Path]], out: Path
 ) -> tuple[list[dict[str, Any]], list[Path]]:
-    """``<target>.png`` and ``<target>.csv`` (one line per curve and step); returns the CSV rows."""
+    """``<name>.png`` and ``<name>.csv`` (one line per curve and step) in ``out``: one curve per entry of
+    ``curves``, a label and the run folders of its seeds. Returns the CSV rows and the files written."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from unn.files import atomic_write
-
-    target, budget = plan.target, plan.budget
     out.mkdir(parents=True, exist_ok=True)
     rows: list[dict[str, Any]] = []
+    seeds = {len(runs) for runs in curves.values()}
     fig, ax = plt.subplots(figsize=(7, 4.2), dpi=120)
-    for row in target.rows:
-        runs = [jobs_root / jobs[plan.cells[(row.name, seed, "policy")]].folder / "run" for seed in budget.seeds]
+    for label, runs in curves.items():
         band = seed_band([read_curve(run) for run in runs])
-        (line,) = ax.plot(band["step"], band["mean"], label=row.name)
+        (line,) = ax.plot(band["step"], band["mean"], label=label)
         ax.fill_between(band["step"], band["min"], band["max"], color=line.get_color(), alpha=0.2, linewidth=0)
         rows += [
-            {"curve": row.name, **{k: float(v[i]) for k, v in band.items()}, "seeds": len(budget.seeds)}
+            {"curve": label, **{k: float(v[i]) for k, v in band.items()}, "seeds": len(runs)}
             for i in range(band["step"].size)
         ]
     ax.set_xlabel("env steps")
     ax.set_ylabel("cumulative reward per episode")
-    ax.set_title(target.title, fontsize=10)
-    ax.legend(title=f"mean, min-max over {len(budget.seeds)} seeds", fontsize=8, title_fontsize=8)
+    ax.set_title(title, fontsize=10)
+    over = f"{seeds.pop()} seeds" if len(seeds) == 1 else "seeds"
+    ax.legend(title=f"mean, min-max over {over}", fontsize=8, title_fontsize=8)
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    png = out / f"{target.name}.png"
+    png = out / f"{name}.png"
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png")
     plt.close(fig)
@@ -89,6 +88,6 @@ def write_figure(
     )
     writer.writeheader()
     writer.writerows(rows)
-    csv_path = out / f"{target.name}.csv"
+    csv_path = out / f"{name}.csv"
     atomic_write(csv_path, text.getvalue())
     return rows, [png, csv_path]

@@ -1,0 +1,123 @@
+"""``unn reproduce TARGET``: the paper's tables and figures as a graph of hashed, resumable jobs.
+
+A target (``table1`` ... ``table4``, ``fig5``, ``fig6``, ``fig8``, or ``all``) is defined by a
+TOML file in ``experiments/`` (or any TOML file given by path): its rows, and per preset
+(``quick``, ``full``) its budgets, seeds and number of evaluation presets. Nothing about an
+experiment is a code constant. One module per job:
+
+* `targets`: the files' schema (dataclasses, read like train configs) and what a file means;
+* `jobs`: the planner, which turns targets into a deduplicated graph of hashed jobs;
+* `runner`: running one job in its locked folder, and the graph in a local pool or on Ray;
+* `tables`: the tables (and, through `unn.experiments.figures`, the figures), from job results only;
+* `provenance`: the git commit, versions and command behind every output.
+
+Output, in ``--out`` (default ``results/<preset>/``): ``<target>.md`` and ``<target>.csv`` (mean
+± std over seeds, ddof=1), ``<target>.json`` (per-seed values), ``<fig>.png`` and ``<fig>.csv``
+(the curves plotted), ``provenance.json`` and ``jobs/``. Targets run into the same ``--out``
+share their common jobs (fig5's runs are table1's, fig8's are table4's, table2 reuses table1's
+baselines).
+
+Runtimes on the 2-core reference machine (shared, load average 3-5), ``--workers 2``. Quick
+(measured): ``all`` 15 min; table1 2 min, table2 7 min (fitting B bases dominates), table3 4
+min, table4 5 min, each figure about 1 min. The quick budgets are smoke tests of the pipeline,
+far too short to learn the task (expect zero successes). Full (estimated from ~7k env-steps/s
+per catcher worker, ~2.3k per double-catcher worker, ~2 min per 2000-preset evaluation):
+table1 2 h, table2 2 h (1 h after table1), table3 1.5 h, table4 3 h, fig5 45 min (nothing after
+table1), fig6 45 min (25 min after table1), fig8 2 h (nothing after table4); ``all`` about 7 h.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shlex
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+from unn.experiments.reproduce.jobs import Job, Plan, Planner, config_hash, plan_target, with_dependencies
+from unn.experiments.reproduce.provenance import git_commit, git_dirty, run_entry, write_provenance
+from unn.experiments.reproduce.runner import JobFailed, execute
+from unn.experiments.reproduce.tables import write_outputs
+from unn.experiments.reproduce.targets import PRESETS, TARGETS, Budget, Target, load_target
+
+
+@dataclass
+class RunReport:
+    out: Path
+    ran: list[str] = field(default_factory=list)
+    """Hashes of the jobs run this time."""
+    skipped: list[str] = field(default_factory=list)
+    """Hashes of the jobs whose result existed already."""
+    files: list[Path] = field(default_factory=list)
+    tables: dict[str, list[dict[str, Any]]] = field(default_factory=dict)
+    """Per target, its rows as written to the CSV."""
+
+
+def reproduce(
+    target: str | Path,
+    preset: str = "quick",
+    out: str | Path | None = None,
+    workers: int = 2,
+    ray_address: str | None = None,
+    command: str | None = None,
+    directory: str | Path | None = None,
+    log: Callable[[str], None] = print,
+) -> RunReport:
+    """Plan, run (skipping finished jobs) and report one target, ``all``, or a TOML file's target."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; presets are {list(PRESETS)}")
+    names = TARGETS if target == "all" else (target,)
+    targets = [load_target(name, directory) for name in names]
+    out = Path(out or f"results/{preset}")
+    planner = Planner()
+    plans = [plan_target(planner, t, preset) for t in targets]
+    log(f"{', '.join(t.name for t in targets)} ({preset}): {len(planner.jobs)} job(s) -> {out}")
+    jobs_root = out / "jobs"
+    commit, dirty = git_commit(), git_dirty()  # the code the jobs start with
+    ran, skipped = execute(planner.jobs, jobs_root, workers, ray_address, log)
+    report = RunReport(out, ran, skipped)
+    command = command or shlex.join(["unn", "reproduce", str(target), "--preset", preset, "--out", str(out)])
+    provenance = run_entry(command, preset, commit, dirty)
+    for plan in plans:
+        rows, files = write_outputs(plan, planner.jobs, jobs_root, out, provenance)
+        report.tables[plan.target.name] = rows
+        report.files += files
+        provenance.setdefault("targets", {})[plan.target.name] = _target_entry(plan, planner.jobs, files, out)
+    report.files.append(write_provenance(out, provenance))
+    log(f"ran {len(ran)} job(s), skipped {len(skipped)}; wrote {', '.join(str(f) for f in report.files)}")
+    return report
+
+
+def _target_entry(plan: Plan, jobs: dict[str, Job], files: list[Path], out: Path) -> dict[str, Any]:
+    """A target's part of ``provenance.json``: its definition file, budget, jobs and outputs."""
+    return {
+        "definition": str(plan.target.path),
+        "definition_sha256": hashlib.sha256(plan.target.path.read_bytes()).hexdigest(),
+        "budget": _budget_dict(plan.budget),
+        "jobs": sorted(with_dependencies([*plan.cells.values(), *plan.oracle.values()], jobs)),
+        "files": [str(f.relative_to(out)) for f in files],
+    }
+
+
+def _budget_dict(budget: Budget) -> dict[str, Any]:
+    data = {f.name: getattr(budget, f.name) for f in fields(budget) if f.init}  # the file's keys (tuned files by name)
+    data["hyperparameters"] = {k: v for k, v in asdict(budget.hyperparameters).items() if v is not None}
+    return json.loads(json.dumps(data, default=asdict))  # tuples as lists, sections as tables
+
+
+__all__ = [
+    "PRESETS",
+    "TARGETS",
+    "Job",
+    "JobFailed",
+    "Plan",
+    "Planner",
+    "RunReport",
+    "Target",
+    "config_hash",
+    "load_target",
+    "plan_target",
+    "reproduce",
+]

@@ -1,0 +1,187 @@
+"""The job graph of a target: which training runs, evaluations, transfers and oracle runs it needs.
+
+Each job is identified by the hash of its fully resolved config (`Job.hash`); a job that depends
+on another one names it by that hash, so changing a notice's budget changes the hash of every
+transfer built on it. Targets planned by one `Planner` share their common jobs (fig5's runs are
+table1's, table2 reuses table1's baselines).
+
+Four kinds of job:
+
+* ``train``: one `unn.experiments.train.train` run (a notice, a baseline, or C/D bases under the
+  frozen notice of another train job);
+* ``evaluate``: a finished run's policy on presets 0 .. N-1, per-preset outcomes saved;
+* ``transfer``: a notice zero-shot through new A or B bases on other robot(s), evaluated;
+* ``oracle``: the task's scripted oracle on the same presets.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Iterable
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+from unn.envs.tasks import get_task
+from unn.experiments.reproduce.targets import Budget, PolicySpec, Target
+from unn.experiments.train import EnvConfig, TrainConfig
+
+JOB_FORMAT = "unn-job/1"
+"""Part of every job hash: bump it when a job's meaning changes, so old results are not reused."""
+JOB_KINDS = ("train", "evaluate", "transfer", "oracle")
+
+
+@dataclass(frozen=True)
+class Job:
+    """One independent unit of work; ``spec`` is its fully resolved config (JSON values only)."""
+
+    kind: str
+    spec: dict[str, Any]
+    label: str = ""
+    deps: tuple[str, ...] = ()
+    """Hashes of the jobs whose output this one reads; they are also inside ``spec``."""
+
+    @property
+    def hash(self) -> str:
+        return config_hash({"format": JOB_FORMAT, "kind": self.kind, "spec": self.spec})
+
+    @property
+    def folder(self) -> str:
+        return f"{self.kind}-{self.hash}"
+
+
+def config_hash(config: Any) -> str:
+    """A stable hash of a JSON-able config: key order does not matter, every value does."""
+    text = json.dumps(config, sort_keys=True, separators=(",", ":"), allow_nan=False)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+class Planner:
+    """Turns targets' rows into a deduplicated graph of jobs, for one preset."""
+
+    def __init__(self) -> None:
+        self.jobs: dict[str, Job] = {}
+
+    def add(self, job: Job) -> str:
+        self.jobs.setdefault(job.hash, job)
+        return job.hash
+
+    def train_job(self, target: Target, budget: Budget, spec: PolicySpec, seed: int) -> str:
+        """The training run behind ``spec`` (the notice's, the baseline's or the C/D bases')."""
+        seed = seed + spec.seed_offset
+
+        def config(agent: str, robots: tuple[str, ...], types: tuple[str, ...], **kwargs: Any) -> TrainConfig:
+            sections = budget.sections(agent)
+            return TrainConfig(
+                agent=agent,
+                seed=seed,
+                eval_presets=0,
+                env=EnvConfig(target.task, robots, budget.num_envs),
+                **{**sections, "bases": replace(sections["bases"], types=types)},
+                **kwargs,
+            )
+
+        if spec.role == "baseline":
+            baseline = config("baseline", spec.robots, budget.bases.types, total_steps=budget.total_steps)
+            return self._train(baseline, None, f"baseline {_short(spec.robots)} s{seed}")
+        notice_config = config("notice", spec.notice_robots, spec.notice_bases, total_steps=budget.total_steps)
+        notice = self._train(notice_config, None, f"notice {_short(spec.notice_robots, spec.notice_bases)} s{seed}")
+        if spec.role == "notice":
+            return notice
+        if spec.role == "transfer":
+            raise ValueError(f"a zero-shot transfer ({_name(spec)}) has no training run")
+        steps = budget.bases_steps or budget.total_steps
+        bases = config("bases", spec.robots, spec.bases, notice_path=f"job:{notice}", total_steps=steps)
+        return self._train(bases, notice, f"bases {_name(spec)} s{seed}")
+
+    def _train(self, config: TrainConfig, notice: str | None, label: str) -> str:
+        return self.add(Job("train", {"config": config.to_dict()}, label, (notice,) if notice else ()))
+
+    def eval_job(self, target: Target, budget: Budget, spec: PolicySpec, seed: int) -> str:
+        """The evaluation of ``spec`` on the budget's presets: of a trained run, or a zero-shot transfer."""
+        presets = {"presets": budget.eval_presets, "num_envs": budget.num_envs}
+        if spec.role == "transfer":
+            notice = self.train_job(
+                target,
+                budget,
+                PolicySpec(spec.notice_robots, spec.notice_bases, spec.notice_robots, spec.notice_bases),
+                seed,
+            )
+            job = Job(
+                "transfer",
+                {
+                    "notice_job": notice,
+                    "task": target.task,
+                    "robots": list(spec.robots),
+                    "bases": list(spec.bases),
+                    "seed": seed,
+                    **presets,
+                },
+                f"transfer {_name(spec)} s{seed}",
+                (notice,),
+            )
+            return self.add(job)
+        run = self.train_job(target, budget, spec, seed)
+        return self.add(Job("evaluate", {"train_job": run, **presets}, f"evaluate {_name(spec)} s{seed}", (run,)))
+
+    def oracle_job(self, target: Target, budget: Budget, robots: tuple[str, ...]) -> str:
+        spec = {
+            "task": target.task,
+            "robots": list(robots),
+            "presets": budget.eval_presets,
+            "num_envs": budget.num_envs,
+        }
+        return self.add(Job("oracle", spec, f"oracle {_short(robots)}"))
+
+
+@dataclass
+class Plan:
+    """A target's cells: (row, seed, policy name) -> job hash, plus the oracle's per row."""
+
+    target: Target
+    budget: Budget
+    preset: str
+    cells: dict[tuple[str, int, str], str]
+    oracle: dict[str, str]
+
+
+def plan_target(planner: Planner, target: Target, preset: str) -> Plan:
+    if preset not in target.presets:
+        raise ValueError(f"{target.path}: no preset {preset!r}; presets are {sorted(target.presets)}")
+    budget = target.presets[preset]
+    if budget.eval_presets > (n := get_task(target.task).n_presets):
+        raise ValueError(f"{target.path} [presets.{preset}]: eval_presets {budget.eval_presets} > the task's {n}")
+    cells, oracle = {}, {}
+    for row in target.rows:
+        for seed in budget.seeds:
+            for key, spec in row.policies.items():
+                make = planner.train_job if target.kind == "curves" else planner.eval_job
+                cells[(row.name, seed, key)] = make(target, budget, spec, seed)
+        if row.oracle:
+            oracle[row.name] = planner.oracle_job(target, budget, row.oracle)
+    return Plan(target, budget, preset, cells, oracle)
+
+
+def _short(robots: Iterable[str], bases: Iterable[str] | None = None) -> str:
+    text = ",".join(Path(r).stem for r in robots)
+    return f"{text} {'/'.join(bases)}" if bases else text
+
+
+def _name(spec: PolicySpec) -> str:
+    if spec.bases is None:
+        return f"baseline {_short(spec.robots)}"
+    if spec.role == "notice":
+        return f"notice {_short(spec.robots, spec.bases)}"
+    return f"notice {_short(spec.notice_robots, spec.notice_bases)} -> {_short(spec.robots, spec.bases)}"
+
+
+def with_dependencies(hashes: Iterable[str], jobs: dict[str, Job]) -> set[str]:
+    """The jobs and, transitively, every job they depend on."""
+    found, stack = set(), list(hashes)
+    while stack:
+        h = stack.pop()
+        if h not in found:
+            found.add(h)
+            stack += jobs[h].deps
+    return found
