@@ -19,9 +19,10 @@ own ``DeprecatedEnv`` error, which names the newest version (tested)."""
 
 
 def register_envs() -> None:
-    """Register the shipped tasks, and so their env ids with Gymnasium (done on ``import unn``)."""
-    for spec in (CATCHER, DOUBLE_CATCHER):
-        register_task(spec)
+    """Register every registered task's env id with Gymnasium (done on ``import unn``; the tasks of
+    `unn.envs.tasks` register themselves where they are defined, this restores ids removed since)."""
+    for name in task_names():
+        register_task(get_task(name))
 
 
 __all__ = [

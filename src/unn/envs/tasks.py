@@ -119,30 +119,8 @@ def _load(path: str) -> Callable[..., Any]:
     return getattr(importlib.import_module(module), attribute)
 
 
-CATCHER = TaskSpec(
-    name="catcher",
-    env_id="unn/Catcher-v1",
-    entry_point="unn.envs.catcher:CatcherEnv",
-    vector_entry_point="unn.envs.catcher:CatcherVectorEnv",
-    n_robots=1,
-    n_presets=CATCHER_PRESETS,
-    default_robots=("arm3",),
-    oracle="unn.control.oracle:CatcherOracle",
-)
-"""The paper's catcher (section IV-B): an arm catches a falling ball on its bar."""
-DOUBLE_CATCHER = TaskSpec(
-    name="double-catcher",
-    env_id="unn/DoubleCatcher-v1",
-    entry_point="unn.envs.double_catcher:DoubleCatcherEnv",
-    vector_entry_point="unn.envs.double_catcher:DoubleCatcherVectorEnv",
-    n_robots=2,
-    n_presets=DOUBLE_CATCHER_PRESETS,
-    default_robots=("arm3", "arm3"),
-    oracle="unn.control.double_oracle:DoubleCatcherOracle",
-)
-"""The paper's double-catcher (section IV-D): two arms catch a falling beam and carry it to a target."""
-
 _TASKS: dict[str, TaskSpec] = {}
+"""The registry: every task by name (filled by `register_task`)."""
 
 
 def register_task(spec: TaskSpec) -> TaskSpec:
@@ -164,6 +142,13 @@ def register_task(spec: TaskSpec) -> TaskSpec:
     return spec
 
 
+def unregister_task(name: str) -> None:
+    """Remove a task and its env id (a test's or a notebook's task, registered again after a change)."""
+    spec = get_task(name)
+    del _TASKS[name]
+    registry.pop(spec.env_id, None)
+
+
 def get_task(name: str) -> TaskSpec:
     """The registered task called ``name``; an unknown name is a ValueError listing the tasks."""
     try:
@@ -177,9 +162,29 @@ def task_names() -> list[str]:
     return sorted(_TASKS)
 
 
-def task_of_env(env_id: str) -> TaskSpec:
-    """The registered task whose env id is ``env_id``."""
-    for spec in _TASKS.values():
-        if spec.env_id == env_id:
-            return spec
-    raise ValueError(f"no registered task has env id {env_id!r}; tasks are {task_names()}")
+CATCHER = register_task(
+    TaskSpec(
+        name="catcher",
+        env_id="unn/Catcher-v1",
+        entry_point="unn.envs.catcher:CatcherEnv",
+        vector_entry_point="unn.envs.catcher:CatcherVectorEnv",
+        n_robots=1,
+        n_presets=CATCHER_PRESETS,
+        default_robots=("arm3",),
+        oracle="unn.control.oracle:CatcherOracle",
+    )
+)
+"""The paper's catcher (section IV-B): an arm catches a falling ball on its bar."""
+DOUBLE_CATCHER = register_task(
+    TaskSpec(
+        name="double-catcher",
+        env_id="unn/DoubleCatcher-v1",
+        entry_point="unn.envs.double_catcher:DoubleCatcherEnv",
+        vector_entry_point="unn.envs.double_catcher:DoubleCatcherVectorEnv",
+        n_robots=2,
+        n_presets=DOUBLE_CATCHER_PRESETS,
+        default_robots=("arm3", "arm3"),
+        oracle="unn.control.double_oracle:DoubleCatcherOracle",
+    )
+)
+"""The paper's double-catcher (section IV-D): two arms catch a falling beam and carry it to a target."""
