@@ -20,6 +20,7 @@ import torch
 from gymnasium.vector import VectorEnv
 
 from unn.algorithm.optim import Adam, clip_grad_norm_
+from unn.envs.workers import rollout
 from unn.policy.agents import ModularPolicy
 from unn.policy.normalization import RunningReturnScale
 
@@ -211,10 +212,15 @@ class PPO:
         log = EpisodeLog()
         # Observation statistics stay fixed during a rollout (so every stored input is normalized
         # alike) and absorb the rollout's raw inputs at its end.
-        for _ in range(cfg.num_steps):
-            steps.append(agent.sample(self.obs))
-            raw_critic.append(agent.critic.inputs(self.obs))
-            self.obs, reward, terminated, truncated, info = self.env.step(steps[-1].env_action)
+        def act(obs: dict[str, np.ndarray]) -> np.ndarray:
+            # One decision per call: per half of a split env (`unn.envs.workers`), whose halves are
+            # consecutive envs, so the decisions still concatenate in (step, env) order.
+            steps.append(agent.sample(obs))
+            return steps[-1].env_action
+
+        for obs, (next_obs, reward, terminated, truncated, info) in rollout(self.env, self.obs, cfg.num_steps, act):
+            self.obs = next_obs
+            raw_critic.append(agent.critic.inputs(obs))
             done = terminated | truncated
             r = np.array(reward, dtype=np.float32)  # a copy: the bootstrap below writes into it
             if cfg.scale_rewards:

@@ -36,6 +36,7 @@ from unn.bases.files import BasesConfig, load_bases, make_bases, save_bases
 from unn.config import from_table, to_toml
 from unn.envs.physics import MAX_WORLDS
 from unn.envs.tasks import CATCHER, TaskSpec, get_task
+from unn.envs.workers import SplitVectorEnv
 from unn.evaluation import evaluate
 from unn.experiments.run_folder import (
     CHECKPOINT,
@@ -69,6 +70,10 @@ BASELINE_FORMATS = (BASELINE_FORMAT, "unn-baseline/1")
 """The baseline agent files this version reads."""
 
 
+STEPPINGS = ("batch", "halves", "worker")
+"""The values of `EnvConfig.stepping`."""
+
+
 @dataclass
 class EnvConfig:
     """The task and its robots (the ``[env]`` table of a train config)."""
@@ -80,12 +85,21 @@ class EnvConfig:
     arm3 for each)."""
     num_envs: int = 64
     """Episodes simulated together, in training and in evaluation."""
+    stepping: Literal["batch", "halves", "worker"] = "batch"
+    """How training steps the worlds: batch (all in one call, in the learner's process), halves (two halves
+    one after the other, in the learner's process) or worker (the two halves stepped by a worker process on
+    a second core while the learner computes the other half's actions). halves and worker give the same
+    numbers; batch other ones (see unn.envs.workers)."""
 
     def __post_init__(self) -> None:
         spec = get_task(self.task)
         self.robots = tuple(self.robots) or spec.default_robots
         spec.arms(self.robots)  # the count, and every robot resolves
         self.num_envs = _whole("EnvConfig.num_envs", self.num_envs, 1, MAX_WORLDS)
+        if self.stepping not in STEPPINGS:
+            raise ValueError(f"EnvConfig.stepping must be one of {list(STEPPINGS)}, got {self.stepping!r}")
+        if self.stepping != "batch" and self.num_envs < 2:
+            raise ValueError(f"EnvConfig.stepping = {self.stepping} splits the envs in two: num_envs must be >= 2")
 
     @property
     def spec(self) -> TaskSpec:
@@ -260,6 +274,9 @@ def frozen_notice(config: TrainConfig, env: gym.vector.VectorEnv) -> Notice | No
 
 
 def make_train_env(config: TrainConfig) -> gym.vector.VectorEnv:
+    if config.env.stepping != "batch":
+        worker = config.env.stepping == "worker"
+        return SplitVectorEnv(config.env_id, config.env.num_envs, worker=worker, **config.env_kwargs())
     return gym.make_vec(
         config.env_id,
         num_envs=config.env.num_envs,
