@@ -42,7 +42,7 @@ Record = dict[str, np.ndarray]
 
 StepResult = tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]
 
-_STEP, _RESET, _CLOSE = b"s", b"r", b"c"
+_STEP, _CALL, _CLOSE = b"s", b"m", b"c"
 _OK, _ERROR = b"k", b"e"
 
 
@@ -95,6 +95,13 @@ def _reset_record(env: VectorEnv, seed: int | None, options: dict | None) -> Rec
     return record
 
 
+def _call(env: VectorEnv, method: str, args: tuple) -> Any:
+    """What a part does besides stepping: reset it, or get, set or observe its state."""
+    if method == "reset":
+        return _reset_record(env, *args)
+    return getattr(env.unwrapped, method)(*args)
+
+
 def _worker(conn: Connection) -> None:
     """The worker process: build the parts, then step or reset one on each request until told to close."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the learner's to handle; it closes us
@@ -117,13 +124,13 @@ def _worker(conn: Connection) -> None:
             return
         try:
             if op == _STEP:
-                record = _step_record(parts[k], shared[k]["actions"])
-            else:
-                seed, options = conn.recv()
-                record = _reset_record(parts[k], seed, options)
-            for name, value in record.items():
-                shared[k][name][...] = value
-            conn.send_bytes(_OK + bytes([k]))
+                for name, value in _step_record(parts[k], shared[k]["actions"]).items():
+                    shared[k][name][...] = value
+                conn.send_bytes(_OK + bytes([k]))
+            else:  # reset, checkpoints: rare, so their arguments and results are pickled
+                result = _call(parts[k], *conn.recv())
+                conn.send_bytes(_OK + bytes([k]))
+                conn.send(result)
         except Exception as error:  # noqa: BLE001  (sent to the learner, which raises it)
             conn.send_bytes(_ERROR + bytes([k]))
             conn.send((type(error).__name__, str(error)))
@@ -164,6 +171,8 @@ class SplitVectorEnv(VectorEnv):
         self._process: subprocess.Popen | None = None
         self._conn: Connection | None = None
         self._blocks: list[SharedMemory] = []
+        self._pending: set[int] = set()
+        """Halves sent to the worker whose replies are not taken yet."""
         if not worker:
             self._local = [_make_part(env_id, n, kwargs) for n in sizes]
             return
@@ -189,19 +198,27 @@ class SplitVectorEnv(VectorEnv):
         self._expect(_OK)
 
     # ------------------------------------------------------------------ one half at a time
+    @property
+    def worker_pid(self) -> int | None:
+        """The worker process's id (None without a worker, or once closed)."""
+        return None if self._process is None else self._process.pid
+
     def send(self, k: int, actions: np.ndarray) -> None:
         """Start stepping half ``k`` with ``actions`` (its worlds' rows); `receive` gives the outcome."""
+        self._check_finite(actions, self.parts[k].start)
         if self._process is None:
             self._records[k] = _step_record(self._local[k], actions)
             return
         self._shared[k]["actions"][...] = actions
         self._conn.send_bytes(_STEP + bytes([k]))
+        self._pending.add(k)
 
     def receive(self, k: int) -> Record:
         """The outcome of half ``k``'s last `send`, as arrays of its own (the shared buffers are reused)."""
         if self._process is None:
             record, self._records[k] = self._records[k], None
             return record
+        self._pending.discard(k)
         self._expect(_OK + bytes([k]))
         return {name: value.copy() for name, value in self._shared[k].items() if name != "actions"}
 
@@ -224,6 +241,11 @@ class SplitVectorEnv(VectorEnv):
     # ------------------------------------------------------------------ the VectorEnv interface
     def step(self, actions: np.ndarray) -> StepResult:
         actions = np.asarray(actions)
+        shape = self.action_space.shape
+        if actions.shape != shape or actions.dtype.kind not in "biuf":
+            raise ValueError(f"action must be numbers of shape {shape} ({self.num_envs} envs), got {actions.shape}")
+        self._check_finite(actions, 0)  # before anything is sent
+        self._drain()
         for k, part in enumerate(self.parts):
             self.send(k, actions[part])
         return self.assemble([self.receive(k) for k in range(len(self.parts))])
@@ -235,17 +257,26 @@ class SplitVectorEnv(VectorEnv):
         records = []
         for k, part in enumerate(self.parts):
             part_options = None if options is None else {key: self._part_option(v, part) for key, v in options.items()}
-            if self._process is None:
-                records.append(_reset_record(self._local[k], seeds[k], part_options))
-                continue
-            self._conn.send_bytes(_RESET + bytes([k]))
-            self._conn.send((seeds[k], part_options))
-            self._expect(_OK + bytes([k]))
-            records.append(
-                {name: v.copy() for name, v in self._shared[k].items() if name.split("/")[0] in ("obs", "info")}
-            )
+            records.append(self._on_part(k, "reset", seeds[k], part_options))
         cat = {name: np.concatenate([r[name] for r in records]) for name in records[0]}
         return {key: cat[f"obs/{key}"] for key in self._obs_keys}, self._info(cat)
+
+    def observe(self) -> dict[str, np.ndarray]:
+        """The current observation of every sub-env (what the last `step` or `reset` returned)."""
+        parts = [self._on_part(k, "observe") for k in range(len(self.parts))]
+        return {key: np.concatenate([p[key] for p in parts]) for key in self._obs_keys}
+
+    def get_state(self) -> dict[str, Any]:
+        """Both halves' `TaskVectorEnv.get_state`: with `set_state`, a run continues as it would have."""
+        return {f"part{k}": self._on_part(k, "get_state") for k in range(len(self.parts))}
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        """Continue from a `get_state` (the physics restarts: see `BatchedTask.set_state`)."""
+        missing = [f"part{k}" for k in range(len(self.parts)) if f"part{k}" not in state]
+        if missing:
+            raise ValueError(f"env state: no {missing[0]!r}; it is not a state of a split env (env.stepping)")
+        for k in range(len(self.parts)):
+            self._on_part(k, "set_state", state[f"part{k}"])
 
     def close_extras(self, **kwargs: Any) -> None:
         for env in self._local:
@@ -268,6 +299,16 @@ class SplitVectorEnv(VectorEnv):
         self._process, self._conn, self._blocks = None, None, []
 
     # ------------------------------------------------------------------ helpers
+    def _on_part(self, k: int, method: str, *args: Any) -> Any:
+        """`_call` on half ``k``, here or in the worker (pickled: never in the hot path)."""
+        if self._process is None:
+            return _call(self._local[k], method, args)
+        self._drain()
+        self._conn.send_bytes(_CALL + bytes([k]))
+        self._conn.send((method, args))
+        self._expect(_OK + bytes([k]))
+        return self._conn.recv()
+
     def _part_option(self, value: Any, part: slice) -> Any:
         """A reset option's entries for one half: per-env lists are sliced, scalars kept."""
         return value if np.ndim(value) == 0 else list(value)[part]
@@ -277,6 +318,18 @@ class SplitVectorEnv(VectorEnv):
         info: dict[str, Any] = {key: cat[f"info/{key}"] for key in self._info_keys}
         info.update({f"_{key}": everyone for key in self._info_keys})
         return info
+
+    def _check_finite(self, actions: np.ndarray, first: int) -> None:
+        """NaN or inf actions are refused here, naming the env by its index in the whole batch."""
+        finite = np.isfinite(actions).reshape(len(actions), -1).all(axis=1)
+        if not finite.all():
+            i = int(np.flatnonzero(~finite)[0])
+            raise ValueError(f"action contains NaN or inf in env {first + i} of {self.num_envs}: {actions[i].tolist()}")
+
+    def _drain(self) -> None:
+        """Take the replies of steps sent but never received (a `rollout` that an exception left)."""
+        for k in sorted(self._pending):
+            self.receive(k)
 
     def _expect(self, reply: bytes) -> None:
         """Wait for the worker's ``reply``; raise what it raised (a ValueError stays a ValueError)."""
