@@ -5,8 +5,9 @@
                                        [--eval-every 100000] [--max-steps 3000000] [--max-minutes 60]
                                        [--stepping batch|worker] [--seed 0]
 
-The bar: the scripted oracle (`unn.control.oracle.CatcherOracle`, what ``unn oracle --presets 200``
-reports) is evaluated on presets 0 .. N-1; a learner has solved the task once its deterministic policy
+The bar: the task registry's scripted oracle (``unn.envs.tasks.CATCHER.make_oracle``, what
+``unn oracle --presets 200`` reports) is evaluated on presets 0 .. N-1; a learner has solved the task
+once its deterministic policy
 succeeds on at least ``ceil(fraction x oracle successes)`` of them. Every ``--eval-every`` env steps
 the learner is stopped, evaluated on those presets (`unn.evaluation.evaluate`, 64 envs), and goes on;
 the clock counts training only (setup included, evaluations excluded). A learner that has not
@@ -45,12 +46,12 @@ import numpy as np
 import torch
 
 import unn  # noqa: F401  (registers the envs)
-from unn.control.oracle import CatcherOracle
-from unn.envs import CATCHER_ID
+from unn.envs.tasks import CATCHER
 from unn.evaluation import evaluate
 from unn.experiments.train import EnvConfig, TrainConfig, train
 
 ROBOT = "arm3"
+CATCHER_ID = CATCHER.env_id
 LEARNERS = ("notice", "baseline", "sb3")
 
 
@@ -174,7 +175,9 @@ def main() -> None:
         parser.error("--fraction must be in (0, 1]; --presets, --eval-every and --max-steps must be positive")
     torch.set_num_threads(1)
 
-    oracle = int(evaluate(CATCHER_ID, CatcherOracle(ROBOT), args.presets, num_envs=64, robot=ROBOT).success.sum())
+    oracle = int(
+        evaluate(CATCHER_ID, CATCHER.make_oracle([ROBOT]), args.presets, num_envs=64, robot=ROBOT).success.sum()
+    )
     bar = math.ceil(args.fraction * oracle)
     print(f"oracle: {oracle}/{args.presets} presets; the bar: {bar} ({args.fraction:.0%} of the oracle's)", flush=True)
     results = {}
