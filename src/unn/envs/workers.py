@@ -363,6 +363,7 @@ def rollout(
             yield obs, result
             obs = result[0]
         return
+    env._drain()  # replies a rollout that an exception interrupted left behind
     halves = range(len(env.parts))
     part_obs = [{key: value[part] for key, value in obs.items()} for part in env.parts]
     for t in range(n_steps + 1):
