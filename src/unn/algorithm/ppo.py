@@ -210,14 +210,15 @@ class PPO:
         cfg, agent = self.config, self.agent
         steps, raw_critic, rewards, dones = [], [], [], []
         log = EpisodeLog()
-        # Observation statistics stay fixed during a rollout (so every stored input is normalized
-        # alike) and absorb the rollout's raw inputs at its end.
+
         def act(obs: dict[str, np.ndarray]) -> np.ndarray:
             # One decision per call: per half of a split env (`unn.envs.workers`), whose halves are
             # consecutive envs, so the decisions still concatenate in (step, env) order.
             steps.append(agent.sample(obs))
             return steps[-1].env_action
 
+        # Observation statistics stay fixed during a rollout (so every stored input is normalized
+        # alike) and absorb the rollout's raw inputs at its end.
         for obs, (next_obs, reward, terminated, truncated, info) in rollout(self.env, self.obs, cfg.num_steps, act):
             self.obs = next_obs
             raw_critic.append(agent.critic.inputs(obs))
