@@ -130,8 +130,10 @@ def test_unn_train_writes_the_same_metrics_with_and_without_the_worker(tmp_path)
 
 
 PARENT = """
-import sys, time
+import signal
 from unn.envs.workers import SplitVectorEnv
+# As in a terminal: a shell's background job (CI, nohup ... &) starts with SIGINT ignored.
+signal.signal(signal.SIGINT, signal.default_int_handler)
 env = SplitVectorEnv("unn/Catcher-v1", 4, worker=True)
 env.reset(seed=0)
 print(env.worker_pid, flush=True)
@@ -172,7 +174,8 @@ def test_the_worker_does_not_outlive_its_learner(how):
             parent.kill()
         else:  # what a terminal's Ctrl-C does: SIGINT to the whole foreground process group
             os.killpg(parent.pid, signal.SIGINT)
-            assert parent.stdout.readline().strip() == "closed"
+            out, _ = parent.communicate(timeout=60)
+            assert "closed" in out
         parent.wait(timeout=10)
         assert _gone(worker, within=10), f"the env worker {worker} outlived its learner ({how})"
     finally:
