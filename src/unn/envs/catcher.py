@@ -10,6 +10,7 @@ import pymunk
 
 from unn.envs import presets as P
 from unn.envs.base import MAX_EPISODE_STEPS, BatchedTask, TaskEnv, TaskVectorEnv, check_max_episode_steps
+from unn.envs.changes import ArmChanges
 from unn.envs.physics import (
     ANGLE,
     BAR_LENGTH,
@@ -25,6 +26,8 @@ from unn.envs.physics import (
     arm_joint_state,
 )
 from unn.envs.render import Scene, draw_scene
+from unn.robots.changes import RobotChange
+from unn.robots.kinematics import BAR_ANGLE_OFFSET
 from unn.robots.spec import ArmSpec, resolve_arm
 
 BALL_RADIUS = 0.05
@@ -43,7 +46,11 @@ simulation blew up; the episode ends."""
 
 
 class CatcherTask(BatchedTask):
-    """``n_worlds`` catcher episodes of one arm, stepped in one pymunk space."""
+    """``n_worlds`` catcher episodes of one arm, stepped in one pymunk space.
+
+    ``change`` (a `RobotChange`, a table of its fields, a TOML file or None) makes the simulated
+    robot differ from ``arm``, the model it reports (`unn.robots.changes`).
+    """
 
     n_presets = P.CATCHER_PRESETS
     version = 1
@@ -57,11 +64,18 @@ class CatcherTask(BatchedTask):
         n_worlds: int = 1,
         max_episode_steps: int | None = MAX_EPISODE_STEPS,
         physics: PhysicsConfig | None = None,
+        change: RobotChange | dict | str | Path | None = None,
     ) -> None:
         max_episode_steps = check_max_episode_steps(max_episode_steps)
         self.arm = resolve_arm(robot)
         self.n_worlds = n_worlds
         self.max_episode_steps = max_episode_steps
+        self.changes = ArmChanges([self.arm], [change], n_worlds, max_episode_steps or MAX_EPISODE_STEPS)
+        self.change = self.changes.changes[0]
+        self.body_arm = self.changes.body_arms[0]
+        """The arm the physics simulates: `arm` unless the change drifted its links."""
+        if self.changes.history is not None:
+            self.episode_arrays = ("command_history",)
         self.physics = (physics or PhysicsConfig()).for_arms([self.arm])
         n = self.arm.n_joints
         self.observation_space = gym.spaces.Dict(
@@ -74,7 +88,10 @@ class CatcherTask(BatchedTask):
             }
         )
         self.action_space = gym.spaces.Box(-1.0, 1.0, (n,), np.float32)
-        self.worlds = BatchedWorlds([self.arm], n_worlds, self._add_ball, self.physics)
+        self.worlds = BatchedWorlds([self.body_arm], n_worlds, self._add_ball, self.physics, changes=[self.change])
+        # The bar tracker's lever: from the last link's centre of gravity to its bar (body frame).
+        last = self.worlds.bodies[0][n - 1]
+        self._bar_lever = np.array([self.body_arm.link_lengths[-1], 0.0]) - np.array(last.center_of_gravity)
         self.ball = n  # index of the ball among a world's bodies
         self.init_episodes()
         self._update(self.worlds.read())
@@ -95,11 +112,12 @@ class CatcherTask(BatchedTask):
                 q[k], ball[k] = P.catcher_arm_start(self.arm, preset), P.catcher_ball(preset)
         self.worlds.set_arms(worlds, 0, q)
         self.worlds.set_bodies(worlds, self.ball, ball[:, :2], ball[:, 2:])
+        self.changes.start(worlds)
         self.start_episodes(worlds)
         self._update(self.worlds.read())
 
     def step(self, actions: np.ndarray):
-        self.worlds.step(actions * self.arm.max_joint_speed, self.q)
+        self.worlds.step(self.changes.arriving(actions) * self.arm.max_joint_speed, self.q)
         self._update(self.worlds.read())
         height = self.state[:, self.ball, Y]
         reward, terminated, truncated = self.end_step(
@@ -119,17 +137,39 @@ class CatcherTask(BatchedTask):
     def _update(self, state: np.ndarray) -> None:
         self.state = state
         self.q, self.qdot = arm_joint_state(state, self.worlds.link_slices[0])
-        self.bar = bar_frame(self.arm, state[:, self.arm.n_joints - 1])
+        self.bar = bar_frame(self.body_arm, state[:, self.arm.n_joints - 1])
         self.contact = touches_bar(self.bar, state[:, self.ball, X : Y + 1], BALL_RADIUS)
 
     def observe(self) -> dict[str, np.ndarray]:
         ball = self.state[:, self.ball]
         task = np.stack([ball[:, X], ball[:, Y], ball[:, VX], ball[:, VY], self.contact], axis=-1)
-        robot = np.concatenate([self.q, self.qdot], axis=-1)
+        robot = np.concatenate([self.changes.observed_angles(0, self.q), self.qdot], axis=-1)
         return {"robot": robot.astype(np.float32), "task": task.astype(np.float32)}
 
+    @property
+    def command_history(self) -> np.ndarray:
+        """The commands still on their way to the motors (a delayed robot's episode state)."""
+        return self.changes.history
+
+    def tracked_bar(self) -> np.ndarray:
+        """The bar's true pose and twist, as an external tracker (a camera) measures them: ``(W, 6)``,
+        ``x, y, theta, vx, vy, omega`` (theta in the kinematics' convention, unwrapped).
+
+        Read from the physics, not from a model: what self-supervised bases are fitted to.
+        """
+        last = self.state[:, self.arm.n_joints - 1]
+        phi, omega = last[:, ANGLE], last[:, OMEGA]
+        cos, sin = np.cos(phi), np.sin(phi)
+        lever = self._bar_lever
+        rx, ry = cos * lever[0] - sin * lever[1], sin * lever[0] + cos * lever[1]
+        # The bar centre's velocity: the centre of gravity's plus omega x (bar - centre of gravity).
+        vx, vy = last[:, VX] - omega * ry, last[:, VY] + omega * rx
+        return np.stack([self.bar[:, 0], self.bar[:, 1], phi + BAR_ANGLE_OFFSET, vx, vy, omega], axis=-1)
+
     def frame(self, world: int, size: int) -> np.ndarray:
-        scene = Scene(arms=[(self.arm, self.q[world])], balls=[(self.state[world, self.ball, X : Y + 1], BALL_RADIUS)])
+        scene = Scene(
+            arms=[(self.body_arm, self.q[world])], balls=[(self.state[world, self.ball, X : Y + 1], BALL_RADIUS)]
+        )
         return draw_scene(scene, size)
 
 
@@ -213,6 +253,10 @@ class CatcherEnv(TaskEnv):
 
     `gym.make("unn/Catcher-v1", robot="arm5")`: `robot` is a preset name (`arm3`...`arm6`),
     a path to a TOML arm file, or an `ArmSpec`. `render_mode="rgb_array"`, `physics=PhysicsConfig(...)`.
+    `change=RobotChange(torque_loss={1: 0.6})` (or a TOML file with a `[change]` table, or a dict)
+    simulates a changed robot: weaker motors, locked joints, friction, a payload, drifted links,
+    encoder offsets, an actuation delay (`unn.robots.changes`). The observation keeps its layout;
+    the presets stay the same episodes (ball and start configuration of the nominal arm).
 
     ## Version history
 
@@ -229,8 +273,9 @@ class CatcherEnv(TaskEnv):
         max_episode_steps: int | None = None,
         render_mode: str | None = None,
         physics: PhysicsConfig | None = None,
+        change: RobotChange | dict | str | Path | None = None,
     ) -> None:
-        super().__init__(CatcherTask(robot, 1, max_episode_steps, physics), render_mode)
+        super().__init__(CatcherTask(robot, 1, max_episode_steps, physics, change), render_mode)
 
 
 class CatcherVectorEnv(TaskVectorEnv):
@@ -250,5 +295,7 @@ class CatcherVectorEnv(TaskVectorEnv):
         autoreset_mode: str = "NextStep",
         render_mode: str | None = None,
         physics: PhysicsConfig | None = None,
+        change: RobotChange | dict | str | Path | None = None,
     ) -> None:
-        super().__init__(CatcherTask(robot, num_envs, max_episode_steps, physics), autoreset_mode, render_mode)
+        task = CatcherTask(robot, num_envs, max_episode_steps, physics, change)
+        super().__init__(task, autoreset_mode, render_mode)

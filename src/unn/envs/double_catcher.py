@@ -13,6 +13,7 @@ import pymunk
 from unn.envs import presets as P
 from unn.envs.base import MAX_EPISODE_STEPS, BatchedTask, TaskEnv, TaskVectorEnv, check_max_episode_steps
 from unn.envs.catcher import CONTACT_TOLERANCE, bar_frame, blown_up
+from unn.envs.changes import ArmChanges
 from unn.envs.physics import (
     ANGLE,
     BAR_LENGTH,
@@ -28,6 +29,7 @@ from unn.envs.physics import (
     arm_joint_state,
 )
 from unn.envs.render import Scene, draw_scene
+from unn.robots.changes import RobotChange
 from unn.robots.kinematics import wrap_angle
 from unn.robots.spec import ArmSpec, resolve_arm
 
@@ -124,7 +126,10 @@ def double_catcher_reward(
 
 
 class DoubleCatcherTask(BatchedTask):
-    """``n_worlds`` double-catcher episodes of one pair of arms, stepped in one pymunk space."""
+    """``n_worlds`` double-catcher episodes of one pair of arms, stepped in one pymunk space.
+
+    ``change`` is None or a pair: a `RobotChange` (or table, or TOML file) or None per arm.
+    """
 
     n_presets = P.DOUBLE_CATCHER_PRESETS
     version = 1
@@ -143,11 +148,19 @@ class DoubleCatcherTask(BatchedTask):
         n_worlds: int = 1,
         max_episode_steps: int | None = MAX_EPISODE_STEPS,
         physics: PhysicsConfig | None = None,
+        change: Sequence[RobotChange | dict | str | Path | None] | None = None,
     ) -> None:
         max_episode_steps = check_max_episode_steps(max_episode_steps)
         self.arms = place_arms(robots)
         self.n_worlds = n_worlds
         self.max_episode_steps = max_episode_steps
+        if change is not None and (isinstance(change, (str, Path, RobotChange, dict)) or len(change) != 2):
+            raise ValueError(f"change must be a pair (left arm's, right arm's; None for unchanged), got {change!r}")
+        self.changes = ArmChanges(self.arms, change, n_worlds, max_episode_steps or MAX_EPISODE_STEPS)
+        self.body_arms = self.changes.body_arms
+        """The arms the physics simulates: `arms` unless a change drifted their links."""
+        if self.changes.history is not None:
+            self.episode_arrays = ("target", "command_history")
         self.physics = (physics or PhysicsConfig()).for_arms(self.arms)
         n0, n1 = (arm.n_joints for arm in self.arms)
         self.observation_space = gym.spaces.Dict(
@@ -165,7 +178,9 @@ class DoubleCatcherTask(BatchedTask):
         )
         self.action_space = gym.spaces.Box(-1.0, 1.0, (n0 + n1,), np.float32)
         self.joint_speed = np.array([self.arms[0].max_joint_speed] * n0 + [self.arms[1].max_joint_speed] * n1)
-        self.worlds = BatchedWorlds(self.arms, n_worlds, self._add_beam, self.physics, space_per_world=True)
+        self.worlds = BatchedWorlds(
+            self.body_arms, n_worlds, self._add_beam, self.physics, space_per_world=True, changes=self.changes.changes
+        )
         self.beam = n0 + n1  # index of the beam among a world's bodies
         self.target = np.zeros((n_worlds, 3))
         self.init_episodes()
@@ -193,12 +208,13 @@ class DoubleCatcherTask(BatchedTask):
             self.worlds.set_arms(worlds, slot, q[slot])
         self.worlds.set_bodies(worlds, self.beam, beam[:, :2], beam[:, 3:5], beam[:, 2], beam[:, 5])
         self.target[worlds] = target
+        self.changes.start(worlds)
         self.start_episodes(worlds)
         self._update(self.worlds.read())
 
     def step(self, actions: np.ndarray):
         q = np.concatenate([q for q, _ in self.joints], axis=-1)
-        self.worlds.step(actions * self.joint_speed, q)
+        self.worlds.step(self.changes.arriving(actions) * self.joint_speed, q)
         self._update(self.worlds.read())
         reward = double_catcher_reward(self.contact[0], self.contact[1], self.beam_pose, self.target)
         fallen = self.state[:, self.beam, Y] < FALL_HEIGHT
@@ -224,7 +240,7 @@ class DoubleCatcherTask(BatchedTask):
         self.joints = [arm_joint_state(state, s) for s in self.worlds.link_slices]
         self.beam_pose = state[:, self.beam][:, [X, Y, ANGLE]]
         self.bars = [
-            bar_frame(arm, state[:, s.stop - 1]) for arm, s in zip(self.arms, self.worlds.link_slices, strict=True)
+            bar_frame(arm, state[:, s.stop - 1]) for arm, s in zip(self.body_arms, self.worlds.link_slices, strict=True)
         ]
         self.contact = [touches_beam(bar, self.beam_pose) for bar in self.bars]
 
@@ -250,7 +266,7 @@ class DoubleCatcherTask(BatchedTask):
             axis=-1,
         )
         obs = {
-            f"robot_{k}": np.concatenate([q, qdot], axis=-1).astype(np.float32)
+            f"robot_{k}": np.concatenate([self.changes.observed_angles(k, q), qdot], axis=-1).astype(np.float32)
             for k, (q, qdot) in enumerate(self.joints)
         }
         obs["task"] = task.astype(np.float32)
@@ -258,12 +274,17 @@ class DoubleCatcherTask(BatchedTask):
 
     def frame(self, world: int, size: int) -> np.ndarray:
         scene = Scene(
-            arms=[(arm, q[world]) for arm, (q, _) in zip(self.arms, self.joints, strict=True)],
+            arms=[(arm, q[world]) for arm, (q, _) in zip(self.body_arms, self.joints, strict=True)],
             beams=[(self.beam_pose[world], BEAM_LENGTH, BEAM_RADIUS)],
             target=(self.target[world], BEAM_LENGTH),
             view=(-1.9, 1.9, -0.3, 3.5),
         )
         return draw_scene(scene, size)
+
+    @property
+    def command_history(self) -> np.ndarray:
+        """The commands still on their way to the motors (a delayed robot's episode state)."""
+        return self.changes.history
 
 
 class DoubleCatcherEnv(TaskEnv):
@@ -333,7 +354,8 @@ class DoubleCatcherEnv(TaskEnv):
     `gym.make("unn/DoubleCatcher-v1", robots=("arm3", "arm4"))`: `robots` is a pair of preset
     names (`arm3`...`arm6`), TOML arm files or `ArmSpec`s (left, right; each arm's own `base` is
     replaced by its slot's). `render_mode="rgb_array"`,
-    `physics=PhysicsConfig(...)`.
+    `physics=PhysicsConfig(...)`. `change=(RobotChange(...), None)` changes the left, right or both
+    robots (`unn.robots.changes`; a `[change]` TOML file or a dict per robot also works).
 
     ## Version history
 
@@ -349,8 +371,9 @@ class DoubleCatcherEnv(TaskEnv):
         max_episode_steps: int | None = None,
         render_mode: str | None = None,
         physics: PhysicsConfig | None = None,
+        change: Sequence[RobotChange | dict | str | Path | None] | None = None,
     ) -> None:
-        super().__init__(DoubleCatcherTask(robots, 1, max_episode_steps, physics), render_mode)
+        super().__init__(DoubleCatcherTask(robots, 1, max_episode_steps, physics, change), render_mode)
 
 
 class DoubleCatcherVectorEnv(TaskVectorEnv):
@@ -370,5 +393,7 @@ class DoubleCatcherVectorEnv(TaskVectorEnv):
         autoreset_mode: str = "NextStep",
         render_mode: str | None = None,
         physics: PhysicsConfig | None = None,
+        change: Sequence[RobotChange | dict | str | Path | None] | None = None,
     ) -> None:
-        super().__init__(DoubleCatcherTask(robots, num_envs, max_episode_steps, physics), autoreset_mode, render_mode)
+        task = DoubleCatcherTask(robots, num_envs, max_episode_steps, physics, change)
+        super().__init__(task, autoreset_mode, render_mode)

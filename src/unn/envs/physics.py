@@ -24,6 +24,7 @@ import pymunk
 import pymunk.batch
 from pymunk._chipmunk import lib as _lib
 
+from unn.robots.changes import RobotChange
 from unn.robots.kinematics import joint_positions
 from unn.robots.spec import ArmSpec
 
@@ -141,6 +142,10 @@ class BatchedWorlds:
     touches several others at once (the double-catcher's beam on two bars) needs its own space
     to compute exactly what a lone world computes, since Chipmunk solves a body's contacts in
     an order that depends on the whole space.
+
+    ``changes`` (one `RobotChange` or None per arm) are the physical parts of a changed robot:
+    weaker motors, joint friction, a payload and locked joints (see `_apply_change`). The arms
+    given are the ones simulated, so link drift is already in them.
     """
 
     def __init__(
@@ -152,6 +157,7 @@ class BatchedWorlds:
         arm_elasticity: float = 0.2,
         arm_friction: float = 0.9,
         space_per_world: bool = False,
+        changes: Sequence[RobotChange | None] | None = None,
     ) -> None:
         if n_worlds < 1:
             raise ValueError(f"n_worlds must be at least 1, got {n_worlds}")
@@ -177,6 +183,15 @@ class BatchedWorlds:
         self.n_links = start
         self._lower = np.concatenate([arm.joint_lower for arm in self.arms])
         self._upper = np.concatenate([arm.joint_upper for arm in self.arms])
+        self.changes = tuple(changes) if changes is not None else (None,) * len(self.arms)
+        if len(self.changes) != len(self.arms):
+            raise ValueError(f"give one change (or None) per arm: {len(self.arms)} arms, {len(self.changes)} changes")
+        self._locked = np.concatenate(
+            [
+                np.zeros(a.n_joints, bool) if c is None else c.locked_mask(a)
+                for a, c in zip(self.arms, self.changes, strict=True)
+            ]
+        )
         self._buffer = pymunk.batch.Buffer()
         self.build()
 
@@ -186,6 +201,7 @@ class BatchedWorlds:
         self.spaces: list[pymunk.Space] = []
         self.bodies: list[list[pymunk.Body]] = []
         self.motors: list[pymunk.SimpleMotor] = []
+        self.limits: list[pymunk.RotaryLimitJoint] = []
         for w in range(self.n_worlds):
             if w == 0 or self.space_per_world:
                 self.spaces.append(self._new_space())
@@ -193,9 +209,12 @@ class BatchedWorlds:
             offset = (float(self.offsets[w, 0]), float(self.offsets[w, 1]))
             world_bodies = []
             for a, arm in enumerate(self.arms):
-                links, motors = self._add_arm(space, arm, offset, group=1 + w * len(self.arms) + a)
+                links, motors, limits = self._add_arm(space, arm, offset, group=1 + w * len(self.arms) + a)
+                if self.changes[a] is not None:
+                    _apply_change(space, arm, self.changes[a], links, motors)
                 world_bodies += links
                 self.motors += motors
+                self.limits += limits
             world_bodies += self.add_objects(space, offset)
             self.bodies.append(world_bodies)
         self.space = self.spaces[0]
@@ -225,12 +244,12 @@ class BatchedWorlds:
 
     def _add_arm(
         self, space: pymunk.Space, arm: ArmSpec, offset: tuple[float, float], group: int
-    ) -> tuple[list[pymunk.Body], list[pymunk.SimpleMotor]]:
+    ) -> tuple[list[pymunk.Body], list[pymunk.SimpleMotor], list[pymunk.RotaryLimitJoint]]:
         q = np.clip(np.zeros(arm.n_joints), arm.joint_lower, arm.joint_upper)
         points = joint_positions(arm, q) + offset
         phi = np.cumsum(q)
         previous = space.static_body
-        links, motors = [], []
+        links, motors, limits = [], [], []
         for i, (length, mass) in enumerate(zip(arm.link_lengths, arm.link_masses, strict=True)):
             body = pymunk.Body()
             body.angle = float(phi[i])
@@ -254,8 +273,9 @@ class BatchedWorlds:
             space.add(body, *shapes, pivot, limit, motor)
             links.append(body)
             motors.append(motor)
+            limits.append(limit)
             previous = body
-        return links, motors
+        return links, motors, limits
 
     # ------------------------------------------------------------------ state
     def read(self) -> np.ndarray:
@@ -277,6 +297,18 @@ class BatchedWorlds:
         for k, w in enumerate(worlds.tolist()):
             for handle, angle, point in zip(self._body_handles[w][links], phi[k], points[k], strict=True):
                 _place(handle, point, (0.0, 0.0), angle, 0.0)
+        self._close_locked(worlds, arm_index, q)
+
+    def _close_locked(self, worlds: np.ndarray, arm_index: int, q: np.ndarray) -> None:
+        """A seized joint holds the angle it starts at: its limit closes on that angle, ``q[k]``."""
+        change = self.changes[arm_index]
+        if change is None or not change.locked_joints:
+            return
+        start = self.link_slices[arm_index].start
+        for k, w in enumerate(np.asarray(worlds).tolist()):
+            for j in change.locked_joints:
+                limit = self.limits[w * self.n_links + start + j]
+                limit.min = limit.max = float(q[k, j])
 
     def set_bodies(
         self,
@@ -310,6 +342,8 @@ class BatchedWorlds:
         for b in range(self.bodies_per_world):
             row = bodies[:, b]
             self.set_bodies(worlds, b, row[:, [X, Y]], row[:, [VX, VY]], row[:, ANGLE], row[:, OMEGA])
+        for a, link_slice in enumerate(self.link_slices):
+            self._close_locked(worlds, a, arm_joint_state(bodies, link_slice)[0])
 
     def step(self, joint_speeds: np.ndarray, q: np.ndarray | None = None) -> None:
         """Drive every joint motor at ``joint_speeds`` (rad/s, ``(W, n_links)``) for one env step.
@@ -321,6 +355,8 @@ class BatchedWorlds:
         if q is not None:
             horizon = 2 * self.config.dt
             joint_speeds = np.clip(joint_speeds, (self._lower - q) / horizon, (self._upper - q) / horizon)
+        if self._locked.any():
+            joint_speeds = np.where(self._locked, 0.0, joint_speeds)  # a seized joint ignores its commands
         # SimpleMotor holds b.angular_velocity - a.angular_velocity at -rate, hence the sign.
         rates = (-joint_speeds).ravel().tolist()
         set_rate = _lib.cpSimpleMotorSetRate
@@ -332,6 +368,31 @@ class BatchedWorlds:
         for _ in range(self.config.substeps):
             for space in self.spaces:
                 space.step(h)
+
+
+# ---------------------------------------------------------------------- robot changes
+def _apply_change(
+    space: pymunk.Space, arm: ArmSpec, change: RobotChange, links: list[pymunk.Body], motors: list[pymunk.SimpleMotor]
+) -> None:
+    """The physical parts of a `RobotChange` on one arm just built (`BatchedWorlds._add_arm`).
+
+    A weaker motor gets a lower torque limit. Dry friction is a second motor held at zero relative
+    speed whose torque limit is the friction torque (Chipmunk's own idiom for joint friction): it
+    resists any motion with up to that torque and stops the joint when less drives it. The payload
+    is added to the bar's mass (centred on the bar). Locked joints are closed in `set_arms`.
+    """
+    for motor, torque in zip(motors, change.torque_limits(arm), strict=True):
+        motor.max_force = float(torque)
+    previous = space.static_body
+    for body, torque in zip(links, change.friction_torques(arm), strict=True):
+        if torque > 0.0:
+            friction = pymunk.SimpleMotor(previous, body, 0.0)
+            friction.max_force = float(torque)
+            space.add(friction)
+        previous = body
+    if change.payload > 0.0:
+        bar = next(shape for shape in links[-1].shapes if shape.filter.categories == BAR_CATEGORY)
+        bar.mass = BAR_MASS + change.payload
 
 
 def _place(handle, position, velocity, angle: float, angular_velocity: float) -> None:
