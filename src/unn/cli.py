@@ -5,6 +5,7 @@ unn tune --agent notice|baseline [--config FILE.toml] --trials 50 --trial-steps 
 unn oracle [--robots arm3 arm4 arm5 arm6] [--presets 2000] [--gif runs/oracle/catcher.gif]
 unn render --policy oracle --robot arm5 --preset 3 --out episode.gif
 unn export runs/c_arm5 --robot arm5 --onnx policy.onnx
+unn adapt runs/notice_arm3 --change experiments/changes/weak_motor.toml
 """
 
 from __future__ import annotations
@@ -87,6 +88,14 @@ def comparison_table(title: str, first: str, second: str, rows: list[tuple[str, 
     for name, c in rows:
         table.add_row(name, *(str(c[k]) for k in ("common_success", "common_fail", "only_first", "only_second")))
     return table
+
+
+def change_label(task: TaskSpec, env_kwargs: dict) -> str:
+    """`` changed (torque_loss 1:0.6)`` for a changed robot's env, nothing for an unchanged one."""
+    if "change" not in env_kwargs:
+        return ""
+    labels = [c.label() if c is not None else "unchanged" for c in task.changes_in(env_kwargs)]
+    return f" changed ({'; '.join(labels)})"
 
 
 def summary_line(name: str, result: EvalResult) -> str:
@@ -175,8 +184,10 @@ def cmd_evaluate(args: argparse.Namespace, console: Console) -> int:
 
     policy, config = load_policy(args.run)
     presets = config.env.spec.preset_count(args.presets)
-    result = run_evaluation(console, args.run, config.env_id, policy, presets, **config.env_kwargs())
-    console.print(summary_line(str(args.run), result))
+    spec = config.env.spec
+    kwargs = config.env_kwargs() if args.change is None else spec.env_kwargs(config.env.robots, args.change)
+    result = run_evaluation(console, args.run, config.env_id, policy, presets, **kwargs)
+    console.print(summary_line(str(args.run) + change_label(spec, kwargs), result))
     if args.json:
         print(json.dumps(result.summary()))
     return 0
@@ -210,16 +221,52 @@ def cmd_transfer(args: argparse.Namespace, console: Console) -> int:
     bases = args.bases * len(arms) if len(args.bases) == 1 else args.bases
     if len(bases) != len(arms):
         raise ValueError(f"give one base type (or one for all) per robot: {len(arms)} robot(s), bases {args.bases}")
-    policy = transfer_policy(args.notice, task.name, arms, bases)
-    kwargs = task.env_kwargs(arms)
+    kwargs = task.env_kwargs(arms, args.change or ())  # the change files, checked before the notice is read
+    policy = transfer_policy(args.notice, task.name, arms, bases, changes=task.changes_in(kwargs))
     result = run_evaluation(console, f"{args.notice} on {robots}", task.env_id, policy, presets, **kwargs)
-    console.print(summary_line(f"notice {args.notice} -> {robots} ({'/'.join(bases)} bases, zero-shot)", result))
+    label = f"notice {args.notice} -> {robots}{change_label(task, kwargs)} ({'/'.join(bases)} bases, zero-shot)"
+    console.print(summary_line(label, result))
     if args.against:
         native, config = load_policy(args.against)
         reference = run_evaluation(console, args.against, config.env_id, native, presets, **config.env_kwargs())
         console.print(summary_line(f"native {args.against}", reference))
         c = compare(reference, result)
         console.print(comparison_table("transfer vs native", "native", "transferred", [(str(robots), c)]))
+    return 0
+
+
+def cmd_adapt(args: argparse.Namespace, console: Console) -> int:
+    from unn.algorithm.ppo import PPOConfig
+    from unn.bases.files import BasesConfig
+    from unn.experiments.adapt import AdaptConfig, adapt
+
+    out = args.out or f"runs/adapt_{Path(args.run).stem}_{'-'.join(Path(c).stem for c in args.change)}"
+    config = AdaptConfig(
+        run=args.run,
+        change=tuple(args.change),
+        out=out,
+        robots=tuple(args.robot or ()),
+        task=args.task.name,
+        presets=args.presets,
+        c_steps=args.c_steps,
+        bases=BasesConfig(babble_samples=args.babble_samples),
+        ppo=PPOConfig(num_steps=args.rollout),
+        seed=args.seed,
+        num_envs=args.num_envs,
+    )
+    result = adapt(config, log=lambda m: console.print(m, markup=False, highlight=False))
+    table = Table(title=f"{args.run} on the changed robot: successes on {args.presets} presets")
+    for column in ("", "successes", "env steps", "robot time (s)", "wall time (s)"):
+        table.add_column(column, justify="right")
+    for row in result.rows:
+        successes = f"{row['successes']}/{row['episodes']}"
+        table.add_row(
+            row["method"], successes, str(row["env_steps"]), f"{row['robot_seconds']:.0f}", f"{row['wall_seconds']:.0f}"
+        )
+    console.print(table)
+    console.print(f"table: {result.path}")
+    if args.json:
+        print(json.dumps(result.rows))
     return 0
 
 
@@ -360,6 +407,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("run", help="run folder")
     p.add_argument("--presets", type=_positive, help=ALL_PRESETS)
     p.add_argument("--json", action="store_true", help="also print the summary as JSON")
+    p.add_argument("--change", nargs="+", metavar="FILE", help=CHANGE_HELP)
     p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("compare", help="compare two runs' agents episode by episode (the paper's layout)")
@@ -372,10 +420,34 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("notice", help="notice file (notice.pt)")
     p.add_argument("--task", type=_task, default=CATCHER, metavar="TASK", help=task_help())
     p.add_argument("--robot", nargs="+", help="target robot(s) (default: the task's)")
-    p.add_argument("--bases", nargs="+", default=["A"], help="A, B or a bases .pt file, per robot")
+    p.add_argument(
+        "--bases", nargs="+", default=["A"], help="A, B, S (fitted from babbling on the robot) or a bases .pt file"
+    )
     p.add_argument("--presets", type=_positive, help=ALL_PRESETS)
     p.add_argument("--against", help="a native run folder on the same robot(s) to compare with")
+    p.add_argument("--change", nargs="+", metavar="FILE", help=CHANGE_HELP)
     p.set_defaults(func=cmd_transfer)
+
+    p = sub.add_parser(
+        "adapt",
+        help="a deployed notice on a changed robot: its drop, and its recovery by S bases and by C bases",
+        description="Measure a trained notice's successes before and after a robot change, then recover them "
+        "with the notice frozen: (a) self-supervised S bases fitted on babbling of the changed robot, (b) C "
+        "output bases trained by PPO on it. Writes adapt.json (and the bases) in --out.",
+    )
+    p.add_argument("run", help="run folder of a trained notice, or a notice file (then --robot; A bases deployed)")
+    p.add_argument("--change", nargs="+", required=True, metavar="FILE", help=CHANGE_HELP)
+    p.add_argument("--robot", nargs="+", help="robot(s) a notice file is deployed on")
+    p.add_argument("--task", type=_task, default=CATCHER, metavar="TASK", help="task of a notice file: " + task_help())
+    p.add_argument("--presets", type=_positive, default=200, help="evaluate on presets 0 .. N-1 (default 200)")
+    p.add_argument("--c-steps", type=_steps, default=200_000, help="env steps of the C bases' PPO (default 2e5)")
+    p.add_argument("--rollout", type=_positive, default=64, help="PPO rollout steps per env of the C bases")
+    p.add_argument("--babble-samples", type=_positive, default=32_768, help="S bases: babbling transitions")
+    p.add_argument("--num-envs", type=_positive, default=64, help="episodes simulated together")
+    p.add_argument("--seed", type=_whole(0, MAX_SEED), default=0)
+    p.add_argument("--out", help="output folder (default runs/adapt_<run>_<change>)")
+    p.add_argument("--json", action="store_true", help="also print the rows as JSON")
+    p.set_defaults(func=cmd_adapt)
 
     p = sub.add_parser(
         "export",
@@ -413,7 +485,9 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+CHANGE_HELP = "robot changes: a [change] TOML file per robot ('none' for an unchanged one); see unn.robots.changes"
 TRAIN_ALIASES = {
+    "env.change": ("--change",),
     "env.task": ("--task",),
     "env.robots": ("--robot",),
     "env.num_envs": ("--num-envs",),

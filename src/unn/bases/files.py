@@ -8,11 +8,20 @@ from pathlib import Path
 from unn.bases.analytical import AnalyticalInputBase, AnalyticalOutputBase
 from unn.bases.interface import InputBase, OutputBase
 from unn.bases.learned import LearnedInputBase, LearnedOutputBase, RLOutputBase
+from unn.bases.self_supervised import (
+    BabblingConfig,
+    SelfSupervisedInputBase,
+    SelfSupervisedOutputBase,
+    fit_self_supervised_bases,
+)
 from unn.files import atomic_torch_save, read_torch_file
+from unn.robots.changes import RobotChange
 from unn.robots.spec import ArmSpec, arm_from_dict
 
 BASE_FORMAT = "unn-bases/1"
-BASE_TYPES = ("A", "B", "C", "D")
+BASE_TYPES = ("A", "B", "C", "D", "S")
+FIXED_TYPES = ("A", "B", "S")
+"""Base types that stay fixed while a notice is trained or transferred (C and D are trained by RL)."""
 
 
 def check_base_type(kind: str) -> str:
@@ -36,27 +45,42 @@ class BasesConfig:
     """Type C: fitting steps of the output base's initialization (a Jacobian-transpose controller)."""
     init_samples: int = 100_000
     """Type C: samples of that initialization."""
+    babble_samples: int = 32_768
+    """Type S: transitions of motor babbling on the (changed) robot to fit on (x 0.02 s of robot time)."""
+    babble_fit_steps: int = 3000
+    """Type S: fitting steps of each of the two networks on the babbling log."""
 
     def __post_init__(self) -> None:
         self.types = tuple(self.types)
         for kind in self.types:
             check_base_type(kind)
-        for name in ("fit_steps", "fit_samples", "init_steps", "init_samples"):
+        for name in ("fit_steps", "fit_samples", "init_steps", "init_samples", "babble_samples", "babble_fit_steps"):
             if not 1 <= getattr(self, name) <= 10_000_000:
                 raise ValueError(f"BasesConfig.{name} must be in 1 .. 10,000,000, got {getattr(self, name)}")
 
 
 def make_bases(
-    arm: ArmSpec, kind: str, seed: int = 0, config: BasesConfig | None = None, log_std: float = -0.5
+    arm: ArmSpec,
+    kind: str,
+    seed: int = 0,
+    config: BasesConfig | None = None,
+    log_std: float = -0.5,
+    change: RobotChange | None = None,
 ) -> tuple[InputBase, OutputBase]:
-    """New bases of type ``kind`` for ``arm``; B is fitted and C initialized here (takes seconds).
+    """New bases of type ``kind`` for ``arm``; B and S are fitted and C initialized here (takes seconds).
 
-    ``config`` sets the fitting budgets; ``log_std`` is a C/D output base's initial log-std.
+    ``config`` sets the fitting budgets; ``log_std`` is a C/D output base's initial log-std. S bases
+    are fitted on babbling of the robot as it is, ``arm`` changed by ``change``; the other types
+    know only the model ``arm``.
     """
     check_base_type(kind)
     config = config or BasesConfig()
     if kind == "A":
         return AnalyticalInputBase(arm), AnalyticalOutputBase(arm)
+    if kind == "S":
+        babbling = BabblingConfig(samples=config.babble_samples, seed=seed)
+        forward, inverse, _ = fit_self_supervised_bases(arm, change, babbling, config.babble_fit_steps, seed)
+        return forward, inverse
     if kind == "B":
         forward, inverse = LearnedInputBase(arm), LearnedOutputBase(arm)
         forward.fit(samples=config.fit_samples, steps=config.fit_steps, seed=seed)
@@ -93,11 +117,14 @@ def load_bases(path: str | Path, arm: ArmSpec | None = None) -> tuple[ArmSpec, I
         if arm is not None and saved != arm:
             raise ValueError(f"bases {path} were made for arm {saved.name!r}, not {arm.name!r}: {saved} != {arm}")
         kind_in, kind_out = payload["input"]["kind"], payload["output"]["kind"]
-        input_base: InputBase = AnalyticalInputBase(saved) if kind_in == "A" else LearnedInputBase(saved)
+        inputs = {"A": AnalyticalInputBase, "S": SelfSupervisedInputBase}
+        input_base: InputBase = inputs.get(kind_in, LearnedInputBase)(saved)
         if kind_out == "A":
             output_base: OutputBase = AnalyticalOutputBase(saved)
         elif kind_out == "B":
             output_base = LearnedOutputBase(saved)
+        elif kind_out == "S":
+            output_base = SelfSupervisedOutputBase(saved)
         else:
             output_base = RLOutputBase(saved, kind_out)
         for base, part in ((input_base, payload["input"]), (output_base, payload["output"])):

@@ -169,8 +169,24 @@ def _fit(
 ) -> None:
     """Supervised regression of ``model`` (whose parameters ``owner`` holds) on ``teacher``."""
     rng = np.random.default_rng(seed)
-    torch.manual_seed(seed)
     x, y = _samples(owner.arm, rng, samples, teacher, with_instruction)
+    regress(model, split, x, y, steps, seed, owner, batch)
+
+
+def regress(
+    model: Callable,
+    split: Callable,
+    x: np.ndarray,
+    y: np.ndarray,
+    steps: int,
+    seed: int,
+    owner: nn.Module,
+    batch: int = 1024,
+) -> None:
+    """Fit ``model(*split(x))`` to ``y`` (Adam, cosine-annealed, each output weighed by its spread):
+    the fitting loop of every learned base, whether its targets come from a model or from data."""
+    torch.manual_seed(seed)
+    samples = len(x)
     x_t, y_t = torch.as_tensor(x, dtype=torch.float32), torch.as_tensor(y, dtype=torch.float32)
     scale = y_t.std(0) + 1e-6  # weigh every output equally, whatever its units
     optimizer = torch.optim.Adam(owner.parameters(), lr=3e-3)
@@ -196,10 +212,15 @@ def _held_out_error(
 ) -> dict[str, float]:
     """RMSE of ``model`` against ``teacher`` on 10,000 fresh samples, per output."""
     x, y = _samples(arm, np.random.default_rng(seed + 10_000), 10_000, teacher, with_instruction)
+    return rmse(model, split, x, y, names)
+
+
+def rmse(model: Callable, split: Callable, x: np.ndarray, y: np.ndarray, names: tuple[str, ...]) -> dict[str, float]:
+    """RMSE of ``model(*split(x))`` against ``y``, per output, by name."""
     with torch.no_grad():
         out = model(*split(torch.as_tensor(x, dtype=torch.float32)))
-    rmse = ((out - torch.as_tensor(y, dtype=torch.float32)) ** 2).mean(0).sqrt()
-    return {name: float(e) for name, e in zip(names, rmse, strict=True)}
+    error = ((out - torch.as_tensor(y, dtype=torch.float32)) ** 2).mean(0).sqrt()
+    return {name: float(e) for name, e in zip(names, error, strict=True)}
 
 
 class RLOutputBase(nn.Module):

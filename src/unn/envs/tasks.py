@@ -12,7 +12,10 @@ of its name. Adding a task is one `TaskSpec` plus its env module (see the README
 
 Conventions every task follows, so that the rest of the code needs no per-task branch: its env
 takes its arm as ``robot=`` when it has one robot and as ``robots=`` (a tuple) when it has
-several; its oracle is built the same way, from the arm or the tuple of arms.
+several; its oracle is built the same way, from the arm or the tuple of arms. A task whose env also takes
+robot changes (`unn.robots.changes`) as ``change=`` (the `RobotChange` of its arm, or a tuple of
+one `RobotChange` or None per arm) says so with ``takes_changes=True``; `TaskSpec.env_kwargs` then
+accepts ``changes`` (``--change``, ``unn adapt``).
 
 The oracle is named, not imported: a scripted controller lives in `unn.control`, a layer above
 the envs (it reads the envs' geometry), so the registry holds its ``"module:attribute"`` path, as
@@ -34,10 +37,13 @@ from gymnasium.envs.registration import register, registry
 
 from unn.envs.base import MAX_EPISODE_STEPS
 from unn.envs.presets import CATCHER_PRESETS, DOUBLE_CATCHER_PRESETS
+from unn.robots.changes import RobotChange, resolve_change
 from unn.robots.spec import ArmSpec, resolve_arm
 
 Robot = str | Path | ArmSpec
 """A robot as users give it: a preset name (``arm3``), a TOML arm file, or an `ArmSpec`."""
+Change = RobotChange | str | Path | None
+"""A robot change as users give it: a `RobotChange`, a [change] TOML file, ``"none"`` or None (unchanged)."""
 
 
 @dataclass(frozen=True)
@@ -64,6 +70,8 @@ class TaskSpec:
     the task has none."""
     max_episode_steps: int = MAX_EPISODE_STEPS
     """The registered time limit (steps)."""
+    takes_changes: bool = False
+    """Its env takes robot changes as ``change=`` (module docstring)."""
 
     def __post_init__(self) -> None:
         if not re.fullmatch(r"[a-z][a-z0-9-]*", self.name):
@@ -91,9 +99,41 @@ class TaskSpec:
             raise ValueError(f"the {self.name} takes {self.n_robots} robot(s), got {shown}")
         return tuple(resolve_arm(r) for r in robots)
 
-    def env_kwargs(self, robots: Sequence[Robot] | None = None) -> dict[str, Any]:
-        """The keyword arguments of `gym.make` / `gym.make_vec` for ``robots``."""
-        return {"robot" if self.n_robots == 1 else "robots": self._robot_argument(self.arms(robots))}
+    def env_kwargs(self, robots: Sequence[Robot] | None = None, changes: Sequence[Change] = ()) -> dict[str, Any]:
+        """The keyword arguments of `gym.make` / `gym.make_vec` for ``robots``, changed by ``changes``
+        (`robot_changes`; a ``change`` entry only when some robot changes)."""
+        arms = self.arms(robots)
+        kwargs: dict[str, Any] = {"robot" if self.n_robots == 1 else "robots": self._robot_argument(arms)}
+        resolved = self.robot_changes(changes, arms)
+        if any(c is not None for c in resolved):
+            kwargs["change"] = resolved[0] if self.n_robots == 1 else resolved
+        return kwargs
+
+    def robot_changes(
+        self, changes: Sequence[Change], robots: Sequence[Robot] | None = None
+    ) -> tuple[RobotChange | None, ...]:
+        """One `RobotChange` or None (unchanged) per robot, each read and checked against its arm; no
+        changes given is every robot unchanged. A task that does not take changes refuses any."""
+        arms = self.arms(robots)
+        if not changes:
+            return (None,) * len(arms)
+        if not self.takes_changes:
+            raise ValueError(f"the {self.name} does not take robot changes, got {[str(c) for c in changes]}")
+        if len(changes) != self.n_robots:
+            raise ValueError(
+                f"the {self.name} takes {self.n_robots} change(s) ('none' for an unchanged robot), "
+                f"got {[str(c) for c in changes]}"
+            )
+        resolved = [None if isinstance(c, str) and c.lower() == "none" else resolve_change(c) for c in changes]
+        steps = self.max_episode_steps  # a delay must be shorter than an episode
+        return tuple(None if c is None else c.check(arm, steps) for c, arm in zip(resolved, arms, strict=True))
+
+    def changes_in(self, env_kwargs: dict[str, Any]) -> tuple[RobotChange | None, ...]:
+        """The `RobotChange` (or None) of each robot in keyword arguments made by `env_kwargs`."""
+        change = env_kwargs.get("change")
+        if change is None:
+            return (None,) * self.n_robots
+        return tuple(change) if isinstance(change, tuple) else (change,)
 
     def make_oracle(self, robots: Sequence[Robot] | None = None) -> Any:
         """The task's scripted oracle for ``robots``; a task without one is a ValueError."""
@@ -172,6 +212,7 @@ CATCHER = register_task(
         n_presets=CATCHER_PRESETS,
         default_robots=("arm3",),
         oracle="unn.control.oracle:CatcherOracle",
+        takes_changes=True,
     )
 )
 """The paper's catcher (section IV-B): an arm catches a falling ball on its bar."""
@@ -185,6 +226,7 @@ DOUBLE_CATCHER = register_task(
         n_presets=DOUBLE_CATCHER_PRESETS,
         default_robots=("arm3", "arm3"),
         oracle="unn.control.double_oracle:DoubleCatcherOracle",
+        takes_changes=True,
     )
 )
 """The paper's double-catcher (section IV-D): two arms catch a falling beam and carry it to a target."""

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import gymnasium as gym
 
-from unn.bases.files import load_bases, make_bases
-from unn.envs.tasks import Robot, get_task
+from unn.bases.files import FIXED_TYPES, BasesConfig, load_bases, make_bases
+from unn.envs.tasks import Change, Robot, get_task
 from unn.experiments.run_folder import CONFIG, LEGACY_CONFIG, read_run_config
 from unn.experiments.train import BASELINE_FORMATS, TrainConfig, observation_size, signature_for
 from unn.files import read_torch_file
@@ -52,21 +52,29 @@ def load_policy(run_dir: str | Path) -> tuple[ModularPolicy, TrainConfig]:
 
 
 def transfer_policy(
-    notice_path: str | Path, task: str, robots: Sequence[Robot], bases: Sequence[str], seed: int = 0
+    notice_path: str | Path,
+    task: str,
+    robots: Sequence[Robot],
+    bases: Sequence[str],
+    seed: int = 0,
+    changes: Sequence[Change] = (),
+    config: BasesConfig | None = None,
 ) -> ModularPolicy:
-    """A notice plugged zero-shot into other robots through new bases of type A or B (or saved bases files)."""
+    """A notice plugged zero-shot into other robots through new bases of type A, B or S (or saved
+    bases files). S bases babble on each robot as ``changes`` (`TaskSpec.robot_changes`) make it."""
     spec = get_task(task)
     arms = spec.arms(robots)
+    robot_changes = spec.robot_changes(changes, arms)  # bad change files fail before the notice is read
     expected = signature_for(_env(spec.env_id, spec.env_kwargs(arms)), spec.env_id)
     notice = Notice.load(notice_path, expected=expected)
     inputs, outputs = [], []
-    for k, (arm, kind) in enumerate(zip(arms, bases, strict=True)):
+    for k, (arm, kind, change) in enumerate(zip(arms, bases, robot_changes, strict=True)):
         if kind.endswith(".pt"):
             _, i, o = load_bases(kind, arm)
-        elif kind in ("A", "B"):
-            i, o = make_bases(arm, kind, seed=seed + 17 * k)
+        elif kind in FIXED_TYPES:
+            i, o = make_bases(arm, kind, seed=seed + 17 * k, config=config, change=change)
         else:
-            raise ValueError(f"zero-shot transfer uses bases of type A or B (or a bases .pt file), got {kind!r}")
+            raise ValueError(f"zero-shot transfer uses bases of type A, B or S (or a bases .pt file), got {kind!r}")
         inputs.append(i)
         outputs.append(o)
     return ModularPolicy(notice, inputs, outputs)

@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 from unn.algorithm.ppo import PPO, PPOConfig
-from unn.bases.files import BasesConfig, load_bases, make_bases, save_bases
+from unn.bases.files import FIXED_TYPES, BasesConfig, load_bases, make_bases, save_bases
 from unn.config import from_table, to_toml
 from unn.envs.physics import MAX_WORLDS
 from unn.envs.tasks import CATCHER, TaskSpec, get_task
@@ -90,11 +90,15 @@ class EnvConfig:
     one after the other, in the learner's process) or worker (the two halves stepped by a worker process on
     a second core while the learner computes the other half's actions). halves and worker give the same
     numbers; batch other ones (see unn.envs.workers)."""
+    change: tuple[str, ...] = ()
+    """Robot changes: a [change] TOML file per robot (none for an unchanged one; empty: no change), see
+    unn.robots.changes."""
 
     def __post_init__(self) -> None:
         spec = get_task(self.task)
         self.robots = tuple(self.robots) or spec.default_robots
-        spec.arms(self.robots)  # the count, and every robot resolves
+        self.change = tuple(str(c) for c in self.change)
+        spec.env_kwargs(self.robots, self.change)  # the count, every robot resolves, the changes fit them
         self.num_envs = _whole("EnvConfig.num_envs", self.num_envs, 1, MAX_WORLDS)
         if self.stepping not in STEPPINGS:
             raise ValueError(f"EnvConfig.stepping must be one of {list(STEPPINGS)}, got {self.stepping!r}")
@@ -111,7 +115,7 @@ class EnvConfig:
         return self.spec.env_id
 
     def env_kwargs(self) -> dict[str, Any]:
-        return self.spec.env_kwargs(self.robots)
+        return self.spec.env_kwargs(self.robots, self.change)
 
 
 @dataclass
@@ -152,8 +156,8 @@ class TrainConfig:
                 self.bases = replace(self.bases, types=types * 2)
             if len(self.bases.types) != expected:
                 raise ValueError(f"give one base type per robot ({expected}), got {list(types)}")
-        if self.agent == "notice" and not set(self.bases.types) <= {"A", "B"}:
-            raise ValueError(f"a notice is trained through fixed bases (A or B), got {list(self.bases.types)}")
+        if self.agent == "notice" and not set(self.bases.types) <= set(FIXED_TYPES):
+            raise ValueError(f"a notice is trained through fixed bases (A, B or S), got {list(self.bases.types)}")
         if self.agent == "bases":
             if self.notice_path is None:
                 raise ValueError("agent=bases needs notice_path: the frozen notice to train bases under")
@@ -246,13 +250,15 @@ def build_agent(config: TrainConfig, env: gym.vector.VectorEnv, run_dir: Path, n
     if config.agent == "baseline":
         return baseline(arms, n_obs, net.hidden, net.critic_hidden, **net.log_std_kwargs())
     inputs, outputs = [], []
+    changes = config.env.spec.changes_in(config.env_kwargs())
     for k, (arm, kind) in enumerate(zip(arms, config.bases.types, strict=True)):
         path = run_dir / f"bases_{k}.pt"
         if path.exists():  # resuming: the bases were built (and B fitted) before
             _, input_base, output_base = load_bases(path, arm)
         else:
             seed = config.seed + 17 * k
-            input_base, output_base = make_bases(arm, kind, seed, config.bases, **net.log_std_kwargs())
+            kwargs = {**net.log_std_kwargs(), "change": changes[k]}
+            input_base, output_base = make_bases(arm, kind, seed, config.bases, **kwargs)
             save_bases(path, arm, input_base, output_base)
         inputs.append(input_base)
         outputs.append(output_base)

@@ -1,0 +1,266 @@
+"""Type S bases: fitted from the robot's own motion, with no task reward and no analytical model.
+
+The B recipe with data in place of the formulas. The robot babbles: it sends random smooth
+joint-speed commands (`babble`) while an external tracker (a camera; here the bar's true pose
+and twist read from the physics, `CatcherTask.tracked_bar`) measures its bar. From that log:
+
+* the input base (`SelfSupervisedInputBase`) is B's forward model — a network from the observed
+  joint angles to the bar pose, whose time derivative along the observed joint speeds is the bar
+  twist — fitted to the tracked poses instead of to forward kinematics;
+* the output base (`SelfSupervisedOutputBase`) is B's inverse model regressing the command that
+  produced the observed next-step bar twist from that twist and the joint angles. It inverts the *measured*
+  behaviour: weak motors, friction, a payload, drifted links, offset encoders are inside it. An
+  actuation delay is measured first (`measured_latency`: the lag at which commands best explain
+  the joint speeds) and the command paired with a twist is the one sent that many steps before.
+
+What the fit knows of the robot beyond the log: its joint count, joint ranges and top speed
+(from its datasheet, `ArmSpec`), used to scale inputs and keep the babbling inside the ranges.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from unn.bases.interface import FEATURES, INSTRUCTION_SCALE
+from unn.bases.learned import LearnedInputBase, LearnedOutputBase, regress, rmse
+from unn.robots.changes import RobotChange
+from unn.robots.spec import ArmSpec
+
+MAX_LATENCY = 10
+"""Longest actuation delay `measured_latency` looks for (control steps)."""
+HELD_OUT = 0.1
+"""Fraction of the babbling worlds kept out of the fit to measure its error."""
+
+
+@dataclass(frozen=True)
+class BabblingConfig:
+    """Motor babbling: independent Ornstein-Uhlenbeck joint-speed commands in every world."""
+
+    samples: int = 32_768
+    """Transitions to log (env steps summed over the worlds); robot time is samples x 0.02 s."""
+    num_envs: int = 64
+    """Worlds babbling at once."""
+    time_constant: float = 0.3
+    """Correlation time of the commands (s): smooth, but several changes per second."""
+    limit_margin: float = 0.3
+    """A command towards a joint limit closer than this (rad) is reversed, keeping motion inside the ranges."""
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("samples", "num_envs"):
+            if not 1 <= getattr(self, name) <= 10_000_000:
+                raise ValueError(f"BabblingConfig.{name} must be in 1 .. 10,000,000, got {getattr(self, name)}")
+        if not self.time_constant > 0:
+            raise ValueError(f"BabblingConfig.time_constant must be > 0 s, got {self.time_constant}")
+
+
+@dataclass
+class MotionLog:
+    """What babbling recorded, step-major: arrays ``(T + 1, W, ...)`` of states, ``(T, W, ...)`` of commands."""
+
+    robot_obs: np.ndarray
+    """Observed ``[q, qdot]`` (through the encoders, offsets and all)."""
+    bar: np.ndarray
+    """Tracked bar ``x, y, theta, vx, vy, omega``."""
+    command: np.ndarray
+    """Actions sent, in [-1, 1]."""
+    ended: np.ndarray
+    """``ended[t]``: the episode ended at step t (the next state is a new episode's start)."""
+    episode_step: np.ndarray
+    """Steps since the episode started, for every state."""
+    dt: float
+    """Control period (s)."""
+    seconds: float = 0.0
+    """Wall time of the babbling."""
+
+    @property
+    def samples(self) -> int:
+        return int(self.command.shape[0] * self.command.shape[1])
+
+    @property
+    def robot_seconds(self) -> float:
+        """How long the robot babbled, summed over the worlds (s)."""
+        return self.samples * self.dt
+
+
+def babble(arm: ArmSpec, change: RobotChange | None = None, config: BabblingConfig | None = None) -> MotionLog:
+    """Let ``arm`` (with ``change`` applied) babble in the catcher env and log what the tracker sees.
+
+    The ball keeps falling and the episodes keep restarting from random configurations (a robot
+    homing at random poses): transitions across a restart are marked in `MotionLog.ended`.
+    """
+    from unn.envs import CATCHER_ID
+
+    config = config or BabblingConfig()
+    n, worlds = arm.n_joints, config.num_envs
+    steps = -(-config.samples // worlds)
+    env = gym.make_vec(
+        CATCHER_ID,
+        num_envs=worlds,
+        vectorization_mode="vector_entry_point",
+        autoreset_mode="SameStep",
+        robot=arm,
+        change=change,
+    )
+    task = env.unwrapped.task
+    dt = task.physics.dt
+    rng = np.random.default_rng(config.seed)
+    obs, _ = env.reset(seed=config.seed)
+    robot_obs = np.zeros((steps + 1, worlds, 2 * n))
+    bar = np.zeros((steps + 1, worlds, 6))
+    command = np.zeros((steps, worlds, n))
+    ended = np.zeros((steps, worlds), dtype=bool)
+    episode_step = np.zeros((steps + 1, worlds), dtype=np.int64)
+    lower, upper = np.asarray(arm.joint_lower), np.asarray(arm.joint_upper)
+    decay = np.exp(-dt / config.time_constant)
+    noise = np.sqrt(1.0 - decay**2)  # keeps the process's stationary spread at 1
+    u = rng.normal(size=(worlds, n))
+    amplitude = _amplitudes(rng, worlds)
+    start = time.perf_counter()
+    for t in range(steps):
+        robot_obs[t], bar[t] = obs["robot"], task.tracked_bar()
+        q = obs["robot"][:, :n]
+        u = decay * u + noise * rng.normal(size=(worlds, n))
+        # Away from the limits: a command towards a near one is mirrored (the OU state too, so it stays away).
+        towards = ((q < lower + config.limit_margin) & (u < 0)) | ((q > upper - config.limit_margin) & (u > 0))
+        u = np.where(towards, -u, u)
+        command[t] = np.clip(amplitude * u, -1.0, 1.0)
+        obs, _, terminated, truncated, _ = env.step(command[t].astype(np.float32))
+        ended[t] = terminated | truncated
+        episode_step[t + 1] = np.where(ended[t], 0, episode_step[t] + 1)
+        amplitude = np.where(ended[t][:, None], _amplitudes(rng, worlds), amplitude)
+    robot_obs[steps], bar[steps] = obs["robot"], task.tracked_bar()
+    env.close()
+    return MotionLog(robot_obs, bar, command, ended, episode_step, dt, time.perf_counter() - start)
+
+
+def _amplitudes(rng: np.random.Generator, worlds: int) -> np.ndarray:
+    """Per-episode command sizes, log-uniform from 5 % to 100 % of the top speed: a notice's
+    instructions are mostly small, so small motions must be in the log too."""
+    return 10.0 ** rng.uniform(np.log10(0.05), 0.0, (worlds, 1))
+
+
+def measured_latency(log: MotionLog, max_latency: int = MAX_LATENCY) -> int:
+    """The actuation delay seen in the log: the lag (control steps) at which the commands best
+    explain the next joint speeds (largest mean correlation over the joints that move)."""
+    n = log.command.shape[-1]
+    scores = []
+    for lag in range(max_latency + 1):
+        valid = _lagged_transitions(log, lag)[lag:]  # transitions t >= lag, paired with the command of t - lag
+        sent = log.command[: len(log.command) - lag][valid]
+        speed = log.robot_obs[1 + lag :, :, n:][valid]
+        if len(sent) < 10:
+            break
+        corr = [np.corrcoef(sent[:, j], speed[:, j])[0, 1] for j in range(n) if speed[:, j].std() > 1e-6]
+        scores.append(np.nanmean(corr) if corr else 0.0)
+    return int(np.argmax(scores))
+
+
+def _lagged_transitions(log: MotionLog, lag: int) -> np.ndarray:
+    """``(T, W)``: transition t -> t + 1 stays in one episode, and the command of step t - lag was
+    sent in that episode too."""
+    return ~log.ended & (log.episode_step[:-1] >= lag)
+
+
+def _worlds_split(log: MotionLog) -> tuple[np.ndarray, np.ndarray]:
+    worlds = log.command.shape[1]
+    held = max(1, int(round(HELD_OUT * worlds))) if worlds > 1 else 0
+    train = np.zeros(worlds, dtype=bool)
+    train[: worlds - held] = True
+    return train, ~train if held else train
+
+
+class SelfSupervisedInputBase(LearnedInputBase):
+    """Type S input base: B's learned forward model, fitted to tracked bar poses instead of to
+    forward kinematics. Its bar twist is the network's own derivative along the observed speeds."""
+
+    kind = "S"
+
+    def fit_log(self, log: MotionLog, steps: int = 3000, seed: int = 0) -> dict[str, float]:
+        """Fit to ``log``; returns (and keeps) the RMSE of every feature on held-out worlds, twist included."""
+        n = self.arm.n_joints
+        train, held = _worlds_split(log)
+        # Position scale from the data (where the tracker saw the bar), not from the arm's model.
+        reach = float(np.abs(log.bar[..., :2]).max())
+        self.out_scale.copy_(torch.as_tensor([reach, reach, 1.0, 1.0]))
+        x, y = _pose_pairs(log, train)
+        regress(self.pose, lambda z: (z[:, :n],), x, y, steps, seed, self)
+        x_held = log.robot_obs[:, held].reshape(-1, 2 * n)
+        self.fit_error = rmse(self.forward, lambda z: (z,), x_held, _features(log.bar[:, held]), FEATURES)
+        return self.fit_error
+
+
+def _features(bar: np.ndarray) -> np.ndarray:
+    """Tracked ``(x, y, theta, vx, vy, omega)`` -> the feature layout ``(x, y, cos, sin, vx, vy, omega)``."""
+    bar = bar.reshape(-1, 6)
+    return np.concatenate([bar[:, :2], np.cos(bar[:, 2:3]), np.sin(bar[:, 2:3]), bar[:, 3:]], axis=-1)
+
+
+def _pose_pairs(log: MotionLog, worlds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    n = log.command.shape[-1]
+    return log.robot_obs[:, worlds].reshape(-1, 2 * n), _features(log.bar[:, worlds])[:, :4]
+
+
+class SelfSupervisedOutputBase(LearnedOutputBase):
+    """Type S output base: B's learned inverse model, (instruction, q) -> joint command, fitted on
+    babbling: input the tracked bar twist of the next step (in instruction units) and the observed
+    joint angles, target the command sent ``latency`` steps before that step. Used as B's is.
+
+    The joint speeds are not an input: babbling commands are smooth, so the current speed predicts
+    the next command well, and a network that saw it learned to follow the arm's own motion instead
+    of the instruction (7 of 100 presets through the arm3 notice, against 95 for the A output base).
+    """
+
+    kind = "S"
+
+    def __init__(self, arm: ArmSpec, hidden: tuple[int, ...] = (64, 64)) -> None:
+        super().__init__(arm, hidden)
+        self.register_buffer("latency", torch.zeros((), dtype=torch.int64))
+        """The actuation delay measured in the log (control steps)."""
+
+    def fit_log(self, log: MotionLog, steps: int = 3000, seed: int = 0) -> dict[str, float]:
+        """Fit to ``log``; returns (and keeps) the held-out RMSE per joint command and the latency found."""
+        latency = measured_latency(log)
+        self.latency.fill_(latency)
+        train, held = _worlds_split(log)
+        x, y = _command_pairs(log, latency, train)
+        n = self.arm.n_joints
+        split = lambda z: (z[:, :3], z[:, 3 : 3 + n])  # noqa: E731  (instruction, joint angles)
+        regress(self.raw, split, x, y, steps, seed, self)
+        names = tuple(f"qdot_{j}" for j in range(n))
+        self.fit_error = {**rmse(self.raw, split, *_command_pairs(log, latency, held), names)}
+        self.fit_error["latency_steps"] = float(latency)
+        return self.fit_error
+
+
+def _command_pairs(log: MotionLog, latency: int, worlds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Inputs ``[twist of step t + 1 / INSTRUCTION_SCALE, robot_obs of step t]`` and targets (the
+    command sent at step t - latency), over the transitions that stay in one episode."""
+    valid = _lagged_transitions(log, latency)[:, worlds]
+    twist = log.bar[1:, worlds, 3:] / np.asarray(INSTRUCTION_SCALE)
+    state = log.robot_obs[:-1, worlds]
+    sent = np.zeros_like(log.command[:, worlds])
+    sent[latency:] = log.command[: len(log.command) - latency, worlds]
+    x = np.concatenate([twist, state], axis=-1)[valid]
+    return x, sent[valid]
+
+
+def fit_self_supervised_bases(
+    arm: ArmSpec,
+    change: RobotChange | None = None,
+    babbling: BabblingConfig | None = None,
+    fit_steps: int = 3000,
+    seed: int = 0,
+) -> tuple[SelfSupervisedInputBase, SelfSupervisedOutputBase, MotionLog]:
+    """Babble on ``arm`` (changed by ``change``), then fit both S bases to the log."""
+    babbling = babbling or BabblingConfig(seed=seed)
+    log = babble(arm, change, babbling)
+    forward, inverse = SelfSupervisedInputBase(arm), SelfSupervisedOutputBase(arm)
+    forward.fit_log(log, fit_steps, seed)
+    inverse.fit_log(log, fit_steps, seed + 1)
+    return forward, inverse, log
