@@ -19,6 +19,7 @@ from unn.bases.learned import (
     forward_model_jacobian,
     sample_robot_obs,
 )
+from unn.bases.self_supervised import BabblingConfig, SelfSupervisedInputBase, SelfSupervisedOutputBase, babble
 from unn.files import atomic_torch_save, read_torch_file
 from unn.robots import PRESET_NAMES, ArmSpec, preset_arm
 from unn.robots.kinematics import bar_jacobian, bar_pose, bar_twist
@@ -38,6 +39,12 @@ def cheap_bases(arm: ArmSpec, kind: str) -> tuple:
         forward, inverse = LearnedInputBase(arm), LearnedOutputBase(arm)
         forward.fit(samples=1000, steps=5, seed=1)
         inverse.fit(samples=1000, steps=5, seed=2)
+        return forward, inverse
+    if kind == "S":
+        log = babble(arm, None, BabblingConfig(samples=256, num_envs=16))
+        forward, inverse = SelfSupervisedInputBase(arm), SelfSupervisedOutputBase(arm)
+        forward.fit_log(log, steps=5, seed=1)
+        inverse.fit_log(log, steps=5, seed=2)
         return forward, inverse
     forward, inverse = AnalyticalInputBase(arm), RLOutputBase(arm, kind)
     if kind == "C":
