@@ -42,7 +42,7 @@ def cheap_bases(arm: ArmSpec, kind: str) -> tuple:
         return forward, inverse
     if kind == "S":
         log = babble(arm, None, BabblingConfig(samples=256, num_envs=16))
-        forward, inverse = SelfSupervisedInputBase(arm), SelfSupervisedOutputBase(arm)
+        forward, inverse = SelfSupervisedInputBase(arm, seed=1), SelfSupervisedOutputBase(arm, seed=2)
         forward.fit_log(log, steps=5, seed=1)
         inverse.fit_log(log, steps=5, seed=2)
         return forward, inverse
@@ -150,8 +150,10 @@ def test_wrong_robot_observation_width_is_refused(kind):
 
 
 # ---------------------------------------------------------------------- type B
-# Measured on arm3 with 20000 samples and 1500 steps (seeds 0-2), held-out RMSE: bar_x, bar_y 0.06-0.08 m;
-# cos/sin 0.11-0.15; twist 0.24-0.35 (m/s, rad/s). Unfitted: bar_x 0.89 m, bar_y 0.82 m, twist 1.3-3.4.
+# Measured on arm3 with 20000 samples (initial weights from torch seeds 0-2, fit seed 0), held-out RMSE
+# after 1500 steps: bar_x, bar_y 0.03-0.05 m; cos/sin 0.05-0.10; twist 0.21-0.29 m/s, omega 0.44-0.48 rad/s
+# (at the bound: the test failed or passed with the weights earlier tests left); after 3000 steps (seed 0):
+# 0.017, 0.018 m; 0.019, 0.039; 0.12, 0.14 m/s, 0.25 rad/s. Unfitted: bar_x 0.89 m, bar_y 0.82 m, twist 1.3-3.4.
 INPUT_BOUNDS = {"bar_x": 0.1, "bar_y": 0.1, "bar_cos": 0.2, "bar_sin": 0.2, "bar_vx": 0.45, "bar_vy": 0.45}
 INPUT_BOUNDS["bar_omega"] = 0.45
 
@@ -160,9 +162,13 @@ def test_learned_input_base_fits_the_forward_kinematics():
     arm = preset_arm("arm3")
     held_out = sample_robot_obs(arm, np.random.default_rng(99), 5000)
     truth = AnalyticalInputBase(arm).features(held_out)
-    base = LearnedInputBase(arm)
+    # The initial weights come from the global generator: seeded here (and restored after), so the
+    # result does not depend on which tests ran before.
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(0)
+        base = LearnedInputBase(arm)
     unfitted = rmse(base.features(held_out), truth)
-    fit_error = base.fit(samples=20_000, steps=1500, seed=0)
+    fit_error = base.fit(samples=20_000, steps=3000, seed=0)
     assert list(fit_error) == list(FEATURES)
     assert base.fit_error == fit_error
     fitted = rmse(base.features(held_out), truth)
@@ -182,7 +188,7 @@ def test_learned_output_base_fits_the_inverse_kinematics():
     truth = AnalyticalOutputBase(arm).joint_actions(instruction, held_out)  # smoothed, as B's output is
     base = LearnedOutputBase(arm)
     unfitted = rmse(base.joint_actions(instruction, held_out), truth)
-    fit_error = base.fit(samples=20_000, steps=1500, seed=0)
+    fit_error = base.fit(samples=20_000, steps=3000, seed=0)
     assert list(fit_error) == ["qdot_0", "qdot_1", "qdot_2"]
     fitted = rmse(base.joint_actions(instruction, held_out), truth)
     # Measured (seeds 0, 1): 0.25, 0.39-0.40, 0.24-0.25 per joint (action units; the targets' std is
@@ -246,7 +252,7 @@ def test_bases_file_round_trip(tmp_path, kind, arm_name):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bases.pt"]  # atomic: no temp file left
     saved_arm, forward2, inverse2 = load_bases(path, arm)
     assert saved_arm == arm
-    assert forward2.kind == ("A" if kind in "ACD" else "B")
+    assert forward2.kind == ("A" if kind in "ACD" else kind)
     assert inverse2.kind == kind
     rng = np.random.default_rng(5)
     obs = sample_robot_obs(arm, rng, 64)

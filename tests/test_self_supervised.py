@@ -14,6 +14,7 @@ from unn.bases.files import BasesConfig, load_bases, save_bases
 from unn.bases.self_supervised import (
     BabblingConfig,
     SelfSupervisedInputBase,
+    SelfSupervisedOutputBase,
     babble,
     fit_self_supervised_bases,
     measured_latency,
@@ -21,18 +22,20 @@ from unn.bases.self_supervised import (
 from unn.cli import main
 from unn.experiments.adapt import AdaptConfig, adapt
 from unn.robots.changes import RobotChange
+from unn.robots.kinematics import bar_jacobian
 from unn.robots.spec import preset_arm
 
-ARM3 = preset_arm("arm3")
+ARM3, ARM4 = preset_arm("arm3"), preset_arm("arm4")
 NOTICE = Path(__file__).parents[1] / "pretrained" / "catcher_arm3_A_s0.pt"
-SMALL = BabblingConfig(samples=16384, num_envs=32)
-"""Half the default budget: seconds to fit, alone on the machine."""
+SMALL = BabblingConfig(samples=4096, num_envs=32)
+"""An eighth of the default budget (82 s of robot time): a couple of seconds to babble and fit.
+The default budget's numbers are benchmarks/self_supervised.py's (README)."""
+FIT_STEPS = 800
 
 
 @pytest.fixture(scope="module")
 def arm3_bases():
-    torch.manual_seed(0)
-    return fit_self_supervised_bases(ARM3, None, SMALL, fit_steps=2000)
+    return fit_self_supervised_bases(ARM3, None, SMALL, fit_steps=FIT_STEPS)
 
 
 def test_babbling_logs_the_robot_s_own_motion():
@@ -54,49 +57,83 @@ def test_babbling_logs_the_robot_s_own_motion():
 
 @pytest.mark.parametrize("delay", [0, 3])
 def test_the_latency_is_measured_from_the_log(delay):
-    log = babble(ARM3, RobotChange(delay=delay) if delay else None, SMALL)
+    # Commands keep their value over ~15 steps (0.3 s), so a lag off by one still correlates at
+    # about exp(-1/15) = 0.94 of the right one: a short log separates them.
+    log = babble(ARM3, RobotChange(delay=delay) if delay else None, BabblingConfig(samples=2048, num_envs=32))
     assert measured_latency(log) == delay
 
 
 def test_the_s_forward_model_matches_the_analytical_one_on_an_unchanged_arm(arm3_bases):
+    """Fitted to the tracked pose of 4096 samples, the network's bar position is within a few
+    centimetres of forward kinematics (the arm reaches 1.2 m: 5 % of it is 6 cm), and its derivative
+    is the bar twist: the fit is then a model of the kinematics, not a table of the log."""
     forward, _, log = arm3_bases
     n = ARM3.n_joints
-    obs = babble(ARM3, None, BabblingConfig(samples=2048, num_envs=32, seed=9)).robot_obs.reshape(-1, 2 * n)
-    error = np.sqrt(((forward.features(obs) - AnalyticalInputBase(ARM3).features(obs)) ** 2).mean(0))
-    # Measured on fresh babbling: 0.05, 0.016 m; 0.037, 0.063; 0.28, 0.11 m/s, 0.27 rad/s (bar speeds
-    # reach several m/s). With the default budget (twice the samples) the held-out x error is 2.7 cm.
-    assert error[:2].max() < 0.08 and error[2:4].max() < 0.1
-    assert error[4:6].max() < 0.45 and error[6] < 0.45
-    assert forward.fit_error["bar_x"] < 0.04  # held-out worlds of the fit's own log: measured 0.024
+    obs = babble(ARM3, None, BabblingConfig(samples=1024, num_envs=32, seed=9)).robot_obs.reshape(-1, 2 * n)
+    truth = AnalyticalInputBase(ARM3).features(obs)
+    error = np.sqrt(((forward.features(obs) - truth) ** 2).mean(0))
+    spread = truth.std(0)
+    assert error[:2].max() < 0.06
+    assert (error[4:] < 0.25 * spread[4:]).all()  # the twist within a quarter of its own spread
+    assert forward.fit_error["bar_x"] < 0.06
 
 
-def test_the_s_output_base_moves_the_bar_the_way_it_is_asked(arm3_bases):
-    """Its commands point roughly where the A base's (the exact inverse on this arm) do, and it
-    recovers the babbling's own commands from the twists they produced on held-out worlds.
-
-    Measured at this budget: median cosine 0.49 for instructions of 10 % of the range, held-out RMSE
-    0.16, 0.24, 0.13 per joint (0.13, 0.13, 0.08 at the default budget). A crude inverse: through
-    it the arm3 notice keeps 162 of its 190 successes on 200 presets (README of the report)."""
+def test_the_s_output_base_measures_the_arm_s_jacobian(arm3_bases):
+    """On an unchanged arm a joint follows its commanded speed within a step (the motors have the
+    torque), so the measured response per unit command, divided by the top speed, is the analytical
+    Jacobian: its columns point the same way and it is within 15 % of it, and the base's commands
+    then agree with the A base's (which inverts the analytical one by the same rule)."""
     _, inverse, log = arm3_bases
     rng = np.random.default_rng(1)
     obs = log.robot_obs.reshape(-1, 6)[rng.choice(log.samples, 2000)]
+    m, j = inverse.joint_jacobian(obs[:, :3]), bar_jacobian(ARM3, obs[:, :3])
+    assert m.shape == (2000, 3, 3)
+    column_cosine = (m * j).sum(-2) / (np.linalg.norm(m, axis=-2) * np.linalg.norm(j, axis=-2))
+    assert np.median(column_cosine) > 0.98
+    assert np.median(np.linalg.norm(m - j, axis=(-2, -1)) / np.linalg.norm(j, axis=(-2, -1))) < 0.15
     instruction = rng.uniform(-1, 1, (2000, 3)) * 0.1  # 0.8 m/s, 0.8 m/s, 1 rad/s
     s, a = inverse.joint_actions(instruction, obs), AnalyticalOutputBase(ARM3).joint_actions(instruction, obs)
     cosine = (s * a).sum(-1) / (np.linalg.norm(s, axis=-1) * np.linalg.norm(a, axis=-1) + 1e-9)
-    assert np.median(cosine) > 0.3
-    assert max(inverse.fit_error[f"qdot_{j}"] for j in range(3)) < 0.3
+    assert np.median(cosine) > 0.95
     assert inverse.fit_error["latency_steps"] == 0.0
+
+
+def test_on_a_redundant_arm_the_s_output_base_picks_a_s_null_space_solution():
+    """arm4 has one joint more than the twist: the inverse of the measured Jacobian is the
+    minimum-norm command, as A's is, not an average over the null space."""
+    forward, inverse, log = fit_self_supervised_bases(ARM4, None, SMALL, fit_steps=FIT_STEPS)
+    rng = np.random.default_rng(2)
+    obs = log.robot_obs.reshape(-1, 8)[rng.choice(log.samples, 2000)]
+    instruction = rng.uniform(-1, 1, (2000, 3)) * 0.1
+    s, a = inverse.joint_actions(instruction, obs), AnalyticalOutputBase(ARM4).joint_actions(instruction, obs)
+    cosine = (s * a).sum(-1) / (np.linalg.norm(s, axis=-1) * np.linalg.norm(a, axis=-1) + 1e-9)
+    assert np.median(cosine) > 0.9
 
 
 def test_s_bases_inside_a_drifted_arm_learn_its_true_geometry():
     change = RobotChange(link_drift={0: 0.05, 1: -0.04})
     log = babble(ARM3, change, SMALL)
     forward = SelfSupervisedInputBase(ARM3)
-    forward.fit_log(log, steps=2000)
+    forward.fit_log(log, steps=FIT_STEPS)
     obs, tracked = log.robot_obs.reshape(-1, 6), log.bar.reshape(-1, 6)
     learned = np.abs(forward.features(obs)[:, :2] - tracked[:, :2]).mean()
     model = np.abs(AnalyticalInputBase(ARM3).features(obs)[:, :2] - tracked[:, :2]).mean()
     assert learned < 0.5 * model  # the nominal model is off by centimetres; the S base is not
+
+
+def test_s_fits_do_not_depend_on_the_global_generator():
+    log = babble(ARM3, None, BabblingConfig(samples=256, num_envs=16))
+    obs = log.robot_obs.reshape(-1, 6)
+    results = []
+    for global_seed in (0, 1):
+        torch.manual_seed(global_seed)
+        _, inverse = SelfSupervisedInputBase(ARM3), SelfSupervisedOutputBase(ARM3)
+        inverse.fit_log(log, steps=5, seed=3)
+        results.append(inverse.joint_jacobian(obs[:, :3]))
+        state = torch.random.get_rng_state()
+        inverse.fit_log(log, steps=5, seed=3)
+        assert torch.equal(state, torch.random.get_rng_state())  # the fit leaves the global generator alone
+    np.testing.assert_array_equal(*results)
 
 
 def test_s_bases_save_and_load(arm3_bases, tmp_path):

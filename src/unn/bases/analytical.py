@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Callable
+
 import numpy as np
 
 from unn.bases.interface import INSTRUCTION_SCALE, split_robot_obs
-from unn.robots.kinematics import bar_state, saturated_inverse_kinematics
+from unn.robots.kinematics import bar_jacobian, bar_state, saturated_inverse_kinematics
 from unn.robots.spec import ArmSpec
 
 
@@ -46,13 +49,20 @@ class AnalyticalOutputBase:
     filter; `default_smoothing` by default: none for three joints, more for longer chains). No damping:
     measured with the oracle's own commands routed through the base (benchmarks/base_ceiling.py),
     a damping of 0.3 m kept 19 % of its successes.
+
+    ``jacobian`` (joint angles ``(..., n)`` -> bar twist per rad/s of each joint, ``(..., 3, n)``)
+    replaces the arm's analytical Jacobian: the S output base inverts a Jacobian measured on the robot.
     """
 
     kind = "A"
     trainable = False
 
     def __init__(
-        self, arm: ArmSpec, scale: tuple[float, float, float] = INSTRUCTION_SCALE, smoothing: float | None = None
+        self,
+        arm: ArmSpec,
+        scale: tuple[float, float, float] = INSTRUCTION_SCALE,
+        smoothing: float | None = None,
+        jacobian: Callable[[np.ndarray], np.ndarray] | None = None,
     ) -> None:
         smoothing = default_smoothing(arm) if smoothing is None else smoothing
         if not 0.0 <= smoothing < 1.0:
@@ -61,11 +71,13 @@ class AnalyticalOutputBase:
         self.scale = np.asarray(scale, dtype=np.float64)
         """The twist an instruction of 1 asks for (m/s, m/s, rad/s); the notice interface's by default."""
         self.smoothing = smoothing
+        self.jacobian = jacobian or functools.partial(bar_jacobian, arm)
 
     def joint_actions(self, instruction: np.ndarray, robot_obs: np.ndarray) -> np.ndarray:
         q, qdot_now = split_robot_obs(robot_obs, self.arm.n_joints)
         twist = saturate(np.asarray(instruction, dtype=np.float64)) * self.scale
-        action = saturated_inverse_kinematics(self.arm, q, twist) / self.arm.max_joint_speed
+        jac = self.jacobian(q)
+        action = saturated_inverse_kinematics(self.arm, q, twist, jac=jac) / self.arm.max_joint_speed
         return smooth(self.arm, action, qdot_now, self.smoothing)
 
 

@@ -7,11 +7,12 @@ and twist read from the physics, `CatcherTask.tracked_bar`) measures its bar. Fr
 * the input base (`SelfSupervisedInputBase`) is B's forward model — a network from the observed
   joint angles to the bar pose, whose time derivative along the observed joint speeds is the bar
   twist — fitted to the tracked poses instead of to forward kinematics;
-* the output base (`SelfSupervisedOutputBase`) is B's inverse model regressing the command that
-  produced the observed next-step bar twist from that twist and the joint angles. It inverts the *measured*
-  behaviour: weak motors, friction, a payload, drifted links, offset encoders are inside it. An
-  actuation delay is measured first (`measured_latency`: the lag at which commands best explain
-  the joint speeds) and the command paired with a twist is the one sent that many steps before.
+* the output base (`SelfSupervisedOutputBase`) learns the robot's measured forward response, a
+  Jacobian ``M(q)`` with ``twist(t + 1) ~ M(q) command``, and inverts it with A's inverse
+  kinematics. It inverts the *measured* behaviour: weak motors, friction, a payload, drifted links,
+  offset encoders are inside it. An actuation delay is measured first (`measured_latency`: the lag
+  at which commands best explain the joint speeds) and the command paired with a twist is the one
+  sent that many steps before.
 
 What the fit knows of the robot beyond the log: its joint count, joint ranges and top speed
 (from its datasheet, `ArmSpec`), used to scale inputs and keep the babbling inside the ranges.
@@ -26,8 +27,10 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from unn.bases.interface import FEATURES, INSTRUCTION_SCALE
-from unn.bases.learned import LearnedInputBase, LearnedOutputBase, regress, rmse
+from unn.bases.analytical import AnalyticalOutputBase
+from unn.bases.interface import FEATURES, INSTRUCTION
+from unn.bases.learned import LearnedInputBase, _ArmNet, regress, rmse
+from unn.policy.networks import mlp
 from unn.robots.changes import RobotChange
 from unn.robots.spec import ArmSpec
 
@@ -177,9 +180,18 @@ def _worlds_split(log: MotionLog) -> tuple[np.ndarray, np.ndarray]:
 
 class SelfSupervisedInputBase(LearnedInputBase):
     """Type S input base: B's learned forward model, fitted to tracked bar poses instead of to
-    forward kinematics. Its bar twist is the network's own derivative along the observed speeds."""
+    forward kinematics. Its bar twist is the network's own derivative along the observed speeds.
+
+    Its initial weights come from ``seed`` and its fit from the fit's seed alone (the global torch
+    generator is neither read nor changed), so a fit does not depend on what ran before it.
+    """
 
     kind = "S"
+
+    def __init__(self, arm: ArmSpec, hidden: tuple[int, ...] = (30, 30), seed: int = 0) -> None:
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            super().__init__(arm, hidden)
 
     def fit_log(self, log: MotionLog, steps: int = 3000, seed: int = 0) -> dict[str, float]:
         """Fit to ``log``; returns (and keeps) the RMSE of every feature on held-out worlds, twist included."""
@@ -189,7 +201,8 @@ class SelfSupervisedInputBase(LearnedInputBase):
         reach = float(np.abs(log.bar[..., :2]).max())
         self.out_scale.copy_(torch.as_tensor([reach, reach, 1.0, 1.0]))
         x, y = _pose_pairs(log, train)
-        regress(self.pose, lambda z: (z[:, :n],), x, y, steps, seed, self)
+        with torch.random.fork_rng(devices=[]):
+            regress(self.pose, lambda z: (z[:, :n],), x, y, steps, seed, self)
         x_held = log.robot_obs[:, held].reshape(-1, 2 * n)
         self.fit_error = rmse(self.forward, lambda z: (z,), x_held, _features(log.bar[:, held]), FEATURES)
         return self.fit_error
@@ -206,48 +219,77 @@ def _pose_pairs(log: MotionLog, worlds: np.ndarray) -> tuple[np.ndarray, np.ndar
     return log.robot_obs[:, worlds].reshape(-1, 2 * n), _features(log.bar[:, worlds])[:, :4]
 
 
-class SelfSupervisedOutputBase(LearnedOutputBase):
-    """Type S output base: B's learned inverse model, (instruction, q) -> joint command, fitted on
-    babbling: input the tracked bar twist of the next step (in instruction units) and the observed
-    joint angles, target the command sent ``latency`` steps before that step. Used as B's is.
+class SelfSupervisedOutputBase(_ArmNet):
+    """Type S output base: the robot's *measured* Jacobian, inverted as A inverts the analytical one.
 
-    The joint speeds are not an input: babbling commands are smooth, so the current speed predicts
-    the next command well, and a network that saw it learned to follow the arm's own motion instead
-    of the instruction (7 of 100 presets through the arm3 notice, against 95 for the A output base).
+    A network ``M(q)`` (joint angles -> 3 x n) gives the tracked bar twist per unit joint command,
+    ``twist(t + 1) ~ M(q(t)) command(t - latency)``, fitted by least squares on the babbling log: a
+    forward model of the robot's response, so reduced motor gains, friction, a payload and drifted
+    links are inside it. The A output base's inverse kinematics (`AnalyticalOutputBase` with
+    ``jacobian=``) then inverts ``M(q) / top speed``: on a redundant arm it picks the minimum-norm
+    command among those that give the twist, where regressing command on twist averaged over
+    the null space (the first S design: median cosine 0.49 with A's commands, 1 success of 200 on arm5).
     """
 
     kind = "S"
+    trainable = False
 
-    def __init__(self, arm: ArmSpec, hidden: tuple[int, ...] = (64, 64)) -> None:
-        super().__init__(arm, hidden)
+    def __init__(self, arm: ArmSpec, hidden: tuple[int, ...] = (64, 64), seed: int = 0) -> None:
+        super().__init__(arm)
+        n = arm.n_joints
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            self.net = mlp(n, hidden, 3 * n)
+        self.register_buffer("twist_scale", torch.ones(3))
+        """The spread of the tracked twist (m/s, m/s, rad/s): the network's output units."""
         self.register_buffer("latency", torch.zeros((), dtype=torch.int64))
         """The actuation delay measured in the log (control steps)."""
+        self.inverse = AnalyticalOutputBase(arm, jacobian=self.joint_jacobian)
+
+    def measured_jacobian(self, q: torch.Tensor) -> torch.Tensor:
+        """``M(q)``: bar twist per unit joint command, ``(..., 3, n)``."""
+        n = self.arm.n_joints
+        out = self.net((q - self.obs_centre[:n]) / self.obs_half[:n]).unflatten(-1, (3, n))
+        return out * self.twist_scale[:, None]
+
+    def predicted_twist(self, q: torch.Tensor, command: torch.Tensor) -> torch.Tensor:
+        """``M(q) command``: the twist the log says ``command`` gives at ``q``."""
+        return torch.einsum("...ij,...j->...i", self.measured_jacobian(q), command)
+
+    @torch.no_grad()
+    def joint_jacobian(self, q: np.ndarray) -> np.ndarray:
+        """``M(q) / top speed``: bar twist per rad/s of commanded joint speed, the IK's Jacobian."""
+        jac = self.measured_jacobian(torch.as_tensor(q, dtype=torch.float32)).numpy().astype(np.float64)
+        return jac / self.arm.max_joint_speed
+
+    def joint_actions(self, instruction: np.ndarray, robot_obs: np.ndarray) -> np.ndarray:
+        return self.inverse.joint_actions(instruction, robot_obs)
 
     def fit_log(self, log: MotionLog, steps: int = 3000, seed: int = 0) -> dict[str, float]:
-        """Fit to ``log``; returns (and keeps) the held-out RMSE per joint command and the latency found."""
+        """Fit to ``log``; returns (and keeps) the held-out twist RMSE of ``M(q) command`` and the latency found."""
         latency = measured_latency(log)
         self.latency.fill_(latency)
         train, held = _worlds_split(log)
-        x, y = _command_pairs(log, latency, train)
+        x, y = _response_pairs(log, latency, train)
+        self.twist_scale.copy_(torch.as_tensor(y.std(0) + 1e-6, dtype=torch.float32))
         n = self.arm.n_joints
-        split = lambda z: (z[:, :3], z[:, 3 : 3 + n])  # noqa: E731  (instruction, joint angles)
-        regress(self.raw, split, x, y, steps, seed, self)
-        names = tuple(f"qdot_{j}" for j in range(n))
-        self.fit_error = {**rmse(self.raw, split, *_command_pairs(log, latency, held), names)}
+        split = lambda z: (z[:, :n], z[:, n:])  # noqa: E731  (joint angles, command)
+        with torch.random.fork_rng(devices=[]):
+            regress(self.predicted_twist, split, x, y, steps, seed, self)
+        self.fit_error = rmse(self.predicted_twist, split, *_response_pairs(log, latency, held), INSTRUCTION)
         self.fit_error["latency_steps"] = float(latency)
         return self.fit_error
 
 
-def _command_pairs(log: MotionLog, latency: int, worlds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Inputs ``[twist of step t + 1 / INSTRUCTION_SCALE, robot_obs of step t]`` and targets (the
-    command sent at step t - latency), over the transitions that stay in one episode."""
+def _response_pairs(log: MotionLog, latency: int, worlds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Inputs ``[q of step t, command sent at step t - latency]`` and targets (the tracked twist of
+    step t + 1), over the transitions that stay in one episode."""
+    n = log.command.shape[-1]
     valid = _lagged_transitions(log, latency)[:, worlds]
-    twist = log.bar[1:, worlds, 3:] / np.asarray(INSTRUCTION_SCALE)
-    state = log.robot_obs[:-1, worlds]
     sent = np.zeros_like(log.command[:, worlds])
     sent[latency:] = log.command[: len(log.command) - latency, worlds]
-    x = np.concatenate([twist, state], axis=-1)[valid]
-    return x, sent[valid]
+    x = np.concatenate([log.robot_obs[:-1, worlds, :n], sent], axis=-1)[valid]
+    return x, log.bar[1:, worlds, 3:][valid]
 
 
 def fit_self_supervised_bases(
@@ -260,7 +302,7 @@ def fit_self_supervised_bases(
     """Babble on ``arm`` (changed by ``change``), then fit both S bases to the log."""
     babbling = babbling or BabblingConfig(seed=seed)
     log = babble(arm, change, babbling)
-    forward, inverse = SelfSupervisedInputBase(arm), SelfSupervisedOutputBase(arm)
+    forward, inverse = SelfSupervisedInputBase(arm, seed=seed), SelfSupervisedOutputBase(arm, seed=seed + 1)
     forward.fit_log(log, fit_steps, seed)
     inverse.fit_log(log, fit_steps, seed + 1)
     return forward, inverse, log

@@ -140,6 +140,7 @@ def saturated_inverse_kinematics(
     twist: np.ndarray,
     limit_margin: float = 0.1,
     max_component: float | None = None,
+    jac: np.ndarray | None = None,
 ) -> np.ndarray:
     """Joint velocities producing the bar ``twist`` within joint speeds and limits: ``(..., n)``.
 
@@ -154,13 +155,14 @@ def saturated_inverse_kinematics(
     Near singularities the pseudo-inverse is clamped per singular direction
     (`clamped_pseudo_inverse`) at ``max_component`` rad/s, by default ``sqrt(n)`` times the top
     speed (the most joint motion a feasible command has): only what no feasible command could do
-    is cut.
+    is cut. ``jac`` (``(..., 3, n)``, bar twist per rad/s of each joint) replaces the arm's
+    analytical Jacobian, e.g. by one measured on the robot (the S output base's).
     """
     q = np.asarray(q, dtype=np.float64)
     twist = np.asarray(twist, dtype=np.float64)
     n, top = arm.n_joints, arm.max_joint_speed
     cap = top * np.sqrt(n) if max_component is None else max_component
-    jac = bar_jacobian(arm, q)
+    jac = bar_jacobian(arm, q) if jac is None else np.asarray(jac, dtype=np.float64)
     lower, upper = joint_limits(arm)
     active = np.ones(q.shape, dtype=bool)
     held = np.zeros_like(q)  # the speeds of the joints taken out of the solve
