@@ -45,7 +45,9 @@ def main() -> None:
         arm = preset_arm(name)
         n = arm.n_joints
         start = time.perf_counter()
-        forward, inverse, log = fit_self_supervised_bases(arm, change, BabblingConfig(samples=args.samples), args.fit_steps)
+        forward, inverse, log = fit_self_supervised_bases(
+            arm, change, BabblingConfig(samples=args.samples), args.fit_steps
+        )
         seconds = time.perf_counter() - start
         held = babble(arm, change, BabblingConfig(samples=4096, num_envs=32, seed=9))
         obs = held.robot_obs.reshape(-1, 2 * n)
