@@ -254,7 +254,7 @@ def test_bad_arguments_give_a_usage_message(argv, message, capsys):
         (["train", "--num-envs", "100000", "--steps", "1e7"], "EnvConfig.num_envs must be in 1 .. 6400, got 100000"),
         (["train", "--robot", "arm9"], "unknown robot preset 'arm9'"),
         (["train", "--agent", "bases"], "agent=bases needs notice_path"),
-        (["train", "--agent", "notice", "--bases", "C"], "a notice is trained through fixed bases (A or B)"),
+        (["train", "--agent", "notice", "--bases", "C"], "a notice is trained through fixed bases (A, B or S)"),
         (["train", "--task", "double-catcher", "--robot", "arm3"], "takes 2 robot(s)"),
         (["transfer", "missing.pt", "--robot", "arm5"], "notice file missing.pt does not exist"),
         (["render", "--agent", "nowhere"], "nowhere is not a run folder"),

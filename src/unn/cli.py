@@ -222,7 +222,7 @@ def cmd_transfer(args: argparse.Namespace, console: Console) -> int:
     if len(bases) != len(arms):
         raise ValueError(f"give one base type (or one for all) per robot: {len(arms)} robot(s), bases {args.bases}")
     kwargs = task.env_kwargs(arms, args.change or ())  # the change files, checked before the notice is read
-    policy = transfer_policy(args.notice, task.name, arms, bases, changes=task.changes_in(kwargs))
+    policy = transfer_policy(args.notice, task.name, arms, bases, changes=args.change or ())
     result = run_evaluation(console, f"{args.notice} on {robots}", task.env_id, policy, presets, **kwargs)
     label = f"notice {args.notice} -> {robots}{change_label(task, kwargs)} ({'/'.join(bases)} bases, zero-shot)"
     console.print(summary_line(label, result))
