@@ -257,3 +257,30 @@ def test_a_delayed_robot_s_commands_in_flight_are_part_of_the_env_state():
     other = posed_task(RobotChange(delay=2), None, presets=(1,))
     other.set_state(state)
     np.testing.assert_array_equal(other.command_history, task.command_history)
+
+
+# ---------------------------------------------------------------------- through the task registry
+def test_changes_reach_the_env_through_the_task_registry():
+    from pathlib import Path
+
+    from unn.envs.tasks import CATCHER, DOUBLE_CATCHER, TaskSpec
+
+    weak = Path(__file__).parents[1] / "experiments" / "changes" / "weak_motor.toml"
+    kwargs = CATCHER.env_kwargs(["arm3"], [weak])
+    assert kwargs["change"] == RobotChange(torque_loss={1: 0.6}) and CATCHER.changes_in(kwargs) == (kwargs["change"],)
+    assert "change" not in CATCHER.env_kwargs(["arm3"], ["none"])  # unchanged: the env's own kwargs
+    both = DOUBLE_CATCHER.env_kwargs(["arm3", "arm4"], ["none", weak])
+    assert both["change"] == (None, RobotChange(torque_loss={1: 0.6}))
+    with pytest.raises(ValueError, match=r"takes 2 change\(s\)"):
+        DOUBLE_CATCHER.env_kwargs(["arm3", "arm4"], [weak])
+    with pytest.raises(ValueError, match="joint 3 does not exist"):
+        CATCHER.env_kwargs(["arm3"], [RobotChange(locked_joints=(3,))])
+    with pytest.raises(ValueError, match="not shorter than an episode"):
+        CATCHER.env_kwargs(["arm3"], [RobotChange(delay=CATCHER.max_episode_steps)])
+    other = TaskSpec(
+        name="other", env_id="me/Other-v0", entry_point="m:E", vector_entry_point="m:V",
+        n_robots=1, n_presets=1, default_robots=("arm3",),
+    )  # fmt: skip
+    assert other.env_kwargs(["arm3"]) == {"robot": ARM3}
+    with pytest.raises(ValueError, match="the other does not take robot changes"):
+        other.env_kwargs(["arm3"], [weak])
