@@ -21,7 +21,7 @@ from unn.experiments.artifacts import load_policy
 from unn.experiments.reproduce import Planner, load_target, plan_target
 from unn.experiments.run_folder import read_run_config
 from unn.experiments.train import EnvConfig, TrainConfig
-from unn.policy.networks import NetworkConfig
+from unn.nets import NetworkConfig
 
 
 def run_cli(argv: list) -> tuple[int, str]:

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from unn.files import atomic_torch_save, read_torch_file
-from unn.policy.normalization import RunningNorm, RunningReturnScale, _mean_var
+from unn.nets import RunningNorm, RunningReturnScale
 from unn.policy.notice import Notice, NoticeSignature
 
 CATCHER_OBS = ("ball_x", "ball_y", "ball_vx", "ball_vy", "contact")
@@ -191,13 +191,3 @@ def test_running_return_scale_by_hand():
     np.testing.assert_allclose(out.numpy(), expected([1.0, 1.0], [1.0, 3.43]), rtol=1e-3)
     assert out[0].item() == pytest.approx(1.0298, rel=1e-3)
     np.testing.assert_allclose(scale.returns, [1.0, 3.43], rtol=0, atol=1e-12)
-
-
-@pytest.mark.parametrize("n", [1, 2, 7, 8, 9, 32, 64, 100, 129])
-def test_return_scale_statistics_are_numpys_to_the_bit(n):
-    # The scaler's fast mean/variance must be numpy's own numbers, not just close to them:
-    # training runs are reproduced bit for bit.
-    rng = np.random.default_rng(n)
-    for _ in range(200):
-        x = rng.standard_normal(n) * rng.uniform(0.01, 100.0) + rng.uniform(-50.0, 50.0)
-        assert _mean_var(x) == (float(x.mean()), float(x.var()), n)

@@ -7,7 +7,7 @@ import torch
 from torch import nn
 
 from unn.algorithm.optim import Adam, clip_grad_norm_
-from unn.policy.networks import mlp
+from unn.nets import mlp
 
 
 def _params(seed: int) -> list[nn.Parameter]:

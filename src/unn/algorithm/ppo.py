@@ -21,8 +21,8 @@ from gymnasium.vector import VectorEnv
 
 from unn.algorithm.optim import Adam, clip_grad_norm_
 from unn.envs.workers import rollout
+from unn.nets import RunningReturnScale
 from unn.policy.agents import ModularPolicy
-from unn.policy.normalization import RunningReturnScale
 
 
 @dataclass

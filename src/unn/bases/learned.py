@@ -23,8 +23,7 @@ from torch import nn
 
 from unn.bases.analytical import AnalyticalInputBase, AnalyticalOutputBase, saturate, smooth
 from unn.bases.interface import FEATURES, INSTRUCTION, INSTRUCTION_SCALE, split_robot_obs
-from unn.policy.networks import mlp
-from unn.policy.normalization import RunningNorm
+from unn.nets import RunningNorm, mlp
 from unn.robots.spec import ArmSpec
 
 JACOBIAN_TRANSPOSE_GAIN = 0.25

@@ -48,8 +48,8 @@ from unn.experiments.run_folder import (
     save_checkpoint,
 )
 from unn.files import atomic_torch_save, atomic_write, remove_stale_temp_files
+from unn.nets import NetworkConfig
 from unn.policy.agents import Critic, ModularPolicy, baseline
-from unn.policy.networks import NetworkConfig
 from unn.policy.notice import Notice, NoticeSignature
 from unn.robots.spec import resolve_arm
 

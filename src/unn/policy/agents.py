@@ -32,9 +32,8 @@ from torch import nn
 
 from unn.bases.identity import DirectOutput, RawObservation
 from unn.bases.interface import InputBase, OutputBase, TrainableOutputBase
+from unn.nets import RunningNorm, mlp
 from unn.policy.gaussian import DiagonalGaussian
-from unn.policy.networks import mlp
-from unn.policy.normalization import RunningNorm
 from unn.policy.notice import PolicyNetwork
 from unn.robots.spec import ArmSpec
 

@@ -17,8 +17,7 @@ from torch import nn
 
 from unn.bases.interface import FEATURES, INSTRUCTION, INSTRUCTION_SCALE
 from unn.files import atomic_torch_save, read_torch_file
-from unn.policy.networks import mlp
-from unn.policy.normalization import RunningNorm
+from unn.nets import RunningNorm, mlp
 
 NOTICE_FORMAT = "unn-notice/2"
 """2: instructions of up to 8 m/s, 8 m/s, 10 rad/s through saturating A bases. 1 (before

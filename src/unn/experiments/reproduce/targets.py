@@ -30,7 +30,7 @@ from unn.config import from_table, read_toml
 from unn.envs.tasks import TaskSpec, get_task
 from unn.experiments.reproduce.provenance import REPO_ROOT
 from unn.experiments.train import TrainConfig
-from unn.policy.networks import NetworkConfig
+from unn.nets import NetworkConfig
 
 TARGETS = ("table1", "table2", "table3", "table4", "fig5", "fig6", "fig8")
 """The paper's tables and figures, in the order ``all`` runs them."""

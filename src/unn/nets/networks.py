@@ -5,9 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import torch
 from torch import nn
-from torch.nn import functional as F
 
 
 @dataclass
@@ -46,25 +44,7 @@ def layer(n_in: int, n_out: int, gain: float = math.sqrt(2)) -> nn.Linear:
     return linear
 
 
-class MLP(nn.Sequential):
-    """Linear layers with tanh between them: an ``nn.Sequential`` (same parameters and state-dict
-    keys) whose forward calls the layers' functions directly. The same operations, without a
-    module call per layer, which was a visible share of a 64-env rollout step. Hooks registered
-    on its layers are therefore not called (nothing here uses them); a layer other than Linear
-    or Tanh is called as a module."""
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        for module in self:
-            if isinstance(module, nn.Linear):
-                x = F.linear(x, module.weight, module.bias)
-            elif isinstance(module, nn.Tanh):
-                x = torch.tanh(x)
-            else:
-                x = module(x)
-        return x
-
-
-def mlp(n_in: int, hidden: tuple[int, ...], n_out: int, out_gain: float = 1.0) -> MLP:
+def mlp(n_in: int, hidden: tuple[int, ...], n_out: int, out_gain: float = 1.0) -> nn.Sequential:
     """``n_in -> hidden... -> n_out`` with tanh between layers (gain sqrt(2) hidden, ``out_gain`` last)."""
     parts: list[nn.Module] = []
     size = n_in
@@ -72,4 +52,4 @@ def mlp(n_in: int, hidden: tuple[int, ...], n_out: int, out_gain: float = 1.0) -
         parts += [layer(size, width), nn.Tanh()]
         size = width
     parts.append(layer(size, n_out, out_gain))
-    return MLP(*parts)
+    return nn.Sequential(*parts)
