@@ -77,10 +77,10 @@ def make_policy(case: str, robot: str):
 
         return CatcherOracle(robot)
     if case == "notice":
-        torch.manual_seed(0)
         env = gym.make_vec(CATCHER_ID, num_envs=1, vectorization_mode="vector_entry_point", robot=robot)
         input_base, output_base = make_bases(resolve_arm(robot), "A", seed=0)
-        agent = ModularPolicy(Notice(signature_for(env, CATCHER_ID)), [input_base], [output_base])
+        notice = Notice(signature_for(env, CATCHER_ID), generator=torch.Generator().manual_seed(0))
+        agent = ModularPolicy(notice, [input_base], [output_base])
         env.close()
         return agent
     raise ValueError(f"unknown case {case!r}")

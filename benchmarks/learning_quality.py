@@ -15,6 +15,8 @@ import argparse
 import json
 from pathlib import Path
 
+import torch
+
 from unn.envs.tasks import CATCHER
 from unn.evaluation import evaluate
 from unn.experiments.artifacts import load_policy, transfer_policy
@@ -35,6 +37,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default="runs/quality")
     args = parser.parse_args()
+    torch.set_num_threads(1)  # single-threaded torch is fastest for these small networks (as the CLI runs them)
     out, steps = Path(args.out), int(args.steps)
 
     def config(robot: str, agent: str = "notice") -> TrainConfig:

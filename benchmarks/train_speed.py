@@ -65,7 +65,7 @@ class Ours:
     """Our PPO on the native vector env; `iterate` returns the seconds of one PPO iteration."""
 
     def __init__(self, args: argparse.Namespace, agent_kind: str, stepping: str, seed: int = 0) -> None:
-        torch.manual_seed(seed)
+        generator = torch.Generator().manual_seed(seed)
         if stepping == "worker":
             self.env = SplitVectorEnv(CATCHER_ID, args.num_envs, worker=True, robot=args.robot)
         else:
@@ -78,11 +78,11 @@ class Ours:
             )
         n_obs = sum(int(np.prod(space.shape)) for space in self.env.single_observation_space.values())
         if agent_kind == "baseline":
-            agent = baseline([resolve_arm(args.robot)], n_obs)
+            agent = baseline([resolve_arm(args.robot)], n_obs, generator=generator)
         else:
             input_base, output_base = make_bases(resolve_arm(args.robot), "A", seed=seed)
-            notice = Notice(signature_for(self.env, CATCHER_ID))
-            agent = ModularPolicy(notice, [input_base], [output_base], Critic(n_obs))
+            notice = Notice(signature_for(self.env, CATCHER_ID), generator=generator)
+            agent = ModularPolicy(notice, [input_base], [output_base], Critic(n_obs, generator=generator))
         rollout = args.num_envs * args.n_steps
         config = PPOConfig(
             num_steps=args.n_steps, num_minibatches=rollout // args.batch_size, update_epochs=args.epochs

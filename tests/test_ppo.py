@@ -124,7 +124,7 @@ def test_ppo_config_validation():
 
 
 def _train_notice(steps: int, seed: int, num_envs: int = 32) -> tuple[ModularPolicy, PPO]:
-    torch.manual_seed(seed)
+    generator = torch.Generator().manual_seed(seed)
     arm = preset_arm("arm3")
     env = gym.make_vec(
         "unn/Catcher-v1",
@@ -134,9 +134,8 @@ def _train_notice(steps: int, seed: int, num_envs: int = 32) -> tuple[ModularPol
         autoreset_mode="SameStep",
     )
     signature = NoticeSignature("unn/Catcher-v1", 0, 1, env.unwrapped.task.task_obs)
-    agent = ModularPolicy(
-        Notice(signature), [AnalyticalInputBase(arm)], [AnalyticalOutputBase(arm)], Critic(2 * arm.n_joints + 5)
-    )
+    notice, critic = Notice(signature, generator=generator), Critic(2 * arm.n_joints + 5, generator=generator)
+    agent = ModularPolicy(notice, [AnalyticalInputBase(arm)], [AnalyticalOutputBase(arm)], critic)
     ppo = PPO(agent, env, PPOConfig(num_steps=32), steps, seed)
     while ppo.iteration < 4 if steps < 0 else ppo.iteration < ppo.iterations:
         ppo.iterate()

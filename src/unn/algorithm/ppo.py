@@ -76,9 +76,8 @@ def gae(
 
     ``dones[t]`` is 1 where the episode ended at step t (terminated or truncated): nothing flows
     back across it. A truncated episode's bootstrap ``gamma * V(s_T)`` is already in its reward.
-    The recursion runs in numpy on the (CPU) tensors' memory, in their dtype, with the same
-    numbers as torch's operations (tested): T steps of a few operations on N numbers, where
-    torch's per-call overhead was four fifths of the time.
+    The recursion runs in numpy on the tensors' memory (T steps of a few operations on N numbers,
+    where torch's per-call overhead would dominate), with torch's float32 numbers (tested).
     """
     rewards, values, dones, last_value = (t.detach().numpy() for t in (rewards, values, dones, last_value))
     advantages = np.zeros_like(rewards)
@@ -194,7 +193,7 @@ class PPO:
         self.iterations = max(1, total_steps // self.batch_size)
         self.optimizer = Adam([p for p in agent.parameters() if p.requires_grad], lr=config.learning_rate, eps=1e-5)
         self.reward_scale = RunningReturnScale(self.num_envs, config.gamma)
-        self.generator = torch.Generator().manual_seed(seed)
+        self.generator = torch.Generator().manual_seed(seed)  # every draw: sampled actions, minibatch order
         self.iteration = 0
         self.global_step = 0
         self.obs, _ = env.reset(seed=seed)
@@ -214,7 +213,7 @@ class PPO:
         def act(obs: dict[str, np.ndarray]) -> np.ndarray:
             # One decision per call: per half of a split env (`unn.envs.workers`), whose halves are
             # consecutive envs, so the decisions still concatenate in (step, env) order.
-            steps.append(agent.sample(obs))
+            steps.append(agent.sample(obs, self.generator))
             return steps[-1].env_action
 
         # Observation statistics stay fixed during a rollout (so every stored input is normalized
@@ -241,10 +240,9 @@ class PPO:
             self._episode_return[done] = 0.0
             self._episode_length[done] = 0
         self.global_step += self.batch_size
-        # The policy and the critic did not change during the rollout, so what only the update
-        # needs is computed after it, away from the env steps (among which it ran slower): the
-        # log-probabilities and the values, still one step's rows at a time (a matmul's batch
-        # size can change its last bits: these are the numbers a step-by-step rollout computes).
+        # The policy and the critic are fixed during the rollout, so the log-probabilities and values
+        # only the update needs are computed here, one step's rows at a time (a matmul's batch size
+        # can change its last bits: these are the numbers a step-by-step rollout computes).
         logprobs = torch.cat([step.log_prob() for step in steps])
         raw_critic = torch.cat(raw_critic)
         critic_x = agent.critic.norm(raw_critic)  # elementwise: the same as per step
@@ -287,7 +285,6 @@ class PPO:
             "optimizer": self.optimizer.state_dict(),
             "reward_scale": self.reward_scale.state_dict(),
             "generator": self.generator.get_state(),
-            "torch_rng": torch.get_rng_state(),
             "iteration": self.iteration,
             "global_step": self.global_step,
             "episode_return": torch.from_numpy(self._episode_return.copy()),
@@ -298,8 +295,7 @@ class PPO:
         self.agent.load_state_dict(state["agent"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.reward_scale.load_state_dict(state["reward_scale"])
-        self.generator.set_state(state["generator"])
-        torch.set_rng_state(state["torch_rng"])
+        self.generator.set_state(state["generator"])  # an older checkpoint's "torch_rng" is unused: nothing reads it
         self.iteration = int(state["iteration"])
         self.global_step = int(state["global_step"])
         if "episode_return" in state:  # absent from checkpoints written before episodes were resumable

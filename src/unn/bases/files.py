@@ -5,6 +5,8 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import torch
+
 from unn.bases.analytical import AnalyticalInputBase, AnalyticalOutputBase
 from unn.bases.interface import InputBase, OutputBase
 from unn.bases.learned import LearnedInputBase, LearnedOutputBase, RLOutputBase
@@ -51,20 +53,22 @@ def make_bases(
 ) -> tuple[InputBase, OutputBase]:
     """New bases of type ``kind`` for ``arm``; B is fitted and C initialized here (takes seconds).
 
-    ``config`` sets the fitting budgets; ``log_std`` is a C/D output base's initial log-std.
+    ``config`` sets the fitting budgets; ``log_std`` is a C/D output base's initial log-std. Everything
+    random here (initial weights, samples, minibatches) comes from generators seeded with ``seed``.
     """
     check_base_type(kind)
     config = config or BasesConfig()
     if kind == "A":
         return AnalyticalInputBase(arm), AnalyticalOutputBase(arm)
+    generator = torch.Generator().manual_seed(seed)  # the networks' initial weights
     if kind == "B":
-        forward, inverse = LearnedInputBase(arm), LearnedOutputBase(arm)
+        forward, inverse = LearnedInputBase(arm, generator=generator), LearnedOutputBase(arm, generator=generator)
         forward.fit(samples=config.fit_samples, steps=config.fit_steps, seed=seed)
         inverse.fit(samples=config.fit_samples, steps=config.fit_steps, seed=seed + 1)
         return forward, inverse
     # C and D: the forward model is known (analytical); the inverse model is retrieved by RL.
     forward = AnalyticalInputBase(arm)
-    inverse = RLOutputBase(arm, kind, log_std=log_std)
+    inverse = RLOutputBase(arm, kind, log_std=log_std, generator=generator)
     if kind == "C":
         inverse.initialize_from_forward_model(
             forward.features, samples=config.init_samples, steps=config.init_steps, seed=seed

@@ -65,9 +65,11 @@ class LearnedInputBase(_ArmNet):
 
     kind = "B"
 
-    def __init__(self, arm: ArmSpec, hidden: tuple[int, ...] = (30, 30)) -> None:
+    def __init__(
+        self, arm: ArmSpec, hidden: tuple[int, ...] = (30, 30), generator: torch.Generator | None = None
+    ) -> None:
         super().__init__(arm)
-        self.net = mlp(arm.n_joints, hidden, 4)
+        self.net = mlp(arm.n_joints, hidden, 4, generator=generator)
         scale = [arm.reach, arm.reach, 1.0, 1.0]
         self.register_buffer("out_scale", torch.as_tensor(scale, dtype=torch.float32))
 
@@ -109,9 +111,11 @@ class LearnedOutputBase(_ArmNet):
     kind = "B"
     trainable = False
 
-    def __init__(self, arm: ArmSpec, hidden: tuple[int, ...] = (64, 64)) -> None:
+    def __init__(
+        self, arm: ArmSpec, hidden: tuple[int, ...] = (64, 64), generator: torch.Generator | None = None
+    ) -> None:
         super().__init__(arm)
-        self.net = mlp(len(INSTRUCTION) + arm.n_joints, hidden, arm.n_joints)
+        self.net = mlp(len(INSTRUCTION) + arm.n_joints, hidden, arm.n_joints, generator=generator)
 
     def raw(self, instruction: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
         n = self.arm.n_joints
@@ -168,7 +172,6 @@ def _fit(
 ) -> None:
     """Supervised regression of ``model`` (whose parameters ``owner`` holds) on ``teacher``."""
     rng = np.random.default_rng(seed)
-    torch.manual_seed(seed)
     x, y = _samples(owner.arm, rng, samples, teacher, with_instruction)
     x_t, y_t = torch.as_tensor(x, dtype=torch.float32), torch.as_tensor(y, dtype=torch.float32)
     scale = y_t.std(0) + 1e-6  # weigh every output equally, whatever its units
@@ -210,7 +213,9 @@ class RLOutputBase(nn.Module):
 
     trainable = True
 
-    def __init__(self, arm: ArmSpec, kind: str = "D", log_std: float = -0.5) -> None:
+    def __init__(
+        self, arm: ArmSpec, kind: str = "D", log_std: float = -0.5, generator: torch.Generator | None = None
+    ) -> None:
         super().__init__()
         if kind not in ("C", "D"):
             raise ValueError(f"an RL output base is of type C or D, got {kind!r}")
@@ -218,7 +223,7 @@ class RLOutputBase(nn.Module):
         self.kind = kind
         n_in = len(INSTRUCTION) + 2 * arm.n_joints
         self.norm = RunningNorm(n_in)
-        self.net = mlp(n_in, (64,), arm.n_joints, out_gain=0.01)
+        self.net = mlp(n_in, (64,), arm.n_joints, out_gain=0.01, generator=generator)
         self.log_std = nn.Parameter(torch.full((arm.n_joints,), log_std))
 
     def inputs(self, instruction: np.ndarray, robot_obs: np.ndarray) -> torch.Tensor:
@@ -244,7 +249,6 @@ class RLOutputBase(nn.Module):
         on the samples. Returns the fit RMSE (joint action units).
         """
         rng = np.random.default_rng(seed)
-        torch.manual_seed(seed)
         robot_obs = sample_robot_obs(self.arm, rng, samples)
         instruction = rng.uniform(-1.0, 1.0, (samples, len(INSTRUCTION)))
         jac = forward_model_jacobian(input_base, robot_obs, self.arm.n_joints)

@@ -238,13 +238,16 @@ def signature_for(env: gym.vector.VectorEnv, env_id: str) -> NoticeSignature:
 def build_agent(config: TrainConfig, env: gym.vector.VectorEnv, run_dir: Path, notice: Notice | None) -> ModularPolicy:
     """The policy a job trains, with its critic, its bases built (B fitted, C initialized) and saved to the run
     folder. Where its Gaussian sits follows from the bases (`ModularPolicy`): on the notice through A/B bases,
-    on the C/D output bases under the frozen ``notice`` of an ``agent=bases`` job (`frozen_notice`).
+    on the C/D output bases under the frozen ``notice`` of an ``agent=bases`` job (`frozen_notice`). The
+    trained networks are initialized from one generator seeded with ``config.seed`` (the bases draw from
+    their own), so they depend on the seed alone, not on the bases built before them.
     """
     arms = [resolve_arm(r) for r in config.env.robots]
     net = config.network
     n_obs = observation_size(env)
+    generator = torch.Generator().manual_seed(config.seed)
     if config.agent == "baseline":
-        return baseline(arms, n_obs, net.hidden, net.critic_hidden, **net.log_std_kwargs())
+        return baseline(arms, n_obs, net.hidden, net.critic_hidden, generator=generator, **net.log_std_kwargs())
     inputs, outputs = [], []
     for k, (arm, kind) in enumerate(zip(arms, config.bases.types, strict=True)):
         path = run_dir / f"bases_{k}.pt"
@@ -257,8 +260,8 @@ def build_agent(config: TrainConfig, env: gym.vector.VectorEnv, run_dir: Path, n
         inputs.append(input_base)
         outputs.append(output_base)
     if config.agent == "notice":
-        notice = Notice(signature_for(env, config.env_id), net.hidden, **net.log_std_kwargs())
-    return ModularPolicy(notice, inputs, outputs, Critic(n_obs, net.critic_hidden))
+        notice = Notice(signature_for(env, config.env_id), net.hidden, generator=generator, **net.log_std_kwargs())
+    return ModularPolicy(notice, inputs, outputs, Critic(n_obs, net.critic_hidden, generator))
 
 
 def observation_size(env: gym.vector.VectorEnv) -> int:
@@ -333,8 +336,6 @@ def train(
     """
     run_dir = Path(run_dir)
     check_run_folder(run_dir, config, resume)
-    torch.set_num_threads(1)
-    torch.manual_seed(config.seed)
     env = make_train_env(config)
     notice = frozen_notice(config, env)
     ppo = None

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import torch
 from torch import nn
 
 
@@ -36,20 +37,26 @@ class NetworkConfig:
         return {} if self.log_std is None else {"log_std": self.log_std}
 
 
-def layer(n_in: int, n_out: int, gain: float = math.sqrt(2)) -> nn.Linear:
-    """A linear layer, orthogonally initialized with ``gain``, zero bias."""
-    linear = nn.Linear(n_in, n_out)
-    nn.init.orthogonal_(linear.weight, gain)
+def layer(n_in: int, n_out: int, gain: float = math.sqrt(2), generator: torch.Generator | None = None) -> nn.Linear:
+    """A linear layer, orthogonally initialized with ``gain`` from ``generator``, zero bias.
+
+    ``generator`` None draws from torch's default generator, as torch's own initializers do; the
+    library always passes one, so that a network's weights depend on its seed alone."""
+    linear = nn.utils.skip_init(nn.Linear, n_in, n_out)  # no default init: it would draw from the global generator
+    nn.init.orthogonal_(linear.weight, gain, generator=generator)
     nn.init.zeros_(linear.bias)
     return linear
 
 
-def mlp(n_in: int, hidden: tuple[int, ...], n_out: int, out_gain: float = 1.0) -> nn.Sequential:
-    """``n_in -> hidden... -> n_out`` with tanh between layers (gain sqrt(2) hidden, ``out_gain`` last)."""
+def mlp(
+    n_in: int, hidden: tuple[int, ...], n_out: int, out_gain: float = 1.0, generator: torch.Generator | None = None
+) -> nn.Sequential:
+    """``n_in -> hidden... -> n_out`` with tanh between layers (gain sqrt(2) hidden, ``out_gain`` last),
+    initialized layer by layer from ``generator`` (see `layer`)."""
     parts: list[nn.Module] = []
     size = n_in
     for width in hidden:
-        parts += [layer(size, width), nn.Tanh()]
+        parts += [layer(size, width, generator=generator), nn.Tanh()]
         size = width
-    parts.append(layer(size, n_out, out_gain))
+    parts.append(layer(size, n_out, out_gain, generator))
     return nn.Sequential(*parts)

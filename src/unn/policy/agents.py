@@ -51,10 +51,12 @@ def flat_obs(obs: dict[str, np.ndarray]) -> np.ndarray:
 class Critic(nn.Module):
     """V(s) on the whole observation, with its own running statistics."""
 
-    def __init__(self, n_obs: int, hidden: tuple[int, ...] = (64, 64)) -> None:
+    def __init__(
+        self, n_obs: int, hidden: tuple[int, ...] = (64, 64), generator: torch.Generator | None = None
+    ) -> None:
         super().__init__()
         self.norm = RunningNorm(n_obs)
-        self.net = mlp(n_obs, hidden, 1, out_gain=1.0)
+        self.net = mlp(n_obs, hidden, 1, out_gain=1.0, generator=generator)
 
     def inputs(self, obs: dict[str, np.ndarray]) -> torch.Tensor:
         return torch.as_tensor(flat_obs(obs), dtype=torch.float32)
@@ -122,8 +124,9 @@ class ModularPolicy(nn.Module):
 
     # ------------------------------------------------------------------ stochastic, for PPO
     @torch.no_grad()
-    def sample(self, obs: dict[str, np.ndarray]) -> Decision:
-        """One rollout step: the frozen parts run once, the Gaussian is sampled, the env action follows."""
+    def sample(self, obs: dict[str, np.ndarray], generator: torch.Generator | None = None) -> Decision:
+        """One rollout step: the frozen parts run once, the Gaussian is sampled (from ``generator``),
+        the env action follows."""
         s_prime = self._notice_inputs(obs)
         if self.trained:  # under the frozen notice: its instructions are the trained bases' inputs
             instructions = self._instructions(s_prime)
@@ -132,7 +135,7 @@ class ModularPolicy(nn.Module):
             raw = s_prime
         x = self.normalize(raw)
         dist = self.distribution(x)
-        action = dist.sample()
+        action = dist.sample(generator)
         if self.trained:
             env_action = self._env_actions(obs, instructions, trained_actions=action.numpy())
         else:  # the sample is the instructions
@@ -208,13 +211,15 @@ def baseline(
     hidden: tuple[int, ...] = (64, 64),
     critic_hidden: tuple[int, ...] = (64, 64),
     log_std: float = -0.5,
+    generator: torch.Generator | None = None,
 ) -> ModularPolicy:
     """The paper's R_j, with its critic: a network from the whole observation to every robot's joint
     velocities (initial std e^-0.5 of the joint speed) in the notice's place, on the raw observations
-    (`RawObservation`), its output the joint actions (`DirectOutput`)."""
-    network = PolicyNetwork(n_obs, hidden, tuple(arm.n_joints for arm in arms), log_std)
+    (`RawObservation`), its output the joint actions (`DirectOutput`). Both networks are initialized
+    from ``generator``."""
+    network = PolicyNetwork(n_obs, hidden, tuple(arm.n_joints for arm in arms), log_std, generator)
     inputs, outputs = [RawObservation(arm) for arm in arms], [DirectOutput(arm) for arm in arms]
-    return ModularPolicy(network, inputs, outputs, Critic(n_obs, critic_hidden))
+    return ModularPolicy(network, inputs, outputs, Critic(n_obs, critic_hidden, generator))
 
 
 def baseline_state_of_layout_1(state: Mapping[str, Any]) -> Mapping[str, Any]:

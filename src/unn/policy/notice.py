@@ -68,14 +68,19 @@ class PolicyNetwork(nn.Module):
     """
 
     def __init__(
-        self, n_inputs: int, hidden: tuple[int, ...], output_widths: tuple[int, ...], log_std: float = -0.5
+        self,
+        n_inputs: int,
+        hidden: tuple[int, ...],
+        output_widths: tuple[int, ...],
+        log_std: float = -0.5,
+        generator: torch.Generator | None = None,
     ) -> None:
         super().__init__()
         self.hidden = tuple(hidden)
         self.output_widths = tuple(output_widths)
         n_outputs = sum(self.output_widths)
         self.norm = RunningNorm(n_inputs)
-        self.net = mlp(n_inputs, self.hidden, n_outputs, out_gain=0.01)
+        self.net = mlp(n_inputs, self.hidden, n_outputs, out_gain=0.01, generator=generator)
         self.log_std = nn.Parameter(torch.full((n_outputs,), log_std))
 
     def mean(self, x_normalized: torch.Tensor) -> torch.Tensor:
@@ -93,8 +98,15 @@ class Notice(PolicyNetwork):
     size of the baseline's (0.61 of 3 rad/s per joint); e^-0.5 of the wide range flung the arm.
     """
 
-    def __init__(self, signature: NoticeSignature, hidden: tuple[int, ...] = (64, 64), log_std: float = -2.0) -> None:
-        super().__init__(signature.n_inputs, hidden, (len(signature.instruction),) * signature.n_robots, log_std)
+    def __init__(
+        self,
+        signature: NoticeSignature,
+        hidden: tuple[int, ...] = (64, 64),
+        log_std: float = -2.0,
+        generator: torch.Generator | None = None,
+    ) -> None:
+        widths = (len(signature.instruction),) * signature.n_robots
+        super().__init__(signature.n_inputs, hidden, widths, log_std, generator)
         self.signature = signature
 
     # ------------------------------------------------------------------ files
