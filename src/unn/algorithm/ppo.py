@@ -19,7 +19,6 @@ import numpy as np
 import torch
 from gymnasium.vector import VectorEnv
 
-from unn.algorithm.optim import Adam, clip_grad_norm_
 from unn.envs.workers import rollout
 from unn.nets import RunningReturnScale
 from unn.policy.agents import ModularPolicy
@@ -154,7 +153,7 @@ def ppo_update(
             loss = policy_loss - config.ent_coef * entropy + config.vf_coef * value_loss
             optimizer.zero_grad()
             loss.backward()
-            clip_grad_norm_(params, config.max_grad_norm)
+            torch.nn.utils.clip_grad_norm_(params, config.max_grad_norm)
             optimizer.step()
 
             with torch.no_grad():
@@ -191,7 +190,9 @@ class PPO:
         self.num_envs = env.num_envs
         self.batch_size = self.num_envs * config.num_steps
         self.iterations = max(1, total_steps // self.batch_size)
-        self.optimizer = Adam([p for p in agent.parameters() if p.requires_grad], lr=config.learning_rate, eps=1e-5)
+        # fused: one kernel for the whole step (measured 2-3x faster than foreach here; README, Measurement notes).
+        trainable = [p for p in agent.parameters() if p.requires_grad]
+        self.optimizer = torch.optim.Adam(trainable, lr=config.learning_rate, eps=1e-5, fused=True)
         self.reward_scale = RunningReturnScale(self.num_envs, config.gamma)
         self.generator = torch.Generator().manual_seed(seed)  # every draw: sampled actions, minibatch order
         self.iteration = 0
