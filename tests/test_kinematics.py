@@ -150,17 +150,24 @@ def test_bar_state_is_bar_pose_and_bar_twist_exactly(preset, rng):
         assert np.array_equal(pose, bar_pose(preset, q_)) and np.array_equal(twist, bar_twist(preset, q_, qdot_))
 
 
-def test_the_remembered_jacobian_follows_q_and_the_arm(arm3, arm2):
-    # By hand: stretched along x every column is (0, suffix sum of lengths, 1); pointing straight
-    # up, (-suffix sum, 0, 1). Asked in turns, the one-entry memory must never answer stale.
+def test_bar_jacobian_by_hand(arm3, arm2):
+    # Stretched along x every column is (0, suffix sum of lengths, 1); pointing straight up,
+    # (-suffix sum, 0, 1).
     flat = np.array([[0.0, 1.75, 1.0], [0.0, 0.75, 1.0], [0.0, 0.25, 1.0]]).T
     up = np.array([[-1.75, 0.0, 1.0], [-0.75, 0.0, 1.0], [-0.25, 0.0, 1.0]]).T
     for q, expected in (((0, 0, 0), flat), ((PI / 2, 0, 0), up), ((0, 0, 0), flat)):
         np.testing.assert_allclose(bar_jacobian(arm3, np.array(q)), expected, atol=1e-12)
     np.testing.assert_allclose(bar_jacobian(arm2, np.zeros(2)), [[0, 0], [1.5, 0.5], [1, 1]], atol=1e-12)
-    assert bar_jacobian(arm3, np.zeros((4, 3))).shape == (4, 3, 3)  # same values, another shape
-    with pytest.raises(ValueError, match="read-only"):
-        bar_jacobian(arm3, np.zeros(3))[0, 0] = 1.0  # shared: callers may not write into it
+    assert bar_jacobian(arm3, np.zeros((4, 3))).shape == (4, 3, 3)
+
+
+def test_inverse_kinematics_given_the_jacobian_equal_those_computing_it(preset, rng):
+    # Callers that already hold J(q) pass it on; the results must not change by a bit.
+    q = rng.uniform(preset.joint_lower, preset.joint_upper, (64, preset.n_joints))
+    twist = rng.uniform(-3, 3, (64, 3))
+    jac = bar_jacobian(preset, q)
+    for solve in (inverse_kinematics, saturated_inverse_kinematics):
+        assert np.array_equal(solve(preset, q, twist, jac=jac), solve(preset, q, twist)), solve.__name__
 
 
 # --------------------------------------------------------------------------- inverse kinematics

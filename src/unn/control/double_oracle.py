@@ -193,15 +193,16 @@ class DoubleCatcherOracle:
             accel = self.joint_accel[slot]
             speed = np.minimum(self.joint_gain * np.abs(error), np.sqrt(2.0 * accel * np.abs(error)))
             reach = np.sign(error) * np.minimum(speed, arm.max_joint_speed)
-            reach += inverse_kinematics(arm, q[slot], feed)
+            jac = bar_jacobian(arm, q[slot])
+            reach += inverse_kinematics(arm, q[slot], feed, jac=jac)
 
             # Carrying: track the reference beam's grip point, its twist as feed-forward.
             pose_error = wanted - bars[slot]
             pose_error[:, 2] = wrap_angle(pose_error[:, 2])
-            hold = inverse_kinematics(arm, q[slot], feed + self.gain * pose_error)
+            hold = inverse_kinematics(arm, q[slot], feed + self.gain * pose_error, jac=jac)
             if arm.n_joints > 3:
                 middle_q = 0.5 * (np.asarray(arm.joint_lower) + np.asarray(arm.joint_upper))
-                hold += null_space_project(bar_jacobian(arm, q[slot]), self.posture_gain * (middle_q - q[slot]))
+                hold += null_space_project(jac, self.posture_gain * (middle_q - q[slot]))
 
             command = np.where(caught, hold, reach)
             step = np.where(caught, self.hold_accel, accel) * self.dt

@@ -416,8 +416,9 @@ class CatcherOracle:
         twist = np.zeros_like(pose)
         twist[:, :2] = state["ref_v"] + self.hold_gain * (state["ref"] - pose[:, :2])
         twist[:, 2] = self.tilt_rate * (tilt - pose[:, 2])
-        qdot = inverse_kinematics(self.arm, q, twist)
-        posture = null_space_project(bar_jacobian(self.arm, q), self.posture_gain * (state["q_rest"] - q))
+        jac = bar_jacobian(self.arm, q)
+        qdot = inverse_kinematics(self.arm, q, twist, jac=jac)
+        posture = null_space_project(jac, self.posture_gain * (state["q_rest"] - q))
         qdot = qdot + posture
         peak = np.abs(qdot).max(axis=-1, keepdims=True)
         return qdot * np.minimum(1.0, self.arm.max_joint_speed / np.maximum(peak, 1e-12))

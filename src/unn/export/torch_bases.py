@@ -40,7 +40,7 @@ def link_terms(lengths: torch.Tensor, q: torch.Tensor) -> tuple[torch.Tensor, to
 
 
 def bar_jacobian(lc: torch.Tensor, ls: torch.Tensor) -> torch.Tensor:
-    """The bar pose's 3 x n Jacobian from the links' terms (kinematics._remember_jacobian): suffix
+    """The bar pose's 3 x n Jacobian from the links' terms (kinematics._jacobian): suffix
     sums over the links from each joint on."""
     dx = -torch.flip(torch.cumsum(torch.flip(ls, [-1]), dim=-1), [-1])
     dy = torch.flip(torch.cumsum(torch.flip(lc, [-1]), dim=-1), [-1])

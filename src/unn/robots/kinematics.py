@@ -21,8 +21,6 @@ BAR_ANGLE_OFFSET = -np.pi / 2
 """theta_bar = phi_n + BAR_ANGLE_OFFSET."""
 _EYE3 = np.eye(3)
 """The damping term's identity (J J^T is 3 x 3 for every arm)."""
-_last_jacobian: tuple[tuple, np.ndarray] | None = None
-"""A one-entry memo, ``(key, jacobian)``: see `bar_jacobian`."""
 
 
 def joint_positions(arm: ArmSpec, q: np.ndarray) -> np.ndarray:
@@ -48,17 +46,11 @@ def bar_jacobian(arm: ArmSpec, q: np.ndarray) -> np.ndarray:
 
     Column j is the bar twist produced by a unit speed of joint j: it moves every link from j on,
     so dx/dq_j = -sum_{i>=j} l_i sin(phi_i), dy/dq_j = sum_{i>=j} l_i cos(phi_i), dtheta/dq_j = 1.
-
-    The result is read-only and the last one is remembered: in a control step the input base,
-    the output base (and the oracle's several parts) ask for the Jacobian at the same ``q``.
+    A caller that needs it several times at one ``q`` computes it once and passes it on
+    (``jac=`` of the inverse kinematics).
     """
-    q = np.asarray(q, dtype=np.float64)
-    key = _jacobian_key(arm, q)
-    last = _last_jacobian
-    if last is not None and last[0] == key:
-        return last[1]
-    _, lc, ls = _link_terms(arm, q)
-    return _remember_jacobian(key, lc, ls)
+    _, lc, ls = _link_terms(arm, np.asarray(q, dtype=np.float64))
+    return _jacobian(lc, ls)
 
 
 def bar_twist(arm: ArmSpec, q: np.ndarray, qdot: np.ndarray) -> np.ndarray:
@@ -77,8 +69,7 @@ def bar_state(arm: ArmSpec, q: np.ndarray, qdot: np.ndarray) -> tuple[np.ndarray
     base = np.asarray(arm.base)
     x, y = base[0] + np.cumsum(lc, axis=-1)[..., -1], base[1] + np.cumsum(ls, axis=-1)[..., -1]
     pose = np.stack([x, y, q.sum(axis=-1) + BAR_ANGLE_OFFSET], axis=-1)
-    jac = _remember_jacobian(_jacobian_key(arm, q), lc, ls)
-    return pose, np.einsum("...ij,...j->...i", jac, np.asarray(qdot, dtype=np.float64))
+    return pose, np.einsum("...ij,...j->...i", _jacobian(lc, ls), np.asarray(qdot, dtype=np.float64))
 
 
 def _link_terms(arm: ArmSpec, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -88,22 +79,12 @@ def _link_terms(arm: ArmSpec, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np
     return phi, lengths * np.cos(phi), lengths * np.sin(phi)
 
 
-def _jacobian_key(arm: ArmSpec, q: np.ndarray) -> tuple:
-    """What the Jacobian depends on: the arm and the exact (float64) joint angles."""
-    return (arm, q.shape, q.tobytes())
-
-
-def _remember_jacobian(key: tuple, lc: np.ndarray, ls: np.ndarray) -> np.ndarray:
-    """The Jacobian from the links' ``l cos(phi)``, ``l sin(phi)``, made read-only and remembered
-    under ``key`` (see `_jacobian_key`)."""
-    global _last_jacobian
+def _jacobian(lc: np.ndarray, ls: np.ndarray) -> np.ndarray:
+    """The bar Jacobian from the links' ``l cos(phi)``, ``l sin(phi)``."""
     # Suffix sums (over i >= j): cumulate the reversed links, then reverse back.
     dx = -np.cumsum(ls[..., ::-1], -1)[..., ::-1]
     dy = np.cumsum(lc[..., ::-1], -1)[..., ::-1]
-    jac = np.stack([dx, dy, np.ones_like(dx)], axis=-2)
-    jac.flags.writeable = False
-    _last_jacobian = (key, jac)
-    return jac
+    return np.stack([dx, dy, np.ones_like(dx)], axis=-2)
 
 
 def inverse_kinematics(
@@ -113,18 +94,20 @@ def inverse_kinematics(
     damping: float = 0.05,
     limit_margin: float = 0.1,
     limit_speed: bool = True,
+    jac: np.ndarray | None = None,
 ) -> np.ndarray:
     """Joint velocities that produce the bar ``twist`` as closely as the arm allows: ``(..., n)``.
 
     Damped least squares, ``qdot = J^T (J J^T + damping^2 I)^-1 twist``, stays bounded near
     singularities (the oracles' feedback loops use it). Joints closer than ``limit_margin`` rad to
     a limit are not driven further into it, and (with ``limit_speed``) the whole vector is scaled
-    down, keeping its direction, so that no joint exceeds ``arm.max_joint_speed``. The A output
-    base uses `saturated_inverse_kinematics`, which follows every feasible twist exactly.
+    down, keeping its direction, so that no joint exceeds ``arm.max_joint_speed``. ``jac`` is
+    `bar_jacobian` at ``q`` when the caller has it. The A output base uses
+    `saturated_inverse_kinematics`, which follows every feasible twist exactly.
     """
     q = np.asarray(q, dtype=np.float64)
     twist = np.asarray(twist, dtype=np.float64)
-    jac = bar_jacobian(arm, q)
+    jac = bar_jacobian(arm, q) if jac is None else jac
     lower, upper = joint_limits(arm)
     # A joint pinned at a limit is removed from the Jacobian so the others take over its share.
     qdot = damped_least_squares(jac, twist, damping**2)
@@ -140,6 +123,7 @@ def saturated_inverse_kinematics(
     twist: np.ndarray,
     limit_margin: float = 0.1,
     max_component: float | None = None,
+    jac: np.ndarray | None = None,
 ) -> np.ndarray:
     """Joint velocities producing the bar ``twist`` within joint speeds and limits: ``(..., n)``.
 
@@ -154,13 +138,13 @@ def saturated_inverse_kinematics(
     Near singularities the pseudo-inverse is clamped per singular direction
     (`clamped_pseudo_inverse`) at ``max_component`` rad/s, by default ``sqrt(n)`` times the top
     speed (the most joint motion a feasible command has): only what no feasible command could do
-    is cut.
+    is cut. ``jac`` is `bar_jacobian` at ``q`` when the caller has it.
     """
     q = np.asarray(q, dtype=np.float64)
     twist = np.asarray(twist, dtype=np.float64)
     n, top = arm.n_joints, arm.max_joint_speed
     cap = top * np.sqrt(n) if max_component is None else max_component
-    jac = bar_jacobian(arm, q)
+    jac = bar_jacobian(arm, q) if jac is None else jac
     lower, upper = joint_limits(arm)
     active = np.ones(q.shape, dtype=bool)
     held = np.zeros_like(q)  # the speeds of the joints taken out of the solve
@@ -190,7 +174,8 @@ def saturated_inverse_kinematics(
 @functools.lru_cache(maxsize=64)
 def joint_limits(arm: ArmSpec) -> tuple[np.ndarray, np.ndarray]:
     """The arm's joint limits ``(lower, upper)`` as read-only arrays, made once per arm (IK and
-    resets, which run every step, need them as arrays)."""
+    resets, which run every step, need them as arrays). A cache of constants, not state: the key
+    is a frozen `ArmSpec` and the arrays cannot be written, so a hit equals a fresh computation."""
     lower, upper = np.array(arm.joint_lower), np.array(arm.joint_upper)
     lower.flags.writeable = upper.flags.writeable = False
     return lower, upper
