@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 import pymunk
 import pymunk.batch
-from pymunk._chipmunk import lib as _lib
+from pymunk._chipmunk import lib as _chipmunk_lib
 
 from unn.robots.kinematics import joint_positions
 from unn.robots.spec import ArmSpec
@@ -68,21 +68,13 @@ class PhysicsConfig:
     """Control period (s): one env step. 500 steps are 10 s."""
     substeps: int | None = None
     """Physics steps per env step; None: `chain_scaled(4, n)` for the space's longest arm of n
-    joints (4 for arm3, 8 for arm6). With dt / 4 = 5 ms, the fastest preset ball (6.8 m/s)
-    meeting arm3's bar at full speed (up to 7.1 m/s) moves at most 7 cm relative to it per
-    physics step, about ball radius + bar radius (6.5 cm), so the solver still finds the ball on
-    the side it came from and pushes it back out. A longer arm's bar goes faster (its joint
-    speeds add up), hence more substeps. tests/test_catcher.py drops that ball on bars moving at
-    full speed and checks that it never tunnels; with one 20 ms physics step per env step it does."""
+    joints (4 for arm3, 8 for arm6). pymunk has no continuous collision detection: per physics
+    step the fastest ball may move only about ball radius + bar radius relative to a bar at full
+    speed, or it tunnels (tests/test_catcher.py; README, Measurement notes)."""
     iterations: int | None = None
     """Chipmunk solver iterations per physics step; None: `chain_scaled(10, n)` (10 for arm3,
-    20 for arm6). Chipmunk's iterative solver moves a correction along a chain of joints step by
-    step: a chain of n velocity motors needs about n^2 iterations per env step to follow its
-    commands, which the growing substeps and iterations give together. With 10 iterations of 4
-    substeps for every arm, arm6's joints missed their commanded speeds by 0.27 rad/s on average
-    after changes of up to 1.2 rad/s (arm3: 0.09), and a notice trained on arm3 caught and then
-    lost nearly every ball on arm6 (0 of 256 presets; with these defaults 211, on arm3 itself
-    205). tests/test_catcher.py checks the tracking."""
+    20 for arm6). A chain of n velocity motors needs about n^2 solver iterations per env step to
+    follow its commands (tests/test_catcher.py checks the tracking; README, Measurement notes)."""
     collision_slop: float = 0.002
     """Allowed penetration (m); pymunk's default 0.1 is meant for pixels."""
     gravity: float = 9.81
@@ -200,12 +192,7 @@ class BatchedWorlds:
             self.bodies.append(world_bodies)
         self.space = self.spaces[0]
         self.bodies_per_world = len(self.bodies[0])
-        self._rates = [0.0] * len(self.motors)
-        # Setting SimpleMotor.rate through pymunk's property costs ~0.75 us; Chipmunk's own
-        # setter on the same constraint ~0.25 us, and this loop is the step's only per-joint work.
-        self._motor_handles = [motor._constraint for motor in self.motors]
-        # The same shortcut for the bodies that a reset places (pymunk's Body setters wrap these calls).
-        self._body_handles = [[body._body for body in world] for world in self.bodies]
+        self._chipmunk = ChipmunkSetters(self.motors, self.bodies)
         # pymunk.batch also lists a space's static body once a joint holds on to it; find where
         # our bodies sit in its output once, so that `read` is a slice (or one gather).
         self._buffer.clear()
@@ -273,10 +260,10 @@ class BatchedWorlds:
         points = (joint_positions(arm, q)[:, :-1] + self.offsets[worlds, None]).tolist()
         phi = np.cumsum(q, axis=-1).tolist()
         # Chipmunk clears forces after every step, so positions and velocities are the whole state.
-        links = self.link_slices[arm_index]
+        first = self.link_slices[arm_index].start
         for k, w in enumerate(worlds.tolist()):
-            for handle, angle, point in zip(self._body_handles[w][links], phi[k], points[k], strict=True):
-                _place(handle, point, (0.0, 0.0), angle, 0.0)
+            for i, (angle, point) in enumerate(zip(phi[k], points[k], strict=True)):
+                self._chipmunk.place(w, first + i, point, (0.0, 0.0), angle, 0.0)
 
     def set_bodies(
         self,
@@ -301,7 +288,7 @@ class BatchedWorlds:
             strict=True,
         )
         for w, p, v, a, omega in rows:
-            _place(self._body_handles[w][index], p, v, a, omega)
+            self._chipmunk.place(w, index, p, v, a, omega)
 
     def restore(self, bodies: np.ndarray) -> None:
         """Build new space(s) and put every body in the state ``bodies`` (``(W, B, 6)``, as `read` gives)."""
@@ -322,26 +309,42 @@ class BatchedWorlds:
             horizon = 2 * self.config.dt
             joint_speeds = np.clip(joint_speeds, (self._lower - q) / horizon, (self._upper - q) / horizon)
         # SimpleMotor holds b.angular_velocity - a.angular_velocity at -rate, hence the sign.
-        rates = (-joint_speeds).ravel().tolist()
-        set_rate = _lib.cpSimpleMotorSetRate
-        for handle, rate, old in zip(self._motor_handles, rates, self._rates, strict=True):
-            if rate != old:
-                set_rate(handle, rate)
-        self._rates = rates
+        self._chipmunk.set_motor_rates((-joint_speeds).ravel().tolist())
         h = self.config.physics_dt
         for _ in range(self.config.substeps):
             for space in self.spaces:
                 space.step(h)
 
 
-def _place(handle, position, velocity, angle: float, angular_velocity: float) -> None:
-    """Set one Chipmunk body's state, as pymunk's Body setters do, without their Python layers.
+class ChipmunkSetters:
+    """The only code that reaches past pymunk's public API: Chipmunk's own setters on pymunk's
+    handles, the calls pymunk's ``SimpleMotor.rate`` and ``Body`` setters make, without their
+    Python layers (a third of the cost; the step writes every motor, a reset every body it places).
+    """
 
-    Angle first: Chipmunk rotates a body about its centre of gravity."""
-    _lib.cpBodySetAngle(handle, angle)
-    _lib.cpBodySetPosition(handle, position)
-    _lib.cpBodySetVelocity(handle, velocity)
-    _lib.cpBodySetAngularVelocity(handle, angular_velocity)
+    def __init__(self, motors: Sequence[pymunk.SimpleMotor], bodies: Sequence[Sequence[pymunk.Body]]) -> None:
+        self._motors = [motor._constraint for motor in motors]
+        self._bodies = [[body._body for body in world] for world in bodies]
+        self._rates = [motor.rate for motor in motors]
+
+    def set_motor_rates(self, rates: list[float]) -> None:
+        """Every motor's rate, in the order given at construction (unchanged ones are not written)."""
+        set_rate = _chipmunk_lib.cpSimpleMotorSetRate
+        for handle, rate, old in zip(self._motors, rates, self._rates, strict=True):
+            if rate != old:
+                set_rate(handle, rate)
+        self._rates = rates
+
+    def place(
+        self, world: int, body: int, position: Sequence[float], velocity: Sequence[float], angle: float, omega: float
+    ) -> None:
+        """Set the state of body ``body`` of ``world`` (space coordinates). Angle first: Chipmunk
+        rotates a body about its centre of gravity."""
+        handle = self._bodies[world][body]
+        _chipmunk_lib.cpBodySetAngle(handle, angle)
+        _chipmunk_lib.cpBodySetPosition(handle, position)
+        _chipmunk_lib.cpBodySetVelocity(handle, velocity)
+        _chipmunk_lib.cpBodySetAngularVelocity(handle, omega)
 
 
 def arm_joint_state(state: np.ndarray, link_slice: slice) -> tuple[np.ndarray, np.ndarray]:
