@@ -24,7 +24,7 @@ def preset(request: pytest.FixtureRequest) -> ArmSpec:
 
 @pytest.fixture(autouse=True)
 def one_torch_thread():
-    """Small networks train much faster on one thread (as the CLI and train() run them)."""
+    """Small networks train much faster on one thread (as the CLI runs them; the library leaves threads alone)."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     yield

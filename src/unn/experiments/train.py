@@ -125,7 +125,8 @@ class TrainConfig:
     total_steps: int = 3_000_000
     """Training budget in env steps: at least one rollout batch, at most 1e10."""
     seed: int = 0
-    """Seed of the networks' initialization, the env episodes and the minibatch order: 0 .. 2^32 - 1."""
+    """Seed of the networks' initialization, the env episodes, the sampled actions and the minibatch order:
+    0 .. 2^32 - 1."""
     eval_presets: int | None = None
     """Evaluate the final agent on presets 0 .. N-1 (0 to skip; default: all of the task's presets, 2000 for the
     catcher, 1500 for the double-catcher)."""
