@@ -5,6 +5,8 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import torch
+
 from unn.bases.analytical import AnalyticalInputBase, AnalyticalOutputBase
 from unn.bases.interface import InputBase, OutputBase
 from unn.bases.learned import LearnedInputBase, LearnedOutputBase, RLOutputBase
@@ -69,7 +71,8 @@ def make_bases(
 ) -> tuple[InputBase, OutputBase]:
     """New bases of type ``kind`` for ``arm``; B and S are fitted and C initialized here (takes seconds).
 
-    ``config`` sets the fitting budgets; ``log_std`` is a C/D output base's initial log-std. S bases
+    ``config`` sets the fitting budgets; ``log_std`` is a C/D output base's initial log-std. Everything
+    random here (initial weights, samples, minibatches) comes from generators seeded with ``seed``. S bases
     are fitted on babbling of the robot as it is, ``arm`` changed by ``change``; the other types
     know only the model ``arm``.
     """
@@ -81,14 +84,15 @@ def make_bases(
         babbling = BabblingConfig(samples=config.babble_samples, seed=seed)
         forward, inverse, _ = fit_self_supervised_bases(arm, change, babbling, config.babble_fit_steps, seed)
         return forward, inverse
+    generator = torch.Generator().manual_seed(seed)  # the networks' initial weights
     if kind == "B":
-        forward, inverse = LearnedInputBase(arm), LearnedOutputBase(arm)
+        forward, inverse = LearnedInputBase(arm, generator=generator), LearnedOutputBase(arm, generator=generator)
         forward.fit(samples=config.fit_samples, steps=config.fit_steps, seed=seed)
         inverse.fit(samples=config.fit_samples, steps=config.fit_steps, seed=seed + 1)
         return forward, inverse
     # C and D: the forward model is known (analytical); the inverse model is retrieved by RL.
     forward = AnalyticalInputBase(arm)
-    inverse = RLOutputBase(arm, kind, log_std=log_std)
+    inverse = RLOutputBase(arm, kind, log_std=log_std, generator=generator)
     if kind == "C":
         inverse.initialize_from_forward_model(
             forward.features, samples=config.init_samples, steps=config.init_steps, seed=seed

@@ -30,7 +30,7 @@ import torch
 from unn.bases.analytical import AnalyticalOutputBase
 from unn.bases.interface import FEATURES, INSTRUCTION
 from unn.bases.learned import LearnedInputBase, _ArmNet, regress, rmse
-from unn.policy.networks import mlp
+from unn.nets import mlp
 from unn.robots.changes import RobotChange
 from unn.robots.spec import ArmSpec
 
@@ -182,16 +182,15 @@ class SelfSupervisedInputBase(LearnedInputBase):
     """Type S input base: B's learned forward model, fitted to tracked bar poses instead of to
     forward kinematics. Its bar twist is the network's own derivative along the observed speeds.
 
-    Its initial weights come from ``seed`` and its fit from the fit's seed alone (the global torch
-    generator is neither read nor changed), so a fit does not depend on what ran before it.
+    Its initial weights come from a generator seeded with ``seed`` and its fit from the fit's seed
+    alone (the global torch generator is neither read nor changed), so a fit does not depend on what
+    ran before it.
     """
 
     kind = "S"
 
     def __init__(self, arm: ArmSpec, hidden: tuple[int, ...] = (30, 30), seed: int = 0) -> None:
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(seed)
-            super().__init__(arm, hidden)
+        super().__init__(arm, hidden, generator=torch.Generator().manual_seed(seed))
 
     def fit_log(self, log: MotionLog, steps: int = 3000, seed: int = 0) -> dict[str, float]:
         """Fit to ``log``; returns (and keeps) the RMSE of every feature on held-out worlds, twist included."""
@@ -201,8 +200,7 @@ class SelfSupervisedInputBase(LearnedInputBase):
         reach = float(np.abs(log.bar[..., :2]).max())
         self.out_scale.copy_(torch.as_tensor([reach, reach, 1.0, 1.0]))
         x, y = _pose_pairs(log, train)
-        with torch.random.fork_rng(devices=[]):
-            regress(self.pose, lambda z: (z[:, :n],), x, y, steps, seed, self)
+        regress(self.pose, lambda z: (z[:, :n],), x, y, steps, seed, self)
         x_held = log.robot_obs[:, held].reshape(-1, 2 * n)
         self.fit_error = rmse(self.forward, lambda z: (z,), x_held, _features(log.bar[:, held]), FEATURES)
         return self.fit_error
@@ -237,9 +235,7 @@ class SelfSupervisedOutputBase(_ArmNet):
     def __init__(self, arm: ArmSpec, hidden: tuple[int, ...] = (64, 64), seed: int = 0) -> None:
         super().__init__(arm)
         n = arm.n_joints
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(seed)
-            self.net = mlp(n, hidden, 3 * n)
+        self.net = mlp(n, hidden, 3 * n, generator=torch.Generator().manual_seed(seed))
         self.register_buffer("twist_scale", torch.ones(3))
         """The spread of the tracked twist (m/s, m/s, rad/s): the network's output units."""
         self.register_buffer("latency", torch.zeros((), dtype=torch.int64))
@@ -274,8 +270,7 @@ class SelfSupervisedOutputBase(_ArmNet):
         self.twist_scale.copy_(torch.as_tensor(y.std(0) + 1e-6, dtype=torch.float32))
         n = self.arm.n_joints
         split = lambda z: (z[:, :n], z[:, n:])  # noqa: E731  (joint angles, command)
-        with torch.random.fork_rng(devices=[]):
-            regress(self.predicted_twist, split, x, y, steps, seed, self)
+        regress(self.predicted_twist, split, x, y, steps, seed, self)
         self.fit_error = rmse(self.predicted_twist, split, *_response_pairs(log, latency, held), INSTRUCTION)
         self.fit_error["latency_steps"] = float(latency)
         return self.fit_error

@@ -48,8 +48,8 @@ from unn.experiments.run_folder import (
     save_checkpoint,
 )
 from unn.files import atomic_torch_save, atomic_write, remove_stale_temp_files
+from unn.nets import NetworkConfig
 from unn.policy.agents import Critic, ModularPolicy, baseline
-from unn.policy.networks import NetworkConfig
 from unn.policy.notice import Notice, NoticeSignature
 from unn.robots.spec import resolve_arm
 
@@ -129,7 +129,8 @@ class TrainConfig:
     total_steps: int = 3_000_000
     """Training budget in env steps: at least one rollout batch, at most 1e10."""
     seed: int = 0
-    """Seed of the networks' initialization, the env episodes and the minibatch order: 0 .. 2^32 - 1."""
+    """Seed of the networks' initialization, the env episodes, the sampled actions and the minibatch order:
+    0 .. 2^32 - 1."""
     eval_presets: int | None = None
     """Evaluate the final agent on presets 0 .. N-1 (0 to skip; default: all of the task's presets, 2000 for the
     catcher, 1500 for the double-catcher)."""
@@ -242,13 +243,16 @@ def signature_for(env: gym.vector.VectorEnv, env_id: str) -> NoticeSignature:
 def build_agent(config: TrainConfig, env: gym.vector.VectorEnv, run_dir: Path, notice: Notice | None) -> ModularPolicy:
     """The policy a job trains, with its critic, its bases built (B fitted, C initialized) and saved to the run
     folder. Where its Gaussian sits follows from the bases (`ModularPolicy`): on the notice through A/B bases,
-    on the C/D output bases under the frozen ``notice`` of an ``agent=bases`` job (`frozen_notice`).
+    on the C/D output bases under the frozen ``notice`` of an ``agent=bases`` job (`frozen_notice`). The
+    trained networks are initialized from one generator seeded with ``config.seed`` (the bases draw from
+    their own), so they depend on the seed alone, not on the bases built before them.
     """
     arms = [resolve_arm(r) for r in config.env.robots]
     net = config.network
     n_obs = observation_size(env)
+    generator = torch.Generator().manual_seed(config.seed)
     if config.agent == "baseline":
-        return baseline(arms, n_obs, net.hidden, net.critic_hidden, **net.log_std_kwargs())
+        return baseline(arms, n_obs, net.hidden, net.critic_hidden, generator=generator, **net.log_std_kwargs())
     inputs, outputs = [], []
     changes = config.env.spec.changes_in(config.env_kwargs())
     for k, (arm, kind) in enumerate(zip(arms, config.bases.types, strict=True)):
@@ -263,8 +267,8 @@ def build_agent(config: TrainConfig, env: gym.vector.VectorEnv, run_dir: Path, n
         inputs.append(input_base)
         outputs.append(output_base)
     if config.agent == "notice":
-        notice = Notice(signature_for(env, config.env_id), net.hidden, **net.log_std_kwargs())
-    return ModularPolicy(notice, inputs, outputs, Critic(n_obs, net.critic_hidden))
+        notice = Notice(signature_for(env, config.env_id), net.hidden, generator=generator, **net.log_std_kwargs())
+    return ModularPolicy(notice, inputs, outputs, Critic(n_obs, net.critic_hidden, generator))
 
 
 def observation_size(env: gym.vector.VectorEnv) -> int:
@@ -339,8 +343,6 @@ def train(
     """
     run_dir = Path(run_dir)
     check_run_folder(run_dir, config, resume)
-    torch.set_num_threads(1)
-    torch.manual_seed(config.seed)
     env = make_train_env(config)
     notice = frozen_notice(config, env)
     ppo = None
