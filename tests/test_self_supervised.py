@@ -66,10 +66,10 @@ def test_the_latency_is_measured_from_the_log(delay):
 @pytest.mark.xfail(
     strict=True,
     reason="bound not met at this budget (4096 babbling samples, 800 fit steps): the bar position's RMSE against "
-    "forward kinematics is 0.103 m (x) and 0.088 m (y) on a fresh babbling log (seed 9), 0.051/0.049 m on the "
-    "fitting log, held-out fit_error bar_x 0.061 m, against the 0.06 m bound; the tracker agrees with FK within "
-    "7.8 mm, so the compared quantities are right and the model generalizes too little (same numbers before "
-    "the rebase onto the task registry)",
+    "forward kinematics is 0.099 m (x) and 0.082 m (y) on a fresh babbling log (seed 9), 0.057/0.044 m on the "
+    "fitting log, held-out fit_error bar_x 0.075 m, against the 0.06 m bound; the tracker agrees with FK within "
+    "7.8 mm, so the compared quantities are right and the model generalizes too little (before the merge of "
+    "main's generators: 0.103/0.088 m, fit_error 0.061 m, the same before the rebase onto the task registry)",
 )
 def test_the_s_forward_model_matches_the_analytical_one_on_an_unchanged_arm(arm3_bases):
     """Fitted to the tracked pose of 4096 samples, the network's bar position is within a few
@@ -121,8 +121,9 @@ def test_on_a_redundant_arm_the_s_output_base_picks_a_s_null_space_solution():
 @pytest.mark.xfail(
     strict=True,
     reason="bound not met at this budget (4096 samples, 800 fit steps): the S base's mean bar position error "
-    "against the tracker is 0.0336 m, the nominal model's 0.0158 m (bound: under half of it, 0.0079 m); "
-    "the same fit as the unchanged arm's, 5 cm RMSE (same numbers before the rebase onto the task registry)",
+    "against the tracker is 0.0303 m, the nominal model's 0.0158 m (bound: under half of it, 0.0079 m); "
+    "the same fit as the unchanged arm's, 5 cm RMSE (0.0336 m before the merge of main's generators, "
+    "also before the rebase onto the task registry)",
 )
 def test_s_bases_inside_a_drifted_arm_learn_its_true_geometry():
     change = RobotChange(link_drift={0: 0.05, 1: -0.04})
