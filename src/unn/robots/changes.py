@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -41,7 +40,7 @@ from typing import Any
 
 import numpy as np
 
-from unn.robots.spec import ArmSpec
+from unn.robots.spec import ArmSpec, read_toml_file
 
 _PER_JOINT = ("torque_loss", "friction", "link_drift", "encoder_offset")
 """Fields that map a joint (or link) index to a number."""
@@ -186,18 +185,7 @@ def change_from_dict(data: Mapping[str, Any], where: str = "change") -> RobotCha
 def load_change(path: str | Path) -> RobotChange:
     """Read the ``[change]`` table of a TOML file (nothing else may be in the file)."""
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_bytes().decode("utf-8"))
-    except FileNotFoundError:
-        raise ValueError(f"change file {path} does not exist") from None
-    except IsADirectoryError:
-        raise ValueError(f"change file {path} is a folder, not a TOML file") from None
-    except OSError as e:
-        raise ValueError(f"change file {path} cannot be read: {e.strerror or e}") from None
-    except UnicodeDecodeError:
-        raise ValueError(f"change file {path} is not a TOML file: it is not UTF-8 text") from None
-    except tomllib.TOMLDecodeError as e:
-        raise ValueError(f"change file {path} is not valid TOML: {e}") from None
+    data = read_toml_file(path, "change")
     if set(data) != {"change"}:
         extra = sorted(set(data) - {"change"})
         what = f"unknown table(s) or key(s) {extra}" if extra else "no [change] table"
