@@ -119,33 +119,16 @@ def run_ours(agent: str, args: argparse.Namespace, bar: int) -> Judge:
 
 
 def run_sb3(args: argparse.Namespace, bar: int) -> Judge:
-    from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
+    from train_speed import sb3_ppo  # the same SB3 settings as the speed benchmark (a script beside this one)
 
     from unn.integrations.sb3 import make_sb3_vec_env
 
     clock = Clock()
     judge = Judge("sb3", args, bar, clock)
     venv = VecNormalize(VecMonitor(make_sb3_vec_env(CATCHER_ID, 64, seed=args.seed, robot=ROBOT)), gamma=0.99)
-    model = PPO(
-        "MultiInputPolicy",
-        venv,
-        learning_rate=lambda frac: frac * 3e-4,
-        n_steps=64,
-        batch_size=1024,
-        n_epochs=5,
-        gamma=0.99,
-        gae_lambda=0.95,
-        clip_range=0.2,
-        ent_coef=0.0,
-        vf_coef=0.5,
-        max_grad_norm=0.5,
-        policy_kwargs={"net_arch": {"pi": [64, 64], "vf": [64, 64]}, "activation_fn": torch.nn.Tanh},
-        device="cpu",
-        seed=args.seed,
-        verbose=0,
-    )
+    model = sb3_ppo("MultiInputPolicy", venv, n_steps=64, batch_size=1024, n_epochs=5, seed=args.seed)
 
     def policy(obs: dict[str, np.ndarray]) -> np.ndarray:
         return model.predict(venv.normalize_obs(obs), deterministic=True)[0]

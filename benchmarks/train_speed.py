@@ -61,6 +61,30 @@ SUBPROC_WORKERS = 2
 """SB3's SubprocVecEnv: one worker process per core."""
 
 
+def sb3_ppo(policy: str, venv, n_steps: int, batch_size: int, n_epochs: int, seed: int):
+    """Stable-Baselines3 PPO with this project's PPO settings (lr 3e-4 annealed, 64-64 tanh networks)."""
+    from stable_baselines3 import PPO as SB3PPO
+
+    return SB3PPO(
+        policy,
+        venv,
+        learning_rate=lambda frac: frac * 3e-4,
+        n_steps=n_steps,
+        batch_size=batch_size,
+        n_epochs=n_epochs,
+        gamma=0.99,
+        gae_lambda=0.95,
+        clip_range=0.2,
+        ent_coef=0.0,
+        vf_coef=0.5,
+        max_grad_norm=0.5,
+        policy_kwargs={"net_arch": {"pi": [64, 64], "vf": [64, 64]}, "activation_fn": torch.nn.Tanh},
+        device="cpu",
+        seed=seed,
+        verbose=0,
+    )
+
+
 class Ours:
     """Our PPO on the native vector env; `iterate` returns the seconds of one PPO iteration."""
 
@@ -105,7 +129,6 @@ class SB3:
 
     def __init__(self, args: argparse.Namespace, vec: str, seed: int = 0) -> None:
         from gymnasium.wrappers import FlattenObservation
-        from stable_baselines3 import PPO as SB3PPO
         from stable_baselines3.common.callbacks import BaseCallback
         from stable_baselines3.common.env_util import make_vec_env
         from stable_baselines3.common.vec_env import SubprocVecEnv, VecMonitor, VecNormalize
@@ -144,24 +167,7 @@ class SB3:
             )
             n_steps = rollout // venv.num_envs
         self.venv = VecNormalize(venv, norm_obs=True, norm_reward=True, gamma=0.99)
-        self.model = SB3PPO(
-            policy,
-            self.venv,
-            learning_rate=lambda frac: frac * 3e-4,
-            n_steps=n_steps,
-            batch_size=args.batch_size,
-            n_epochs=args.epochs,
-            gamma=0.99,
-            gae_lambda=0.95,
-            clip_range=0.2,
-            ent_coef=0.0,
-            vf_coef=0.5,
-            max_grad_norm=0.5,
-            policy_kwargs={"net_arch": {"pi": [64, 64], "vf": [64, 64]}, "activation_fn": torch.nn.Tanh},
-            device="cpu",
-            seed=seed,
-            verbose=0,
-        )
+        self.model = sb3_ppo(policy, self.venv, n_steps, args.batch_size, args.epochs, seed)
         self.clock = Clock()
         self.rollout = rollout
 
