@@ -138,9 +138,9 @@ def test_a_bad_config_file_is_refused_naming_file_and_field_and_nothing_is_writt
 @pytest.mark.parametrize(
     ("content", "message"),
     [
-        (bytes(range(256)), "not a TOML file (not UTF-8 text)"),
+        (bytes(range(256)), "is not a TOML file: it is not UTF-8 text"),
         (b"\x00\x01binary\x02" * 10, "not valid TOML"),
-        (b"\x89PNG\r\n\x1a\n" + bytes(40), "not a TOML file (not UTF-8 text)"),
+        (b"\x89PNG\r\n\x1a\n" + bytes(40), "is not a TOML file: it is not UTF-8 text"),
     ],
 )
 def test_a_binary_config_file_is_refused_naming_it(content, message, tmp_path, capsys):
@@ -156,7 +156,7 @@ def test_a_missing_or_folder_config_file_is_refused(tmp_path, capsys):
     assert main(["train", "--config", str(tmp_path / "none.toml")]) == 2
     assert f"config file {tmp_path / 'none.toml'} does not exist" in " ".join(capsys.readouterr().err.split())
     assert main(["train", "--config", str(tmp_path)]) == 2
-    assert "is not a file" in capsys.readouterr().err
+    assert f"config file {tmp_path} is a folder, not a TOML file" in " ".join(capsys.readouterr().err.split())
 
 
 def test_a_bad_override_names_the_command_line(tmp_path, capsys):

@@ -22,11 +22,11 @@ from rich.console import Console
 from rich.table import Table
 from rich.text import Text
 
-from unn.config import add_options, from_table, merge, option_values, read_toml
+from unn.config import add_options, from_table, merge, option_values
 from unn.envs.tasks import CATCHER, TaskSpec, get_task, task_names
 from unn.evaluation import EvalResult, RandomPolicy, ZeroPolicy, compare, evaluate, record_episode
 from unn.experiments.train import MAX_SEED, MAX_TOTAL_STEPS, TrainConfig
-from unn.files import FolderBusy, check_writable_file
+from unn.files import FolderBusy, check_writable_file, read_toml
 from unn.robots.spec import PRESET_NAMES, resolve_arm
 from unn.ui import progress_bar
 

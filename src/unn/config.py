@@ -25,12 +25,10 @@ import inspect
 import json
 import math
 import textwrap
-import tomllib
 import types
 import typing
 from collections.abc import Callable
 from functools import cache
-from pathlib import Path
 from typing import Any, Literal, TypeVar
 
 T = TypeVar("T")
@@ -198,25 +196,6 @@ def _field_value(value: Any, tp: Any, where: str, path: str) -> Any:
             raise ValueError(f"{where}: {path}: expected a table, got {value!r}")
         return {key: _field_value(v, args[1], where, f"{path}.{key}") for key, v in value.items()}
     return convert(value, tp, f"{where}: {path}")
-
-
-def read_toml(path: str | Path, what: str = "config") -> dict[str, Any]:
-    """A TOML file's table; a missing, binary or malformed file is a ValueError naming it."""
-    path = Path(path)
-    if not path.exists():
-        raise ValueError(f"{what} file {path} does not exist")
-    if not path.is_file():
-        raise ValueError(f"{what} file {path} is not a file")
-    try:
-        text = path.read_bytes().decode("utf-8")
-    except UnicodeDecodeError:
-        raise ValueError(f"{path}: not a TOML file (not UTF-8 text)") from None
-    except OSError as e:
-        raise ValueError(f"{path}: cannot be read ({e.strerror})") from None
-    try:
-        return tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise ValueError(f"{path}: not valid TOML: {e}") from None
 
 
 def merge(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:

@@ -9,6 +9,9 @@ Torch files (notices, bases, agents, checkpoints) carry a SHA-256 checksum of th
 checked on load: torch's zip reader does not check its own CRCs, so flipped bytes in a tensor
 would otherwise load silently. Their floating-point tensors must also be finite.
 
+TOML files (configs, experiments, arms, robot changes) are read by `read_toml`, whose errors name
+the file and what it was meant to be.
+
 Folders that one process writes at a time (run folders, reproduction jobs) are held with
 `folder_lock`.
 """
@@ -22,6 +25,7 @@ import io
 import os
 import platform
 import tempfile
+import tomllib
 import warnings
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -269,3 +273,21 @@ def check_writable_file(path: str | Path, what: str) -> None:
         check_writable_folder(path.parent, "folder")
     except ValueError as e:
         raise ValueError(f"{what} {path} cannot be written: {e}") from None
+
+
+def read_toml(path: str | Path, what: str = "config") -> dict[str, Any]:
+    """The table of a TOML file; a missing, folder, binary or malformed file is a ValueError naming
+    the file as a ``what`` file (``"config"``, ``"arm"``, ...)."""
+    path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"{what} file {path} is a folder, not a TOML file")
+    try:
+        return tomllib.loads(path.read_bytes().decode("utf-8"))
+    except FileNotFoundError:
+        raise ValueError(f"{what} file {path} does not exist") from None
+    except OSError as e:
+        raise ValueError(f"{what} file {path} cannot be read: {e.strerror or e}") from None
+    except UnicodeDecodeError:
+        raise ValueError(f"{what} file {path} is not a TOML file: it is not UTF-8 text (a binary file?)") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ValueError(f"{what} file {path} is not valid TOML: {e}") from None

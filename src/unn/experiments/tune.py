@@ -37,10 +37,10 @@ from typing import Any
 
 import numpy as np
 
-from unn.config import from_table, read_toml, set_path, to_toml
+from unn.config import from_table, set_path, to_toml
 from unn.experiments.reproduce.runner import JobBusy, connect_ray, job_lock
 from unn.experiments.train import TrainConfig, train
-from unn.files import atomic_write
+from unn.files import atomic_write, read_toml
 
 TUNED_AGENTS = ("notice", "baseline")
 SPEC_FILE = "tune.toml"

@@ -40,7 +40,8 @@ from typing import Any
 
 import numpy as np
 
-from unn.robots.spec import ArmSpec, read_toml_file
+from unn.files import read_toml
+from unn.robots.spec import ArmSpec
 
 _PER_JOINT = ("torque_loss", "friction", "link_drift", "encoder_offset")
 """Fields that map a joint (or link) index to a number."""
@@ -185,7 +186,7 @@ def change_from_dict(data: Mapping[str, Any], where: str = "change") -> RobotCha
 def load_change(path: str | Path) -> RobotChange:
     """Read the ``[change]`` table of a TOML file (nothing else may be in the file)."""
     path = Path(path)
-    data = read_toml_file(path, "change")
+    data = read_toml(path, "change")
     if set(data) != {"change"}:
         extra = sorted(set(data) - {"change"})
         what = f"unknown table(s) or key(s) {extra}" if extra else "no [change] table"

@@ -15,6 +15,8 @@ from dataclasses import dataclass, fields
 from importlib import resources
 from pathlib import Path
 
+from unn.files import read_toml
+
 PRESET_NAMES = ("arm3", "arm4", "arm5", "arm6")
 
 
@@ -129,26 +131,10 @@ def arm_from_dict(data: dict, name: str = "arm") -> ArmSpec:
     return ArmSpec(**{"name": name, **data})
 
 
-def read_toml_file(path: Path, what: str) -> dict:
-    """The table of a TOML file; a missing, folder, binary or malformed file is a ValueError naming ``what``."""
-    if path.is_dir():
-        raise ValueError(f"{what} file {path} is a folder, not a TOML file")
-    try:
-        return tomllib.loads(path.read_bytes().decode("utf-8"))
-    except FileNotFoundError:
-        raise ValueError(f"{what} file {path} does not exist") from None
-    except OSError as e:
-        raise ValueError(f"{what} file {path} cannot be read: {e.strerror or e}") from None
-    except UnicodeDecodeError:
-        raise ValueError(f"{what} file {path} is not a TOML file: it is not UTF-8 text (a binary file?)") from None
-    except tomllib.TOMLDecodeError as e:
-        raise ValueError(f"{what} file {path} is not valid TOML: {e}") from None
-
-
 def load_arm(path: str | Path) -> ArmSpec:
     """Read an arm from a TOML file whose keys are `ArmSpec` fields (name defaults to the file stem)."""
     path = Path(path)
-    data = read_toml_file(path, "arm")
+    data = read_toml(path, "arm")
     try:
         return arm_from_dict(data, name=path.stem)
     except ValueError as e:

@@ -26,10 +26,11 @@ from typing import Any, ClassVar
 
 from unn.algorithm.ppo import PPOConfig
 from unn.bases.files import BasesConfig, check_base_type
-from unn.config import from_table, read_toml
+from unn.config import from_table
 from unn.envs.tasks import TaskSpec, get_task
 from unn.experiments.reproduce.provenance import REPO_ROOT
 from unn.experiments.train import TrainConfig
+from unn.files import read_toml
 from unn.nets import NetworkConfig
 
 TARGETS = ("table1", "table2", "table3", "table4", "fig5", "fig6", "fig8")
