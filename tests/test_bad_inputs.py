@@ -256,7 +256,7 @@ CLI_CASES = [
     (
         "bases-file-as-notice",
         ["train", *TINY, "--agent", "bases", "--bases", "C", "--notice", "{I}/bases_arm4.pt"],
-        "is not a notice file (format 'unn-bases/1', expected unn-notice/2)",
+        "is not a notice file (format 'unn-bases/1', expected unn-notice/3)",
     ),
     ("bases-not-c-or-d", ["train", "--agent", "bases", "--bases", "A", "--notice", "{I}/notice.pt"], "trains C or D"),
     ("notice-through-c", ["train", "--agent", "notice", "--bases", "C"], "fixed bases (A, B or S)"),

@@ -180,15 +180,16 @@ def test_exported_baseline_matches_its_actor(tmp_path):
 
 
 def test_exported_double_catcher_with_b_and_c_bases_matches():
-    """Two robots and every learned base type: A and B input bases, B and C output bases."""
+    """Two robots and every learned base type: A and B input bases, B and C output bases; a notice that
+    computes its task-frame features (`unn.policy.frames`) inside the graph."""
     config = TrainConfig(env={"task": "double-catcher", "robots": ("arm3", "arm4")}, bases={"types": ("A", "B")})
     left, right = config.env_kwargs()["robots"]
     vec = gym.make_vec(config.env_id, num_envs=1, vectorization_mode="vector_entry_point", **config.env_kwargs())
     torch.manual_seed(0)
-    notice = Notice(signature_for(vec, config.env_id))
+    notice = Notice(signature_for(vec, config.env_id), frame=config.notice_frame())  # with its task frame
     with torch.no_grad():
         notice.net[-1].weight.mul_(60.0)  # instructions up to about 1.3: some clipped
-    notice.norm.update(torch.randn(500, notice.signature.n_inputs, dtype=torch.float64) * 0.5)
+    notice.norm.update(torch.randn(500, notice.norm.mean.shape[0], dtype=torch.float64) * 0.5)
     b_in, b_out, c_out = LearnedInputBase(right), LearnedOutputBase(left), RLOutputBase(right, "C")
     b_in.fit(samples=2000, steps=300, seed=0)
     b_out.fit(samples=2000, steps=300, seed=1)

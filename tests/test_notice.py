@@ -90,7 +90,7 @@ def test_a_notice_of_the_old_interface_is_refused_by_name(tmp_path):
     notice = Notice(SIGNATURE)
     payload = {"format": "unn-notice/1", "signature": {}, "hidden": [64, 64], "state": notice.state_dict()}
     atomic_torch_save(payload, path)
-    with pytest.raises(ValueError, match=r"old interface unn-notice/1 .*reads unn-notice/2: retrain the notice"):
+    with pytest.raises(ValueError, match=r"old interface unn-notice/1 .*reads unn-notice/3: retrain the notice"):
         Notice.load(path)
 
 

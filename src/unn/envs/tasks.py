@@ -72,6 +72,12 @@ class TaskSpec:
     """The registered time limit (steps)."""
     takes_changes: bool = False
     """Its env takes robot changes as ``change=`` (module docstring)."""
+    frame: tuple[str, ...] = ()
+    """The object the task moves and, if any, where to: prefixes of task-observation entries (``("beam",
+    "target")``: ``beam_x``, ``beam_y``, ``beam_vx``, ``beam_vy``, ``beam_cos``, ``beam_sin``, ``target_x``, ...),
+    from which a notice can see the task in each bar's frame (`unn.policy.frames`). Empty: no object."""
+    task_frame: bool = False
+    """Whether its notices see that frame by default (`NetworkConfig.task_frame` overrides)."""
 
     def __post_init__(self) -> None:
         if not re.fullmatch(r"[a-z][a-z0-9-]*", self.name):
@@ -82,6 +88,9 @@ class TaskSpec:
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"task {self.name}: {field} must be a positive integer, got {value!r}")
         object.__setattr__(self, "default_robots", tuple(self.default_robots))  # a list given is kept as a tuple
+        object.__setattr__(self, "frame", tuple(self.frame))
+        if self.task_frame and not self.frame:
+            raise ValueError(f"task {self.name}: task_frame needs a frame (the object the task moves)")
         if len(self.default_robots) != self.n_robots:
             raise ValueError(
                 f"task {self.name}: give {self.n_robots} default robot(s), got {list(self.default_robots)}"
@@ -213,6 +222,7 @@ CATCHER = register_task(
         default_robots=("arm3",),
         oracle="unn.control.oracle:CatcherOracle",
         takes_changes=True,
+        frame=("ball",),
     )
 )
 """The paper's catcher (section IV-B): an arm catches a falling ball on its bar."""
@@ -227,6 +237,8 @@ DOUBLE_CATCHER = register_task(
         default_robots=("arm3", "arm3"),
         oracle="unn.control.double_oracle:DoubleCatcherOracle",
         takes_changes=True,
+        frame=("beam", "target"),
+        task_frame=True,  # measured: README, "The double-catcher learns"
     )
 )
 """The paper's double-catcher (section IV-D): two arms catch a falling beam and carry it to a target."""

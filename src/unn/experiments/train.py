@@ -164,6 +164,10 @@ class TrainConfig:
                 raise ValueError("agent=bases needs notice_path: the frozen notice to train bases under")
             if not set(self.bases.types) & {"C", "D"}:
                 raise ValueError(f"agent=bases trains C or D bases, got {list(self.bases.types)}")
+        if self.network.task_frame is not None and self.agent != "notice":
+            raise ValueError(f"NetworkConfig.task_frame is what a trained notice sees: agent={self.agent} has none")
+        if self.network.task_frame and not self.env.spec.frame:
+            raise ValueError(f"NetworkConfig.task_frame: the {self.env.task} names no object to see from the bars")
         n_presets = self.env.spec.n_presets
         if self.eval_presets is None:
             self.eval_presets = n_presets
@@ -191,6 +195,11 @@ class TrainConfig:
 
     def env_kwargs(self) -> dict[str, Any]:
         return self.env.env_kwargs()
+
+    def notice_frame(self) -> tuple[str, ...]:
+        """The task frame a notice trained by this config sees (`unn.policy.frames`): the task's, if wanted."""
+        wanted = self.env.spec.task_frame if self.network.task_frame is None else self.network.task_frame
+        return self.env.spec.frame if wanted else ()
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -267,7 +276,10 @@ def build_agent(config: TrainConfig, env: gym.vector.VectorEnv, run_dir: Path, n
         inputs.append(input_base)
         outputs.append(output_base)
     if config.agent == "notice":
-        notice = Notice(signature_for(env, config.env_id), net.hidden, generator=generator, **net.log_std_kwargs())
+        frame = config.notice_frame()
+        notice = Notice(
+            signature_for(env, config.env_id), net.hidden, generator=generator, frame=frame, **net.log_std_kwargs()
+        )
     return ModularPolicy(notice, inputs, outputs, Critic(n_obs, net.critic_hidden, generator))
 
 

@@ -22,6 +22,9 @@ class NetworkConfig:
     """Initial log standard deviation of the trained Gaussian: on the notice's instructions, or on the baseline's
     or the C/D bases' joint actions. Default: each one's own, -2.0 for the notice (of the instruction range),
     -0.5 for joint actions (of the joint speed)."""
+    task_frame: bool | None = None
+    """Give a notice task-frame features (the task's object in each bar's frame, its target relative to it:
+    `unn.policy.frames`). Default: the task's choice (`TaskSpec.task_frame`: on for the double-catcher)."""
 
     def __post_init__(self) -> None:
         self.hidden, self.critic_hidden = tuple(self.hidden), tuple(self.critic_hidden)

@@ -132,7 +132,7 @@ class ModularPolicy(nn.Module):
             instructions = self._instructions(s_prime)
             raw = torch.cat([base.inputs(u, obs[key]) for base, u, key in self._trained_robots(obs, instructions)], -1)
         else:
-            raw = s_prime
+            raw = self.notice.inputs(s_prime)
         x = self.normalize(raw)
         dist = self.distribution(x)
         action = dist.sample(generator)

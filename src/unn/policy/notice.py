@@ -18,10 +18,13 @@ from torch import nn
 from unn.bases.interface import FEATURES, INSTRUCTION, INSTRUCTION_SCALE
 from unn.files import atomic_torch_save, read_torch_file
 from unn.nets import RunningNorm, mlp
+from unn.policy.frames import frame_features, frame_names
 
-NOTICE_FORMAT = "unn-notice/2"
-"""2: instructions of up to 8 m/s, 8 m/s, 10 rad/s through saturating A bases. 1 (before
-2026-12-15): up to 2 m/s, 2 m/s, 4 rad/s through damped A bases; such notices cannot be loaded."""
+NOTICE_FORMAT = "unn-notice/3"
+"""3: a notice may have a task frame (`unn.policy.frames`). 2: instructions of up to 8 m/s, 8 m/s,
+10 rad/s through saturating A bases (read as a notice without a frame). 1 (before 2026-12-15): up to
+2 m/s, 2 m/s, 4 rad/s through damped A bases; such notices cannot be loaded."""
+READABLE_FORMATS = (NOTICE_FORMAT, "unn-notice/2")
 OLD_FORMATS = {"unn-notice/1": "instructions of +-2 m/s through damped A bases"}
 
 
@@ -83,12 +86,16 @@ class PolicyNetwork(nn.Module):
         self.net = mlp(n_inputs, self.hidden, n_outputs, out_gain=0.01, generator=generator)
         self.log_std = nn.Parameter(torch.full((n_outputs,), log_std))
 
+    def inputs(self, x: torch.Tensor) -> torch.Tensor:
+        """What the network reads of an input ``x``: ``x`` itself (a notice may add task-frame features)."""
+        return x
+
     def mean(self, x_normalized: torch.Tensor) -> torch.Tensor:
         return self.net(x_normalized)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """The deterministic output (the Gaussian's mean) for a raw (unnormalized) input."""
-        return self.net(self.norm(x))
+        return self.net(self.norm(self.inputs(x)))
 
 
 class Notice(PolicyNetwork):
@@ -96,6 +103,8 @@ class Notice(PolicyNetwork):
 
     The initial std, e^-2 = 0.135 of the instruction range (about 1.1 m/s), is about the physical
     size of the baseline's (0.61 of 3 rad/s per joint); e^-0.5 of the wide range flung the arm.
+    ``frame`` (``(object,)`` or ``(object, target)``, task-observation prefixes; empty for none) adds
+    task-frame features to what the network reads (`unn.policy.frames`); it is saved with the notice.
     """
 
     def __init__(
@@ -104,10 +113,20 @@ class Notice(PolicyNetwork):
         hidden: tuple[int, ...] = (64, 64),
         log_std: float = -2.0,
         generator: torch.Generator | None = None,
+        frame: tuple[str, ...] = (),
     ) -> None:
         widths = (len(signature.instruction),) * signature.n_robots
-        super().__init__(signature.n_inputs, hidden, widths, log_std, generator)
+        self.frame = tuple(frame)
+        n_frame = len(frame_names(self.frame, signature.n_robots, signature.task_obs))
+        super().__init__(signature.n_inputs + n_frame, hidden, widths, log_std, generator)
         self.signature = signature
+
+    def inputs(self, x: torch.Tensor) -> torch.Tensor:
+        """``s'``, then its task-frame features if the notice has a frame."""
+        if not self.frame:
+            return x
+        extra = frame_features(x, self.frame, self.signature.n_robots, self.signature.task_obs)
+        return torch.cat([x, extra], dim=-1)
 
     # ------------------------------------------------------------------ files
     def save(self, path: str | Path) -> Path:
@@ -116,6 +135,7 @@ class Notice(PolicyNetwork):
             "format": NOTICE_FORMAT,
             "signature": asdict(self.signature),
             "hidden": list(self.hidden),
+            "frame": list(self.frame),
             "state": self.state_dict(),
         }
         return atomic_torch_save(payload, path)
@@ -129,13 +149,13 @@ class Notice(PolicyNetwork):
                 f"{path} is a notice of the old interface {payload['format']} "
                 f"({OLD_FORMATS[payload['format']]}); this version reads {NOTICE_FORMAT}: retrain the notice"
             )
-        if payload.get("format") != NOTICE_FORMAT:
+        if payload.get("format") not in READABLE_FORMATS:
             raise ValueError(
                 f"{path} is not a notice file (format {payload.get('format')!r}, expected {NOTICE_FORMAT})"
             )
         try:
             signature = NoticeSignature.from_dict(payload["signature"])
-            notice = cls(signature, tuple(payload["hidden"]))
+            notice = cls(signature, tuple(payload["hidden"]), frame=tuple(payload.get("frame", ())))
             notice.load_state_dict(payload["state"])
         except (KeyError, TypeError, RuntimeError) as e:
             raise ValueError(f"{path} is a damaged notice file: {e}") from None
