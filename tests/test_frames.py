@@ -1,6 +1,7 @@
 """Task-frame features (`unn.policy.frames`): by hand, the notice that reads them, and the config that asks."""
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -8,6 +9,7 @@ import torch
 
 from unn.envs.catcher import CatcherTask
 from unn.envs.double_catcher import DoubleCatcherTask
+from unn.envs.tasks import get_task
 from unn.experiments.train import TrainConfig
 from unn.policy.frames import frame_features, frame_names
 from unn.policy.notice import Notice, NoticeSignature
@@ -73,11 +75,16 @@ def test_a_notice_with_a_frame_reads_them_and_keeps_its_frame_in_its_file(tmp_pa
     assert plain.frame == () and torch.equal(plain.inputs(s_prime), s_prime)
 
 
-def test_the_double_catcher_s_notices_see_the_frame_by_default_and_the_catcher_s_do_not():
-    assert TrainConfig(env={"task": "double-catcher"}).notice_frame() == ("beam", "target")
-    assert TrainConfig(env={"task": "double-catcher"}, network={"task_frame": False}).notice_frame() == ()
+def test_a_notice_sees_the_frame_when_asked_and_by_default_only_where_its_task_says_so():
+    assert TrainConfig(env={"task": "double-catcher"}).notice_frame() == ()
+    asked = TrainConfig(env={"task": "double-catcher"}, network={"task_frame": True})
+    assert asked.notice_frame() == ("beam", "target")
     assert TrainConfig().notice_frame() == ()
     assert TrainConfig(network={"task_frame": True}).notice_frame() == ("ball",)
+    on = replace(get_task("catcher"), name="catcher-seen-from-the-bar", task_frame=True)
+    assert on.task_frame and TrainConfig().network.task_frame is None
+    with pytest.raises(ValueError, match="task_frame needs a frame"):
+        replace(get_task("catcher"), frame=(), task_frame=True)
 
 
 @pytest.mark.parametrize("agent", ["baseline", "bases"])

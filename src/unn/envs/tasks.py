@@ -237,8 +237,7 @@ DOUBLE_CATCHER = register_task(
         default_robots=("arm3", "arm3"),
         oracle="unn.control.double_oracle:DoubleCatcherOracle",
         takes_changes=True,
-        frame=("beam", "target"),
-        task_frame=True,  # measured: README, "The double-catcher learns"
+        frame=("beam", "target"),  # off by default: it did not make the catch reliable (README, issue 10)
     )
 )
 """The paper's double-catcher (section IV-D): two arms catch a falling beam and carry it to a target."""

@@ -24,7 +24,7 @@ class NetworkConfig:
     -0.5 for joint actions (of the joint speed)."""
     task_frame: bool | None = None
     """Give a notice task-frame features (the task's object in each bar's frame, its target relative to it:
-    `unn.policy.frames`). Default: the task's choice (`TaskSpec.task_frame`: on for the double-catcher)."""
+    `unn.policy.frames`). Default: the task's choice (`TaskSpec.task_frame`; off for this repository's tasks)."""
 
     def __post_init__(self) -> None:
         self.hidden, self.critic_hidden = tuple(self.hidden), tuple(self.critic_hidden)

@@ -9,8 +9,9 @@ the double-catcher's beam) in the world frame. A notice with a *frame* also sees
 * once: the target's position relative to the object, in the world frame, and (if both have one)
   the angle from the object to the target as cos, sin.
 
-They are the quantities a hand-written controller would compute first. The notice could learn them
-from ``s'``, but on the double-catcher most seeds did not (README, "The double-catcher learns").
+They are the quantities a hand-written controller would compute first; the notice could learn them
+from ``s'``. Measured on the double-catcher, they did not make its catch reliable (README, issue 10),
+so no task turns them on by default (`--network.task-frame` does).
 Written in torch with products only (no atan2), so an exported notice computes them in ONNX too.
 """
 
