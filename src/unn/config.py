@@ -42,7 +42,10 @@ def field_docs(cls: type) -> dict[str, str]:
         source = textwrap.dedent(inspect.getsource(cls))
     except (OSError, TypeError):  # no source available (a frozen application): no help text
         return {}
-    body = ast.parse(source).body[0].body
+    node = ast.parse(source).body[0]
+    if not isinstance(node, ast.ClassDef):  # the source of a class is its class statement
+        return {}
+    body = node.body
     docs = {}
     for node, after in zip(body, body[1:], strict=False):
         if (
@@ -167,7 +170,8 @@ def from_table(cls: type[T], data: Any, where: str, section: str = "") -> T:
         raise ValueError(f"{where}: missing field {missing[0]!r} in {place}")
     values = {}
     for name, value in data.items():
-        values[name] = _field_value(value, _hints(cls)[name], where, f"{section}.{name}" if section else name)
+        hint = _hints(cls)[name]  # type: ignore[arg-type]  # mypy#11470: mypy finds no class Hashable
+        values[name] = _field_value(value, hint, where, f"{section}.{name}" if section else name)
     try:
         return cls(**values)
     except ValueError as e:  # the dataclass's own range and consistency checks
@@ -226,7 +230,7 @@ def to_toml(config: Any, header: str = "") -> str:
 
 
 def _table_lines(config: Any, section: str, lines: list[str]) -> None:
-    docs, sections = field_docs(type(config)), []
+    docs, sections = field_docs(type(config)), []  # type: ignore[arg-type]  # mypy#11470: mypy finds no class Hashable
     if section:
         lines += ["", f"[{section}]"]
     for f in _fields(type(config)):

@@ -27,14 +27,18 @@ import platform
 import tempfile
 import tomllib
 import warnings
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
+from types import ModuleType
 from typing import Any
 
 import torch
 
+fcntl: ModuleType | None
 try:
-    import fcntl  # folder locks; absent on Windows, where folders are written unlocked
+    import fcntl as _fcntl  # folder locks; absent on Windows, where folders are written unlocked
+
+    fcntl = _fcntl
 except ImportError:  # pragma: no cover
     fcntl = None
 
@@ -177,6 +181,7 @@ def first_non_finite(payload: Any, where: str = "") -> str | None:
         if payload.is_floating_point() and not bool(torch.isfinite(payload).all()):
             return where or "the file"
         return None
+    items: Iterable[tuple[Any, Any]]
     if isinstance(payload, dict):
         items = payload.items()
     elif isinstance(payload, list | tuple):
@@ -221,7 +226,7 @@ def folder_lock(
         try:
             yield locked
         finally:
-            if locked:
+            if locked and fcntl is not None:  # locked implies fcntl
                 fcntl.flock(handle, fcntl.LOCK_UN)
 
 

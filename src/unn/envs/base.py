@@ -16,6 +16,8 @@ import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+from unn.envs.physics import BatchedWorlds
+
 MAX_EPISODE_STEPS = 500
 """Both tasks' episode length (the paper's): 500 control steps of 0.02 s. Registered as the env
 specs' ``max_episode_steps``: `gym.make` applies it as a `TimeLimit` and `gym.make_vec` passes it to
@@ -34,6 +36,11 @@ class BatchedTask(ABC):
     action_space: gym.spaces.Box
     n_presets: int
     n_worlds: int
+    worlds: BatchedWorlds
+    version: int
+    """The env id's version (``-v1``)."""
+    task_obs: tuple[str, ...]
+    """The names of the task observation's entries."""
     max_episode_steps: int | None
     """Truncate after this many steps; None leaves the time limit to a `TimeLimit` wrapper."""
 
@@ -210,7 +217,38 @@ class TaskEnv(gym.Env):
         return None
 
 
-class TaskVectorEnv(VectorEnv):
+class NativeVectorEnv(VectorEnv):
+    """What unn's own vector envs (`TaskVectorEnv`, `unn.envs.workers.SplitVectorEnv`) offer beyond
+    Gymnasium's interface: the task behind them, the current observation, and the episodes in
+    flight as a state to save and restore."""
+
+    task: BatchedTask
+
+    def observe(self) -> dict[str, np.ndarray]:
+        """The current observation of every sub-env (what the last `step` or `reset` returned)."""
+        raise NotImplementedError
+
+    def get_state(self) -> dict[str, Any]:
+        """The episodes in flight and the env's random generators, for `set_state`."""
+        raise NotImplementedError
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        """Continue from a `get_state` of an env of the same config."""
+        raise NotImplementedError
+
+
+def native_env(env: VectorEnv) -> NativeVectorEnv:
+    """``env`` without its wrappers, which must be one of unn's own vector envs."""
+    native = env.unwrapped
+    if not isinstance(native, NativeVectorEnv):
+        raise TypeError(
+            "expected a unn native vector env (gym.make_vec(..., vectorization_mode='vector_entry_point')), "
+            f"got {type(native).__name__}"
+        )
+    return native
+
+
+class TaskVectorEnv(NativeVectorEnv):
     """A `BatchedTask` with ``num_envs`` worlds, as a native `gymnasium.vector.VectorEnv`.
 
     Autoreset follows ``autoreset_mode``: ``NEXT_STEP`` (Gymnasium's default) resets a finished

@@ -147,8 +147,8 @@ class CatcherTask(BatchedTask):
         return {"robot": robot.astype(np.float32), "task": task.astype(np.float32)}
 
     @property
-    def command_history(self) -> np.ndarray:
-        """The commands still on their way to the motors (a delayed robot's episode state)."""
+    def command_history(self) -> np.ndarray | None:
+        """The commands still on their way to the motors (a delayed robot's episode state; None without delay)."""
         return self.changes.history
 
     def tracked_bar(self) -> np.ndarray:

@@ -12,7 +12,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from unn.robots.changes import RobotChange, resolve_change
+from unn.robots.changes import ChangeSource, RobotChange, resolve_change
 from unn.robots.spec import ArmSpec
 
 
@@ -24,7 +24,7 @@ class ArmChanges:
     """
 
     def __init__(
-        self, arms: Sequence[ArmSpec], changes: Sequence[object] | None, n_worlds: int, episode_steps: int
+        self, arms: Sequence[ArmSpec], changes: Sequence[ChangeSource] | None, n_worlds: int, episode_steps: int
     ) -> None:
         changes = [None] * len(arms) if changes is None else list(changes)
         if len(changes) != len(arms):

@@ -139,7 +139,7 @@ class DoubleCatcherTask(BatchedTask):
         "target_x", "target_y", "target_cos", "target_sin", "contact_0", "contact_1",
     )  # fmt: skip
     """Names of the task observation's entries, in order."""
-    episode_arrays = ("target",)
+    episode_arrays: tuple[str, ...] = ("target",)
     """The target pose drawn at the start of each episode is part of the episode's state."""
 
     def __init__(
@@ -282,8 +282,8 @@ class DoubleCatcherTask(BatchedTask):
         return draw_scene(scene, size)
 
     @property
-    def command_history(self) -> np.ndarray:
-        """The commands still on their way to the motors (a delayed robot's episode state)."""
+    def command_history(self) -> np.ndarray | None:
+        """The commands still on their way to the motors (a delayed robot's episode state; None without delay)."""
         return self.changes.history
 
 

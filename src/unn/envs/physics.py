@@ -88,6 +88,13 @@ class PhysicsConfig:
         return dataclasses.replace(self, substeps=substeps, iterations=iterations)
 
     @property
+    def solver_steps(self) -> tuple[int, int]:
+        """``(substeps, iterations)``, once `for_arms` has resolved them."""
+        if self.substeps is None or self.iterations is None:
+            raise ValueError("substeps and iterations are not resolved yet: use PhysicsConfig.for_arms(arms)")
+        return self.substeps, self.iterations
+
+    @property
     def physics_dt(self) -> float:
         if self.substeps is None:
             raise ValueError("substeps is not resolved yet: use PhysicsConfig.for_arms(arms)")
@@ -202,8 +209,9 @@ class BatchedWorlds:
             world_bodies = []
             for a, arm in enumerate(self.arms):
                 links, motors, limits = self._add_arm(space, arm, offset, group=1 + w * len(self.arms) + a)
-                if self.changes[a] is not None:
-                    _apply_change(space, arm, self.changes[a], links, motors)
+                change = self.changes[a]
+                if change is not None:
+                    _apply_change(space, arm, change, links, motors)
                 world_bodies += links
                 self.motors += motors
                 self.limits += limits
@@ -225,7 +233,7 @@ class BatchedWorlds:
     def _new_space(self) -> pymunk.Space:
         space = pymunk.Space()
         space.gravity = (0.0, -self.config.gravity)
-        space.iterations = self.config.iterations
+        space.iterations = self.config.solver_steps[1]
         space.collision_slop = self.config.collision_slop
         return space
 
@@ -347,7 +355,7 @@ class BatchedWorlds:
         # SimpleMotor holds b.angular_velocity - a.angular_velocity at -rate, hence the sign.
         self._chipmunk.set_motor_rates((-joint_speeds).ravel().tolist())
         h = self.config.physics_dt
-        for _ in range(self.config.substeps):
+        for _ in range(self.config.solver_steps[0]):
             for space in self.spaces:
                 space.step(h)
 

@@ -46,14 +46,16 @@ def draw_scene(scene: Scene, size: int = 400) -> np.ndarray:
     x0, x1, y0, y1 = scene.view
     scale = size / max(x1 - x0, y1 - y0)
 
-    def px(p: np.ndarray) -> tuple[float, float]:
+    def px(p: np.ndarray | Sequence[float]) -> tuple[float, float]:
         return ((float(p[0]) - x0) * scale, (y1 - float(p[1])) * scale)
 
     image = Image.new("RGB", (size, size), BACKGROUND)
     draw = ImageDraw.Draw(image)
     draw.rectangle([0, px((0, 0))[1], size, size], fill=GROUND)
 
-    def segment(a, b, radius, colour, outline=False):
+    def segment(
+        a: np.ndarray, b: np.ndarray, radius: float, colour: tuple[int, int, int], outline: bool = False
+    ) -> None:
         width = max(1, round(2 * radius * scale))
         if outline:
             draw.line([px(a), px(b)], fill=colour, width=max(1, width // 3))
@@ -64,7 +66,7 @@ def draw_scene(scene: Scene, size: int = 400) -> np.ndarray:
                 r = width / 2
                 draw.ellipse([cx - r, cy - r, cx + r, cy + r], fill=colour)
 
-    def bar_ends(pose, length):
+    def bar_ends(pose: np.ndarray | Sequence[float], length: float) -> tuple[np.ndarray, np.ndarray]:
         u = np.array([np.cos(pose[2]), np.sin(pose[2])]) * length / 2
         return np.asarray(pose[:2]) - u, np.asarray(pose[:2]) + u
 

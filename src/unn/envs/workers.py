@@ -36,11 +36,16 @@ import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+from unn.envs.base import NativeVectorEnv, native_env
+
 Record = dict[str, np.ndarray]
 """One part's step (or reset) as flat arrays: ``obs/<key>``, ``final_obs/<key>``, ``info/<key>``,
 ``reward``, ``terminated``, ``truncated``, each with the part's worlds as first dimension."""
 
 StepResult = tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]
+
+Layout = list[tuple[str, tuple[int, ...], np.dtype]]
+"""The fields of a `Record` as ``(name, shape, dtype)``, in their order in shared memory."""
 
 _STEP, _CALL, _CLOSE = b"s", b"m", b"c"
 _OK, _ERROR = b"k", b"e"
@@ -52,11 +57,13 @@ def _make_part(env_id: str, num_envs: int, kwargs: dict[str, Any]) -> VectorEnv:
     )
 
 
-def _layout(env: VectorEnv, n: int) -> list[tuple[str, tuple[int, ...], np.dtype]]:
+def _layout(env: VectorEnv, n: int) -> Layout:
     """The fields of a part's `Record` (and of its actions) for ``n`` worlds of ``env``'s task."""
-    task = env.unwrapped.task
-    fields = [("actions", (n, *env.single_action_space.shape), np.dtype(np.float64))]
-    for key, space in env.single_observation_space.items():
+    task = native_env(env).task  # its spaces are the env's single spaces, typed as Box and Dict
+    fields: Layout = [("actions", (n, *task.action_space.shape), np.dtype(np.float64))]
+    for key, space in task.observation_space.items():
+        if not isinstance(space, gym.spaces.Box):  # a field of shared memory needs a fixed shape and dtype
+            raise TypeError(f"a split env shares Box observations only; {key!r} is a {type(space).__name__}")
         fields += [(f"{kind}/{key}", (n, *space.shape), space.dtype) for kind in ("obs", "final_obs")]
     fields += [(f"info/{key}", (n, *value.shape[1:]), value.dtype) for key, value in task.last_info().items()]
     fields += [("reward", (n,), np.dtype(np.float64)), ("terminated", (n,), np.dtype(bool))]
@@ -64,8 +71,10 @@ def _layout(env: VectorEnv, n: int) -> list[tuple[str, tuple[int, ...], np.dtype
     return fields
 
 
-def _arrays(buffer: memoryview, layout: list[tuple[str, tuple[int, ...], np.dtype]]) -> dict[str, np.ndarray]:
+def _arrays(buffer: memoryview | None, layout: Layout) -> dict[str, np.ndarray]:
     """Numpy views of ``layout``'s fields laid out one after the other (8-byte aligned) in ``buffer``."""
+    if buffer is None:  # what SharedMemory.buf is once the block is closed
+        raise RuntimeError("the shared memory block is closed")
     arrays, offset = {}, 0
     for name, shape, dtype in layout:
         count = int(np.prod(shape))
@@ -74,7 +83,7 @@ def _arrays(buffer: memoryview, layout: list[tuple[str, tuple[int, ...], np.dtyp
     return arrays
 
 
-def _nbytes(layout: list[tuple[str, tuple[int, ...], np.dtype]]) -> int:
+def _nbytes(layout: Layout) -> int:
     return sum(-(-int(np.prod(shape)) * np.dtype(dtype).itemsize // 8) * 8 for _, shape, dtype in layout)
 
 
@@ -110,7 +119,8 @@ def _worker(conn: Connection) -> None:
     # (They stay mapped until the process exits.)
     blocks = [SharedMemory(name=name) for name in shm_names]
     for block in blocks:
-        resource_tracker.unregister(block._name, "shared_memory")
+        # The tracker knows the block by its private name ("/psm_..."), which typeshed does not list.
+        resource_tracker.unregister(block._name, "shared_memory")  # type: ignore[attr-defined]
     parts = [_make_part(env_id, n, kwargs) for n in sizes]
     shared = [_arrays(block.buf, _layout(part, n)) for block, part, n in zip(blocks, parts, sizes, strict=True)]
     conn.send_bytes(_OK)
@@ -136,7 +146,7 @@ def _worker(conn: Connection) -> None:
             conn.send((type(error).__name__, str(error)))
 
 
-class SplitVectorEnv(VectorEnv):
+class SplitVectorEnv(NativeVectorEnv):
     """``num_envs`` worlds of ``env_id`` (``autoreset_mode="SameStep"``) as two halves: see the module docstring.
 
     ``worker``: step the halves in a worker process (a second core) instead of this one; the
@@ -155,7 +165,7 @@ class SplitVectorEnv(VectorEnv):
         self.parts = [slice(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
         """The worlds of each half."""
         probe = _make_part(env_id, 1, kwargs)
-        self.task = probe.unwrapped.task
+        self.task = native_env(probe).task
         self.num_envs = num_envs
         self.single_observation_space = probe.single_observation_space
         self.single_action_space = probe.single_action_space
@@ -164,7 +174,7 @@ class SplitVectorEnv(VectorEnv):
         self.metadata = {"autoreset_mode": AutoresetMode.SAME_STEP}
         self.worker = worker
         self._layouts = [_layout(probe, n) for n in sizes]
-        self._obs_keys = list(self.single_observation_space.keys())
+        self._obs_keys = list(self.task.observation_space.keys())
         self._info_keys = [name[5:] for name, _, _ in self._layouts[0] if name.startswith("info/")]
         self._local: list[VectorEnv] = []
         self._records: list[Record | None] = [None, None]
@@ -210,13 +220,15 @@ class SplitVectorEnv(VectorEnv):
             self._records[k] = _step_record(self._local[k], actions)
             return
         self._shared[k]["actions"][...] = actions
-        self._conn.send_bytes(_STEP + bytes([k]))
+        self._pipe.send_bytes(_STEP + bytes([k]))
         self._pending.add(k)
 
     def receive(self, k: int) -> Record:
         """The outcome of half ``k``'s last `send`, as arrays of its own (the shared buffers are reused)."""
         if self._process is None:
             record, self._records[k] = self._records[k], None
+            if record is None:
+                raise RuntimeError(f"receive({k}) without a send({k}) before it")
             return record
         self._pending.discard(k)
         self._expect(_OK + bytes([k]))
@@ -251,7 +263,7 @@ class SplitVectorEnv(VectorEnv):
         return self.assemble([self.receive(k) for k in range(len(self.parts))])
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        seeds = [None] * len(self.parts)
+        seeds: list[int | None] = [None] * len(self.parts)
         if seed is not None:
             seeds = [int(s.generate_state(1)[0]) for s in np.random.SeedSequence(seed).spawn(len(self.parts))]
         records = []
@@ -299,15 +311,22 @@ class SplitVectorEnv(VectorEnv):
         self._process, self._conn, self._blocks = None, None, []
 
     # ------------------------------------------------------------------ helpers
+    @property
+    def _pipe(self) -> Connection:
+        """The connection to the worker (there is one while `_process` is set)."""
+        if self._conn is None:
+            raise RuntimeError("the env worker is closed")
+        return self._conn
+
     def _on_part(self, k: int, method: str, *args: Any) -> Any:
         """`_call` on half ``k``, here or in the worker (pickled: never in the hot path)."""
         if self._process is None:
             return _call(self._local[k], method, args)
         self._drain()
-        self._conn.send_bytes(_CALL + bytes([k]))
-        self._conn.send((method, args))
+        self._pipe.send_bytes(_CALL + bytes([k]))
+        self._pipe.send((method, args))
         self._expect(_OK + bytes([k]))
-        return self._conn.recv()
+        return self._pipe.recv()
 
     def _part_option(self, value: Any, part: slice) -> Any:
         """A reset option's entries for one half: per-env lists are sliced, scalars kept."""
@@ -334,11 +353,11 @@ class SplitVectorEnv(VectorEnv):
     def _expect(self, reply: bytes) -> None:
         """Wait for the worker's ``reply``; raise what it raised (a ValueError stays a ValueError)."""
         try:
-            message = self._conn.recv_bytes()
+            message = self._pipe.recv_bytes()
         except (EOFError, OSError):
             raise RuntimeError("the env worker process died (see its output above)") from None
         if message[:1] == _ERROR:
-            name, text = self._conn.recv()
+            name, text = self._pipe.recv()
             if name == "ValueError":  # a bad action or option: the caller's error, as the unsplit env raises it
                 raise ValueError(text)
             raise RuntimeError(f"the env worker raised {name}: {text}")

@@ -29,6 +29,10 @@ def combine(mean: Stat, var: Stat, count: Stat, batch_mean: Stat, batch_var: Sta
 class RunningNorm(nn.Module):
     """Normalizes inputs by running statistics, clipped to ``[-clip, clip]``."""
 
+    mean: torch.Tensor
+    var: torch.Tensor
+    count: torch.Tensor
+
     def __init__(self, size: int, clip: float = 10.0, eps: float = 1e-8) -> None:
         super().__init__()
         self.clip = clip

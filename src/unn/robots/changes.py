@@ -36,7 +36,7 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeAlias
 
 import numpy as np
 
@@ -77,12 +77,12 @@ class RobotChange:
         if len(set(locked)) != len(locked):
             raise ValueError(f"RobotChange.locked_joints names a joint twice: {list(locked)}")
         object.__setattr__(self, "locked_joints", tuple(sorted(locked)))
-        for key, value in self.torque_loss:
+        for joint, value in self.torque_loss:
             if not 0.0 <= value <= 1.0:
-                raise ValueError(f"RobotChange.torque_loss[{key}] must be a fraction in [0, 1], got {value}")
-        for key, value in self.friction:
+                raise ValueError(f"RobotChange.torque_loss[{joint}] must be a fraction in [0, 1], got {value}")
+        for joint, value in self.friction:
             if value < 0.0:
-                raise ValueError(f"RobotChange.friction[{key}] must be a torque >= 0 (N·m), got {value}")
+                raise ValueError(f"RobotChange.friction[{joint}] must be a torque >= 0 (N·m), got {value}")
         payload = _finite("payload", self.payload)
         if payload < 0.0:
             raise ValueError(f"RobotChange.payload must be a mass >= 0 (kg), got {payload}")
@@ -194,7 +194,11 @@ def load_change(path: str | Path) -> RobotChange:
     return change_from_dict(data["change"], f"change file {path}")
 
 
-def resolve_change(change: RobotChange | Mapping | str | Path | None) -> RobotChange | None:
+ChangeSource: TypeAlias = RobotChange | Mapping | str | Path | None
+"""What `resolve_change` accepts in place of a `RobotChange`."""
+
+
+def resolve_change(change: ChangeSource) -> RobotChange | None:
     """Accept a `RobotChange`, a table of its fields, a path to a TOML file, or None (unchanged)."""
     if change is None or isinstance(change, RobotChange):
         return None if change is None or change.is_null else change
