@@ -300,3 +300,9 @@ def test_damaged_bases_files_give_a_clear_error(tmp_path):
     atomic_torch_save(payload, tmp_path / "mixed.pt")
     with pytest.raises(ValueError, match="damaged bases file"):
         load_bases(tmp_path / "mixed.pt", arm)
+    # An analytical part with a network state: there is no network to load it into.
+    payload = read_torch_file(path, "bases")
+    payload["input"]["kind"] = "A"
+    atomic_torch_save(payload, tmp_path / "stateful_a.pt")
+    with pytest.raises(ValueError, match="damaged bases file: a type-A base holds no network state"):
+        load_bases(tmp_path / "stateful_a.pt", arm)

@@ -11,10 +11,13 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Protocol
 
 import gymnasium as gym
 import numpy as np
+
+from unn.envs.base import TaskEnv, native_env
 
 
 class Policy(Protocol):
@@ -65,25 +68,27 @@ def evaluate(
     vec = gym.make_vec(
         env_id, num_envs=num_envs, vectorization_mode="vector_entry_point", autoreset_mode="Disabled", **env_kwargs
     )
-    task = vec.unwrapped.task
+    task = native_env(vec).task
     if presets is None:
-        presets = np.arange(task.n_presets)
-    elif np.ndim(presets) == 0:
-        presets = np.arange(int(presets))
-    presets = np.asarray(presets, dtype=np.int64)
-    if presets.size == 0:
+        chosen = np.arange(task.n_presets)
+    elif np.ndim(presets) == 0:  # a count: the first ``presets`` presets
+        chosen = np.arange(int(np.asarray(presets)))
+    else:
+        chosen = np.asarray(presets)
+    indices = np.asarray(chosen, dtype=np.int64)
+    if indices.size == 0:
         raise ValueError("no presets to evaluate")
-    if presets.min() < 0 or presets.max() >= task.n_presets:
+    if indices.min() < 0 or indices.max() >= task.n_presets:
         raise ValueError(
             f"{env_id} has {task.n_presets} presets (0 .. {task.n_presets - 1}), "
-            f"asked for presets {presets.min()} .. {presets.max()}"
+            f"asked for presets {indices.min()} .. {indices.max()}"
         )
-    returns = np.zeros(presets.size)
-    held = np.zeros(presets.size, dtype=np.int64)
-    success = np.zeros(presets.size, dtype=bool)
-    steps = np.zeros(presets.size, dtype=np.int64)
-    for start in range(0, presets.size, num_envs):
-        chunk = presets[start : start + num_envs]
+    returns = np.zeros(indices.size)
+    held = np.zeros(indices.size, dtype=np.int64)
+    success = np.zeros(indices.size, dtype=bool)
+    steps = np.zeros(indices.size, dtype=np.int64)
+    for start in range(0, indices.size, num_envs):
+        chunk = indices[start : start + num_envs]
         # Pad the last batch with copies of its first preset; their results are dropped.
         batch = np.concatenate([chunk, np.full(num_envs - chunk.size, chunk[0])])
         obs, _ = vec.reset(options={"preset": batch.tolist()})
@@ -109,7 +114,7 @@ def evaluate(
         if progress is not None:
             progress(start + k)
     vec.close()
-    return EvalResult(presets, returns, held, success, steps)
+    return EvalResult(indices, returns, held, success, steps)
 
 
 class ZeroPolicy:
@@ -138,7 +143,7 @@ class RandomPolicy(ZeroPolicy):
 def record_episode(
     env_id: str,
     policy: Policy,
-    path: str,
+    path: str | Path,
     preset: int = 0,
     frame_every: int = 2,
     size: int = 320,
@@ -150,20 +155,24 @@ def record_episode(
 
     check_writable_file(path, "GIF file")  # before the episode is simulated, not after
     env = gym.make(env_id, render_mode="rgb_array", **env_kwargs)
-    env.unwrapped.render_size = size
+    native = env.unwrapped
+    if not isinstance(native, TaskEnv):
+        raise TypeError(f"{env_id} is not a unn task env (it has no render_size)")
+    native.render_size = size
     obs, info = env.reset(options={"preset": preset})
     if hasattr(policy, "reset"):
         policy.reset(np.arange(1))
-    frames, total, steps = [env.render()], 0.0, 0
+    # The frames are RGB arrays (render_mode="rgb_array"); asarray only tells the type checker so.
+    frames, total, steps = [np.asarray(env.render())], 0.0, 0
     done = False
     while not done:
         batch = {key: value[None] for key, value in obs.items()}
         obs, reward, terminated, truncated, info = env.step(policy.act(batch)[0])
-        total += reward
+        total += float(reward)
         steps += 1
         done = terminated or truncated
         if steps % frame_every == 0 or done:
-            frames.append(env.render())
+            frames.append(np.asarray(env.render()))
     env.close()
     write_gif(frames, path, fps=round(env.metadata["render_fps"] / frame_every))
     return {"path": str(path), "preset": preset, "return": total, "steps": steps, **info}

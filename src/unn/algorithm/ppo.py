@@ -17,11 +17,11 @@ from typing import Any
 
 import numpy as np
 import torch
-from gymnasium.vector import VectorEnv
+from gymnasium.vector import AutoresetMode, VectorEnv
 
 from unn.envs.workers import rollout
 from unn.nets import RunningReturnScale
-from unn.policy.agents import ModularPolicy
+from unn.policy.agents import Critic, Decision, ModularPolicy
 
 
 @dataclass
@@ -78,16 +78,16 @@ def gae(
     The recursion runs in numpy on the tensors' memory (T steps of a few operations on N numbers,
     where torch's per-call overhead would dominate), with torch's float32 numbers (tested).
     """
-    rewards, values, dones, last_value = (t.detach().numpy() for t in (rewards, values, dones, last_value))
-    advantages = np.zeros_like(rewards)
-    next_advantage = np.zeros_like(last_value)
-    next_value = last_value
-    for t in reversed(range(rewards.shape[0])):
-        alive = 1.0 - dones[t]
-        delta = rewards[t] + gamma * next_value * alive - values[t]
+    r, v, d, v_last = (t.detach().numpy() for t in (rewards, values, dones, last_value))
+    advantages = np.zeros_like(r)
+    next_advantage = np.zeros_like(v_last)
+    next_value = v_last
+    for t in reversed(range(r.shape[0])):
+        alive = 1.0 - d[t]
+        delta = r[t] + gamma * next_value * alive - v[t]
         next_advantage = delta + gamma * lam * alive * next_advantage
         advantages[t] = next_advantage
-        next_value = values[t]
+        next_value = v[t]
     return torch.from_numpy(advantages)
 
 
@@ -118,6 +118,7 @@ def ppo_update(
     agent: ModularPolicy, optimizer: torch.optim.Optimizer, b: Batch, config: PPOConfig, generator: torch.Generator
 ) -> dict[str, float]:
     """Several epochs of clipped-surrogate minibatch updates on one batch; returns diagnostics."""
+    critic = _critic(agent)
     size = b.actions.shape[0]
     minibatch = max(1, size // config.num_minibatches)
     params = [p for p in agent.parameters() if p.requires_grad]
@@ -148,7 +149,7 @@ def ppo_update(
             policy_loss = clipped_surrogate(ratio, mb_adv, config.clip_coef)
 
             # Value: plain regression on the GAE returns.
-            value_loss = 0.5 * ((agent.critic(critic_x[mb]) - returns[mb]) ** 2).mean()
+            value_loss = 0.5 * ((critic(critic_x[mb]) - returns[mb]) ** 2).mean()
 
             loss = policy_loss - config.ent_coef * entropy + config.vf_coef * value_loss
             optimizer.zero_grad()
@@ -174,6 +175,13 @@ class EpisodeLog:
     successes: list[bool] = field(default_factory=list)
 
 
+def _critic(agent: ModularPolicy) -> Critic:
+    """The agent's critic: PPO trains only a policy that has one."""
+    if agent.critic is None:
+        raise ValueError("PPO trains a policy with a critic: give ModularPolicy a Critic")
+    return agent.critic
+
+
 class PPO:
     """PPO on a native vector env (``autoreset_mode="SameStep"``): rollouts and updates.
 
@@ -182,10 +190,9 @@ class PPO:
     """
 
     def __init__(self, agent: ModularPolicy, env: VectorEnv, config: PPOConfig, total_steps: int, seed: int) -> None:
-        if env.metadata.get("autoreset_mode").value != "SameStep":
+        if env.metadata.get("autoreset_mode") != AutoresetMode.SAME_STEP:
             raise ValueError("PPO needs a vector env with autoreset_mode='SameStep' (it reads info['final_obs'])")
-        if agent.critic is None:
-            raise ValueError("PPO trains a policy with a critic: give ModularPolicy a Critic")
+        self.critic = _critic(agent)
         self.agent, self.env, self.config = agent, env, config
         self.num_envs = env.num_envs
         self.batch_size = self.num_envs * config.num_steps
@@ -202,13 +209,16 @@ class PPO:
         self._episode_length = np.zeros(self.num_envs, dtype=np.int64)
 
     def _critic_x(self, obs: dict[str, np.ndarray]) -> torch.Tensor:
-        return self.agent.critic.norm(self.agent.critic.inputs(obs))
+        return self.critic.norm(self.critic.inputs(obs))
 
     @torch.no_grad()
     def collect(self) -> tuple[Batch, EpisodeLog]:
         """One rollout: ``num_steps`` steps of every env, then GAE."""
-        cfg, agent = self.config, self.agent
-        steps, raw_critic, rewards, dones = [], [], [], []
+        cfg, agent, critic = self.config, self.agent, self.critic
+        steps: list[Decision] = []
+        raw_critic: list[torch.Tensor] = []
+        rewards: list[np.ndarray] = []
+        dones: list[np.ndarray] = []
         log = EpisodeLog()
 
         def act(obs: dict[str, np.ndarray]) -> np.ndarray:
@@ -221,14 +231,14 @@ class PPO:
         # alike) and absorb the rollout's raw inputs at its end.
         for obs, (next_obs, reward, terminated, truncated, info) in rollout(self.env, self.obs, cfg.num_steps, act):
             self.obs = next_obs
-            raw_critic.append(agent.critic.inputs(obs))
+            raw_critic.append(critic.inputs(obs))
             done = terminated | truncated
             r = np.array(reward, dtype=np.float32)  # a copy: the bootstrap below writes into it
             if cfg.scale_rewards:
                 r = self.reward_scale(r, done)
             if truncated.any():  # the time limit is not part of the task: bootstrap from V(s_T)
                 final = {k: v[truncated] for k, v in info["final_obs"].items()}
-                r[truncated] += cfg.gamma * agent.critic(self._critic_x(final)).numpy()
+                r[truncated] += cfg.gamma * critic(self._critic_x(final)).numpy()
             rewards.append(r)
             dones.append(done)
 
@@ -245,13 +255,13 @@ class PPO:
         # only the update needs are computed here, one step's rows at a time (a matmul's batch size
         # can change its last bits: these are the numbers a step-by-step rollout computes).
         logprobs = torch.cat([step.log_prob() for step in steps])
-        raw_critic = torch.cat(raw_critic)
-        critic_x = agent.critic.norm(raw_critic)  # elementwise: the same as per step
-        values = torch.stack([agent.critic(c) for c in critic_x.split(self.num_envs)])
+        critic_raw = torch.cat(raw_critic)
+        critic_x = critic.norm(critic_raw)  # elementwise: the same as per step
+        values = torch.stack([critic(c) for c in critic_x.split(self.num_envs)])
         agent.update_statistics(torch.cat([step.raw for step in steps]))
-        agent.critic.norm.update(raw_critic)
+        critic.norm.update(critic_raw)
 
-        last_value = agent.critic(self._critic_x(self.obs))
+        last_value = critic(self._critic_x(self.obs))
         reward_t = torch.as_tensor(np.stack(rewards))
         done_t = torch.as_tensor(np.stack(dones), dtype=torch.float32)
         advantages = gae(reward_t, values, done_t, last_value, cfg.gamma, cfg.gae_lambda)

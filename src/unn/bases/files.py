@@ -6,6 +6,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
+from torch import nn
 
 from unn.bases.analytical import AnalyticalInputBase, AnalyticalOutputBase
 from unn.bases.interface import InputBase, OutputBase
@@ -82,14 +83,14 @@ def make_bases(
         return AnalyticalInputBase(arm), AnalyticalOutputBase(arm)
     if kind == "S":
         babbling = BabblingConfig(samples=config.babble_samples, seed=seed)
-        forward, inverse, _ = fit_self_supervised_bases(arm, change, babbling, config.babble_fit_steps, seed)
-        return forward, inverse
+        forward_s, inverse_s, _ = fit_self_supervised_bases(arm, change, babbling, config.babble_fit_steps, seed)
+        return forward_s, inverse_s
     generator = torch.Generator().manual_seed(seed)  # the networks' initial weights
     if kind == "B":
-        forward, inverse = LearnedInputBase(arm, generator=generator), LearnedOutputBase(arm, generator=generator)
-        forward.fit(samples=config.fit_samples, steps=config.fit_steps, seed=seed)
-        inverse.fit(samples=config.fit_samples, steps=config.fit_steps, seed=seed + 1)
-        return forward, inverse
+        forward_b, inverse_b = LearnedInputBase(arm, generator=generator), LearnedOutputBase(arm, generator=generator)
+        forward_b.fit(samples=config.fit_samples, steps=config.fit_steps, seed=seed)
+        inverse_b.fit(samples=config.fit_samples, steps=config.fit_steps, seed=seed + 1)
+        return forward_b, inverse_b
     # C and D: the forward model is known (analytical); the inverse model is retrieved by RL.
     forward = AnalyticalInputBase(arm)
     inverse = RLOutputBase(arm, kind, log_std=log_std, generator=generator)
@@ -106,7 +107,7 @@ def save_bases(path: str | Path, arm: ArmSpec, input_base: InputBase, output_bas
     return atomic_torch_save(payload, path)
 
 
-def _part(base: object) -> dict:
+def _part(base: InputBase | OutputBase) -> dict:
     state = base.state_dict() if hasattr(base, "state_dict") else None
     return {"kind": base.kind, "state": state, "fit_error": getattr(base, "fit_error", None)}
 
@@ -133,8 +134,11 @@ def load_bases(path: str | Path, arm: ArmSpec | None = None) -> tuple[ArmSpec, I
             output_base = RLOutputBase(saved, kind_out)
         for base, part in ((input_base, payload["input"]), (output_base, payload["output"])):
             if part["state"] is not None:
+                if not isinstance(base, nn.Module):
+                    raise TypeError(f"a type-{part['kind']} base holds no network state")
                 base.load_state_dict(part["state"])
-                base.fit_error = part["fit_error"] or {}
+                # torch types Module.__setattr__ for tensors and modules; other values are plain attributes
+                base.fit_error = part["fit_error"] or {}  # type: ignore[assignment]
     except (KeyError, TypeError, RuntimeError) as e:
         raise ValueError(f"{path} is a damaged bases file: {e}") from None
     return saved, input_base, output_base

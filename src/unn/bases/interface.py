@@ -15,13 +15,14 @@ trained: the forward model is known (DESIGN.md section 2).
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Protocol
+from typing import TYPE_CHECKING, Protocol, TypeGuard
 
 import numpy as np
 
 if TYPE_CHECKING:
     import torch
-    from torch import nn
+
+    from unn.nets import RunningNorm
 
 FEATURES = ("bar_x", "bar_y", "bar_cos", "bar_sin", "bar_vx", "bar_vy", "bar_omega")
 """s'_i: the bar pose (position, orientation as cos/sin) and the bar twist, task frame, SI units."""
@@ -52,8 +53,8 @@ class OutputBase(Protocol):
 class TrainableOutputBase(OutputBase, Protocol):
     """An output base PPO trains: a Gaussian over joint actions on its own normalized inputs."""
 
-    norm: nn.Module
-    """Running statistics of `inputs` (a `RunningNorm`), which belong to the base."""
+    norm: RunningNorm
+    """Running statistics of `inputs`, which belong to the base."""
     log_std: torch.Tensor
     """The Gaussian's state-independent log-std, one per joint."""
 
@@ -64,6 +65,11 @@ class TrainableOutputBase(OutputBase, Protocol):
     def mean(self, x_normalized: torch.Tensor) -> torch.Tensor:
         """The Gaussian's mean (unclipped joint actions) for normalized inputs."""
         ...
+
+
+def is_trainable(base: OutputBase) -> TypeGuard[TrainableOutputBase]:
+    """Whether PPO trains ``base`` (its ``trainable``), telling the type checker what that implies."""
+    return base.trainable
 
 
 def check_robot_obs(robot_obs: np.ndarray, n: int) -> None:

@@ -40,6 +40,9 @@ def sample_robot_obs(arm: ArmSpec, rng: np.random.Generator, count: int) -> np.n
 class _ArmNet(nn.Module):
     """A network on a robot observation scaled to about [-1, 1] by the arm's ranges."""
 
+    obs_centre: torch.Tensor
+    obs_half: torch.Tensor
+
     def __init__(self, arm: ArmSpec) -> None:
         super().__init__()
         self.arm = arm
@@ -64,6 +67,7 @@ class LearnedInputBase(_ArmNet):
     """
 
     kind = "B"
+    out_scale: torch.Tensor
 
     def __init__(
         self, arm: ArmSpec, hidden: tuple[int, ...] = (30, 30), generator: torch.Generator | None = None
@@ -80,7 +84,7 @@ class LearnedInputBase(_ArmNet):
     def forward(self, robot_obs: torch.Tensor) -> torch.Tensor:
         n = self.arm.n_joints
         q, qdot = robot_obs[..., :n], robot_obs[..., n:]
-        pose, rate = torch.func.jvp(self.pose, (q,), (qdot,))
+        pose, rate = torch.func.jvp(self.pose, (q,), (qdot,))  # type: ignore[misc]  # jvp is typed 2 or 3 items
         cos, sin = pose[..., 2], pose[..., 3]
         omega = (cos * rate[..., 3] - sin * rate[..., 2]) / (cos**2 + sin**2).clamp_min(1e-6)
         return torch.cat([pose, rate[..., :2], omega[..., None]], dim=-1)
@@ -166,7 +170,7 @@ def _fit(
     samples: int,
     steps: int,
     seed: int,
-    owner: nn.Module,
+    owner: _ArmNet,
     with_instruction: bool = False,
     batch: int = 1024,
 ) -> None:

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import cast
 
 import gymnasium as gym
 import numpy as np
@@ -97,7 +98,8 @@ def babble(arm: ArmSpec, change: RobotChange | None = None, config: BabblingConf
     The ball keeps falling and the episodes keep restarting from random configurations (a robot
     homing at random poses): transitions across a restart are marked in `MotionLog.ended`.
     """
-    from unn.envs import CATCHER_ID
+    from unn.envs import CATCHER_ID, CatcherTask
+    from unn.envs.base import native_env
 
     config = config or BabblingConfig()
     n, worlds = arm.n_joints, config.num_envs
@@ -110,7 +112,7 @@ def babble(arm: ArmSpec, change: RobotChange | None = None, config: BabblingConf
         robot=arm,
         change=change,
     )
-    task = env.unwrapped.task
+    task = cast(CatcherTask, native_env(env).task)  # CATCHER_ID's task
     dt = task.physics.dt
     rng = np.random.default_rng(config.seed)
     obs, _ = env.reset(seed=config.seed)
@@ -231,6 +233,8 @@ class SelfSupervisedOutputBase(_ArmNet):
 
     kind = "S"
     trainable = False
+    twist_scale: torch.Tensor
+    latency: torch.Tensor
 
     def __init__(self, arm: ArmSpec, hidden: tuple[int, ...] = (64, 64), seed: int = 0) -> None:
         super().__init__(arm)

@@ -201,7 +201,7 @@ class CatcherOracle:
         pose = bar_pose(self.arm, q)
         fresh = state["fresh"].copy()
         if fresh.any():
-            self._commit(np.flatnonzero(fresh), q[fresh], ball_p[fresh], ball_v[fresh])
+            self._commit(np.flatnonzero(fresh), q[fresh], ball_p[fresh], ball_v[fresh], state)
 
         bar_v = bar_twist(self.arm, q, qdot)
         newly = ~state["caught"] & (contact | self._resting(pose, ball_p, ball_v))
@@ -218,7 +218,7 @@ class CatcherOracle:
         # Planning is the expensive part: only for the envs still waiting for their ball.
         todo = np.flatnonzero(~state["caught"])
         if todo.size:
-            command[todo] = self._catch_qdot(q[todo], pose[todo], ball_p[todo], ball_v[todo], todo)
+            command[todo] = self._catch_qdot(q[todo], pose[todo], ball_p[todo], ball_v[todo], todo, state)
         # Ramp the commands: every motor's reaction torque loads the joints below it, so a long
         # chain whose joints all jump to full speed at once overpowers its base motor (measured:
         # arm6's joint 1 overshooting its goal by 0.4 rad). Limited joint accelerations keep the
@@ -271,7 +271,9 @@ class CatcherOracle:
         highest = margin.shape[-1] - 1 - np.argmax(in_time[:, ::-1], axis=1)
         return np.where(in_time.any(axis=1), highest, np.argmax(margin, axis=1))
 
-    def _commit(self, envs: np.ndarray, q: np.ndarray, ball_p: np.ndarray, ball_v: np.ndarray) -> None:
+    def _commit(
+        self, envs: np.ndarray, q: np.ndarray, ball_p: np.ndarray, ball_v: np.ndarray, state: dict[str, np.ndarray]
+    ) -> None:
         """At an episode's start, solve the interception thoroughly and commit to one plan.
 
         Every seed (IK branch) is solved for every height; the chosen height is the highest in time
@@ -279,7 +281,6 @@ class CatcherOracle:
         be about as quick, and switching between them from one step to the next throws a long arm
         back and forth without ever arriving.
         """
-        state = self._state
         t_ball, goal = self._targets(ball_p, ball_v)
         seeds = self._seeds(q)
         q_plan, error = self._solve_ik(
@@ -293,10 +294,15 @@ class CatcherOracle:
         state["q_plan"][envs] = q_plan
 
     def _catch_qdot(
-        self, q: np.ndarray, pose: np.ndarray, ball_p: np.ndarray, ball_v: np.ndarray, envs: np.ndarray
+        self,
+        q: np.ndarray,
+        pose: np.ndarray,
+        ball_p: np.ndarray,
+        ball_v: np.ndarray,
+        envs: np.ndarray,
+        state: dict[str, np.ndarray],
     ) -> np.ndarray:
         """Joint speeds that bring the bar of ``envs`` under the ball's predicted path, then cushion."""
-        state = self._state
         rows = np.arange(envs.size)
         t_ball, goal = self._targets(ball_p, ball_v)
         # Refine the committed branch at every height (warm-started: a few iterations suffice).

@@ -98,9 +98,9 @@ class SB3VecEnv(VecEnv):
         for i, entry in enumerate(infos):
             entry["TimeLimit.truncated"] = bool(truncated[i] and not terminated[i])
         finished = np.flatnonzero(done)
-        for i in finished:
-            infos[i]["terminal_observation"] = {key: value[i].copy() for key, value in obs.items()}
-            self.reset_infos[i] = self._reset_world(int(i), None, {})
+        for w in finished:
+            infos[w]["terminal_observation"] = {key: value[w].copy() for key, value in obs.items()}
+            self.reset_infos[w] = self._reset_world(int(w), None, {})
         if finished.size:
             obs = self.task.observe()
         return obs, reward.astype(np.float32), done, infos
@@ -125,9 +125,11 @@ class SB3VecEnv(VecEnv):
 
     def _reset_world(self, i: int, seed: int | None, options: dict[str, Any]) -> dict[str, Any]:
         """Start a new episode in world ``i``, as ``gym.Env.reset(seed=seed, options=options)`` would."""
-        if seed is not None or self._rngs[i] is None:
-            self._rngs[i], _ = seeding.np_random(seed)
-        self.task.reset_worlds(np.array([i]), [options.get("preset")], self._rngs[i])
+        rng = self._rngs[i]
+        if seed is not None or rng is None:
+            rng, _ = seeding.np_random(seed)
+            self._rngs[i] = rng
+        self.task.reset_worlds(np.array([i]), [options.get("preset")], rng)
         return world_entries(self.task.last_info(), i)
 
     def close(self) -> None:

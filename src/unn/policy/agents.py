@@ -24,14 +24,14 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
 from torch import nn
 
 from unn.bases.identity import DirectOutput, RawObservation
-from unn.bases.interface import InputBase, OutputBase, TrainableOutputBase
+from unn.bases.interface import InputBase, OutputBase, TrainableOutputBase, is_trainable
 from unn.nets import RunningNorm, mlp
 from unn.policy.gaussian import DiagonalGaussian
 from unn.policy.notice import PolicyNetwork
@@ -108,10 +108,11 @@ class ModularPolicy(nn.Module):
             )
         self.notice = notice
         self.inputs, self.outputs = tuple(inputs), tuple(outputs)
-        self.trained = nn.ModuleList([b for b in outputs if b.trainable])
+        trained = [b for b in outputs if is_trainable(b)]
+        self.trained = nn.ModuleList(cast(list[nn.Module], trained))  # ModuleList refuses a base that is no module
         if self.trained:
             notice.requires_grad_(False)  # the notice is frozen under bases that learn
-        self.gaussian_on: tuple[PolicyNetwork | TrainableOutputBase, ...] = tuple(self.trained) or (notice,)
+        self.gaussian_on: tuple[PolicyNetwork | TrainableOutputBase, ...] = tuple(trained) or (notice,)
         """The trained parts, where the Gaussian sits: the trainable output bases, or else the notice."""
         self.critic = critic
 
@@ -179,7 +180,7 @@ class ModularPolicy(nn.Module):
     def _trained_robots(self, obs: dict[str, np.ndarray], instructions: list[np.ndarray]) -> list[tuple]:
         """``(base, instruction, robot key)`` of every robot whose output base is trained."""
         robots = zip(self.outputs, instructions, robot_keys(obs), strict=True)
-        return [(base, u, key) for base, u, key in robots if base.trainable]
+        return [(base, u, key) for base, u, key in robots if is_trainable(base)]
 
     def _env_actions(
         self, obs: dict[str, np.ndarray], instructions: list[np.ndarray], trained_actions: np.ndarray | None = None
@@ -188,7 +189,7 @@ class ModularPolicy(nn.Module):
         ``trained_actions`` (a sample), the trainable bases' joint actions are its entries instead, clipped."""
         parts, start = [], 0
         for base, u, key in zip(self.outputs, instructions, robot_keys(obs), strict=True):
-            if base.trainable and trained_actions is not None:
+            if is_trainable(base) and trained_actions is not None:
                 n = base.log_std.shape[0]
                 parts.append(np.clip(trained_actions[:, start : start + n], -1.0, 1.0))
                 start += n
