@@ -144,10 +144,10 @@ def cmd_train(args: argparse.Namespace, console: Console) -> int:
         f"({result.global_step / max(result.seconds, 1e-9):.0f} steps/s)"
     )
     if result.eval:
-        e = result.eval
+        scores = result.eval
         console.print(
-            f"presets: {e['successes']}/{e['episodes']} successes ({e['success_rate']:.1%}), "
-            f"mean return {e['mean_return']:.1f}"
+            f"presets: {scores['successes']}/{scores['episodes']} successes ({scores['success_rate']:.1%}), "
+            f"mean return {scores['mean_return']:.1f}"
         )
     console.print(f"run folder: {run_dir}")
     return 0
@@ -486,7 +486,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 CHANGE_HELP = "robot changes: a [change] TOML file per robot ('none' for an unchanged one); see unn.robots.changes"
-TRAIN_ALIASES = {
+TRAIN_ALIASES: dict[str, tuple[str, ...]] = {
     "env.change": ("--change",),
     "env.task": ("--task",),
     "env.robots": ("--robot",),

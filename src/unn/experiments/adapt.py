@@ -34,7 +34,7 @@ from unn.experiments.artifacts import load_policy, run_config, transfer_policy
 from unn.experiments.train import EnvConfig, TrainConfig, train
 from unn.files import atomic_write
 from unn.policy.agents import ModularPolicy
-from unn.policy.notice import Notice
+from unn.policy.notice import PolicyNetwork
 from unn.robots.spec import resolve_arm
 
 RESULT = "adapt.json"
@@ -75,7 +75,7 @@ class AdaptResult:
     path: Path
 
 
-def _deployed(config: AdaptConfig) -> tuple[Policy, Notice, Path, str, tuple[str, ...]]:
+def _deployed(config: AdaptConfig) -> tuple[Policy, PolicyNetwork, Path, str, tuple[str, ...]]:
     """The deployed policy, its notice and the notice file, the task and the robots."""
     path = Path(config.run)
     if path.is_dir():

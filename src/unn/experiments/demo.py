@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from rich.console import Console
 from rich.table import Table
@@ -56,7 +57,7 @@ def run_demo(demo: DemoConfig, console: Console) -> dict:
     out = Path(demo.out)
     check_writable_folder(out, "demo folder")
     ppo = PPOConfig()
-    common = {"total_steps": demo.steps, "seed": demo.seed, "eval_presets": 0, "ppo": ppo}
+    common: dict[str, Any] = {"total_steps": demo.steps, "seed": demo.seed, "eval_presets": 0, "ppo": ppo}
     runs = {
         "notice": (TrainConfig(agent="notice", env=EnvConfig(robots=("arm3",)), **common), out / "notice_arm3_A"),
         "baseline": (TrainConfig(agent="baseline", env=EnvConfig(robots=("arm3",)), **common), out / "baseline_arm3"),
@@ -102,7 +103,7 @@ def run_demo(demo: DemoConfig, console: Console) -> dict:
     table = Table(title=f"catcher, {demo.presets} presets: successes (ball held > 450 of 500 steps)")
     for column in ("agent", "arm", "successes", "rate", "mean return", "vs notice on arm3"):
         table.add_column(column, justify="right")
-    summary = {}
+    summary: dict[str, Any] = {}
     reference = results["notice R3A"].success.sum()
     for name, result in results.items():
         s = result.summary()

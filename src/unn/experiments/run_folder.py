@@ -25,6 +25,7 @@ import numpy as np
 import torch
 
 from unn.algorithm.ppo import PPO
+from unn.envs.base import native_env
 from unn.files import (
     TEMP_SUFFIX,
     FolderBusy,
@@ -36,6 +37,8 @@ from unn.files import (
 )
 
 if TYPE_CHECKING:
+    from torch.utils.tensorboard import SummaryWriter
+
     from unn.experiments.train import TrainConfig
 
 CONFIG, CHECKPOINT, METRICS = "config.toml", "checkpoint.pt", "metrics.csv"
@@ -147,7 +150,7 @@ def run_lock(run_dir: Path) -> contextlib.AbstractContextManager[bool]:
 # ---------------------------------------------------------------------- checkpoints
 def save_checkpoint(path: Path, ppo: PPO, seconds: float) -> None:
     """Restart the physics from its current state (as a resumed run will) and checkpoint everything."""
-    env = ppo.env.unwrapped
+    env = native_env(ppo.env)
     state = env.get_state()
     env.set_state(state)
     ppo.obs = env.observe()
@@ -165,9 +168,9 @@ def read_checkpoint(path: Path) -> dict[str, Any]:
 
 def load_checkpoint(checkpoint: dict[str, Any], ppo: PPO, seed: int, path: Path) -> float:
     """Continue ``ppo`` and its env from `read_checkpoint`'s result; returns the training seconds it had taken."""
+    env = native_env(ppo.env)
     try:
         ppo.load_state_dict(checkpoint["ppo"])
-        env = ppo.env.unwrapped
         if "env" in checkpoint:
             env.set_state(_to_numpy(checkpoint["env"]))
             ppo.obs = env.observe()
@@ -213,6 +216,7 @@ class MetricsLog:
     def __init__(self, run_dir: Path, previous: Continuation | None = None) -> None:
         self.path = run_dir / METRICS
         self.rows: list[dict[str, float]] = list(previous.rows) if previous is not None else []
+        self.writer: SummaryWriter | None
         try:
             from torch.utils.tensorboard import SummaryWriter
 

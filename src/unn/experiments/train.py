@@ -25,7 +25,7 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import gymnasium as gym
 import numpy as np
@@ -34,6 +34,7 @@ import torch
 from unn.algorithm.ppo import PPO, PPOConfig
 from unn.bases.files import FIXED_TYPES, BasesConfig, load_bases, make_bases, save_bases
 from unn.config import from_table, to_toml
+from unn.envs.base import native_env
 from unn.envs.physics import MAX_WORLDS
 from unn.envs.tasks import CATCHER, TaskSpec, get_task
 from unn.envs.workers import SplitVectorEnv
@@ -62,7 +63,9 @@ MAX_BATCH = 2**20
 """Largest rollout batch (num_envs x rollout steps): its stored inputs take about a gigabyte."""
 
 
-AGENTS = ("notice", "baseline", "bases")
+Agent = Literal["notice", "baseline", "bases"]
+"""The three kinds of job (module docstring)."""
+AGENTS: tuple[Agent, ...] = get_args(Agent)
 BASELINE_FORMAT = "unn-baseline/2"
 """2: the baseline as a modular policy (its network's entries under ``notice.``). 1 (before 2026-12-15): the
 same entries at the top of the state, still read (`unn.policy.agents.baseline_state_of_layout_1`)."""
@@ -122,7 +125,7 @@ class EnvConfig:
 class TrainConfig:
     """One training job. In a ``unn train --config`` file: these fields at the top, then one table per section."""
 
-    agent: Literal["notice", "baseline", "bases"] = "notice"
+    agent: Agent = "notice"
     """notice (trained through A/B bases), baseline (plain PPO, no bases) or bases (C/D under a frozen notice)."""
     notice_path: str | None = None
     """The frozen notice file, for agent=bases."""
@@ -146,7 +149,7 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         for f in fields(self):  # sections given as plain tables from Python are validated alike
-            if isinstance(value := getattr(self, f.name), dict):
+            if isinstance(value := getattr(self, f.name), dict) and callable(f.default_factory):
                 setattr(self, f.name, from_table(type(f.default_factory()), value, "TrainConfig", f.name))
         if self.agent not in AGENTS:
             raise ValueError(f"unknown agent {self.agent!r}; agents are {list(AGENTS)}")
@@ -236,7 +239,7 @@ class TrainResult:
 
 
 def signature_for(env: gym.vector.VectorEnv, env_id: str) -> NoticeSignature:
-    task = env.unwrapped.task
+    task = native_env(env).task
     return NoticeSignature(env_id, task.version, len(task.arms) if hasattr(task, "arms") else 1, tuple(task.task_obs))
 
 
@@ -261,25 +264,29 @@ def build_agent(config: TrainConfig, env: gym.vector.VectorEnv, run_dir: Path, n
             _, input_base, output_base = load_bases(path, arm)
         else:
             seed = config.seed + 17 * k
-            kwargs = {**net.log_std_kwargs(), "change": changes[k]}
+            kwargs: dict[str, Any] = {**net.log_std_kwargs(), "change": changes[k]}
             input_base, output_base = make_bases(arm, kind, seed, config.bases, **kwargs)
             save_bases(path, arm, input_base, output_base)
         inputs.append(input_base)
         outputs.append(output_base)
     if config.agent == "notice":
         notice = Notice(signature_for(env, config.env_id), net.hidden, generator=generator, **net.log_std_kwargs())
+    if notice is None:
+        raise ValueError("an agent=bases job trains under a frozen notice: give it (frozen_notice)")
     return ModularPolicy(notice, inputs, outputs, Critic(n_obs, net.critic_hidden, generator))
 
 
 def observation_size(env: gym.vector.VectorEnv) -> int:
     """Entries of one env's whole observation (every robot's and the task's): the critic's and the baseline's input."""
-    return sum(int(np.prod(space.shape)) for space in env.single_observation_space.values())
+    return gym.spaces.flatdim(env.single_observation_space)
 
 
 def frozen_notice(config: TrainConfig, env: gym.vector.VectorEnv) -> Notice | None:
     """The notice an ``agent=bases`` job trains under, checked against the task (None for other jobs)."""
     if config.agent != "bases":
         return None
+    if config.notice_path is None:  # refused at construction; a config changed since may lack it
+        raise ValueError("agent=bases needs notice_path: the frozen notice to train bases under")
     return Notice.load(config.notice_path, expected=signature_for(env, config.env_id))
 
 
@@ -346,7 +353,8 @@ def train(
     env = make_train_env(config)
     notice = frozen_notice(config, env)
     ppo = None
-    checkpoint = {"step": None}  # the step of the last checkpoint on disk, kept up to date by the loop
+    # The step of the last checkpoint on disk, kept up to date by the loop.
+    checkpoint: dict[str, int | None] = {"step": None}
     try:
         with run_lock(run_dir):
             # Read again under the lock: another process may have written the folder meanwhile.
@@ -449,6 +457,8 @@ def save_artifacts(agent: ModularPolicy, config: TrainConfig, run_dir: Path) -> 
         payload = {"format": BASELINE_FORMAT, "config": config.to_dict(), "state": agent.state_dict()}
         atomic_torch_save(payload, run_dir / "agent.pt")
         return
+    if not isinstance(agent.notice, Notice):  # only a baseline's network is not a notice
+        raise TypeError(f"a {config.agent} agent's network is not a Notice")
     agent.notice.save(run_dir / "notice.pt")
     for k, (robot, i, o) in enumerate(zip(config.env.robots, agent.inputs, agent.outputs, strict=True)):
         save_bases(run_dir / f"bases_{k}.pt", resolve_arm(robot), i, o)

@@ -169,8 +169,8 @@ def check_exportable(policy: ModularPolicy, robots: list[str] | tuple[str, ...])
     for robot, base in zip(robots, policy.outputs, strict=True):
         if type(base) is AnalyticalOutputBase:
             raise ValueError(f"the type A output base of {robot} {A_OUTPUT_REFUSED}")
-    for base in policy.inputs:
-        torch_input_base(base)
+    for input_base in policy.inputs:
+        torch_input_base(input_base)
     for base in policy.outputs:
         torch_output_base(base)
 
@@ -235,6 +235,8 @@ def to_onnx(module: nn.Module, example: dict[str, np.ndarray], metadata: dict[st
             )
     finally:
         quiet.setLevel(level)
+    if program is None:  # only the legacy exporter (dynamo=False) returns none
+        raise RuntimeError("torch.onnx.export returned no ONNX program")
     model = program.model_proto
     # set_model_props replaces the exporter's own properties: keep them beside ours.
     onnx.helper.set_model_props(model, {**{p.key: p.value for p in model.metadata_props}, **metadata})

@@ -75,6 +75,9 @@ def smooth(arm: ArmSpec, action: torch.Tensor, qdot_now: torch.Tensor, smoothing
 class TorchAnalyticalInputBase(nn.Module):
     """`AnalyticalInputBase` in torch: float32 ``[q, qdot]`` -> float64 bar features."""
 
+    lengths: torch.Tensor
+    base: torch.Tensor
+
     def __init__(self, base: AnalyticalInputBase) -> None:
         super().__init__()
         self.n = base.arm.n_joints

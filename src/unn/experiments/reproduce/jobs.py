@@ -25,7 +25,7 @@ from typing import Any
 
 from unn.envs.tasks import get_task
 from unn.experiments.reproduce.targets import Budget, PolicySpec, Target
-from unn.experiments.train import EnvConfig, TrainConfig
+from unn.experiments.train import Agent, EnvConfig, TrainConfig
 
 JOB_FORMAT = "unn-job/1"
 """Part of every job hash: bump it when a job's meaning changes, so old results are not reused."""
@@ -71,7 +71,7 @@ class Planner:
         """The training run behind ``spec`` (the notice's, the baseline's or the C/D bases')."""
         seed = seed + spec.seed_offset
 
-        def config(agent: str, robots: tuple[str, ...], types: tuple[str, ...], **kwargs: Any) -> TrainConfig:
+        def config(agent: Agent, robots: tuple[str, ...], types: tuple[str, ...] | None, **kwargs: Any) -> TrainConfig:
             sections = budget.sections(agent)
             return TrainConfig(
                 agent=agent,
@@ -114,7 +114,7 @@ class Planner:
                     "notice_job": notice,
                     "task": target.task,
                     "robots": list(spec.robots),
-                    "bases": list(spec.bases),
+                    "bases": list(spec.bases or ()),  # set: a transfer's bases are not None
                     "seed": seed,
                     **presets,
                 },

@@ -153,7 +153,9 @@ def execute(
     jobs_root.mkdir(parents=True, exist_ok=True)
     skipped = [h for h, job in jobs.items() if is_done(jobs_root, job)]
     pending = {h: job for h, job in jobs.items() if h not in skipped}
-    done, ran, failed = set(skipped), [], {}
+    done = set(skipped)
+    ran: list[str] = []
+    failed: dict[str, str] = {}  # hash -> why
     if skipped:
         log(f"{len(skipped)} job(s) already done, skipped")
     if not pending:
@@ -210,7 +212,7 @@ class _LocalBackend:
 
     def wait(self, futures: list[Future]) -> list[tuple[Future, str | None]]:
         finished, _ = wait(futures, return_when=FIRST_COMPLETED)
-        return [(f, None if f.exception() is None else _describe(f.exception())) for f in finished]
+        return [(f, None if (error := f.exception()) is None else _describe(error)) for f in finished]
 
     def close(self) -> None:
         if self.pool is not None:
@@ -237,7 +239,7 @@ class _RayBackend:
 
     def wait(self, refs: list[Any]) -> list[tuple[Any, str | None]]:
         ready, _ = self.ray.wait(refs, num_returns=1)
-        out = []
+        out: list[tuple[Any, str | None]] = []
         for ref in ready:
             try:
                 self.ray.get(ref)

@@ -49,10 +49,10 @@ def table_rows(plan: Plan, jobs: dict[str, Job], jobs_root: Path) -> list[dict[s
             for key, value in values.items():
                 per_seed.setdefault(key, []).append(value)
         entry: dict[str, Any] = {"row": row.name, "seeds": len(plan.budget.seeds), "presets": plan.budget.eval_presets}
-        for key, values in per_seed.items():
-            entry[f"{key}_mean"] = float(np.mean(values))
-            entry[f"{key}_std"] = float(np.std(values, ddof=1)) if len(values) > 1 else 0.0
-            entry[f"{key}_per_seed"] = values
+        for key, samples in per_seed.items():
+            entry[f"{key}_mean"] = float(np.mean(samples))
+            entry[f"{key}_std"] = float(np.std(samples, ddof=1)) if len(samples) > 1 else 0.0
+            entry[f"{key}_per_seed"] = samples
         if row.name in plan.oracle:
             oracle = load_eval(jobs_root, jobs[plan.oracle[row.name]])
             entry["oracle_successes"] = int(oracle.success.sum())

@@ -471,7 +471,7 @@ def parse_target(data: dict[str, Any], path: Path) -> Target:
 
 
 def _tuned_configs(budget: Budget, where: str, folder: Path) -> dict[str, TrainConfig]:
-    tuned = {}
+    tuned: dict[str, TrainConfig] = {}
     for role in (f.name for f in fields(Hyperparameters)):
         name = getattr(budget.hyperparameters, role)
         if name is None:
