@@ -256,11 +256,14 @@ def test_a_full_disk_gives_one_line_keeps_the_checkpoint_and_resumes(reference, 
     [
         {"agent": "baseline", "env": {"task": "catcher", "robots": ("arm4",), "num_envs": 4}},
         {"agent": "notice", "env": {"task": "double-catcher", "robots": ("arm3", "arm4"), "num_envs": 4}},
+        {"agent": "notice", "env": {"num_envs": 4}, "noise_correlation": 0.9},  # the noise process is resumed too
     ],
-    ids=["catcher-baseline", "double-catcher-notice"],
+    ids=["catcher-baseline", "double-catcher-notice", "catcher-notice-correlated-noise"],
 )
 def test_a_resumed_run_equals_the_uninterrupted_one(tmp_path, kwargs):
-    config = TrainConfig(**kwargs, total_steps=9 * 64, eval_presets=4, checkpoint_every=3, ppo=PPOConfig(num_steps=16))
+    kwargs = dict(kwargs)
+    ppo = PPOConfig(num_steps=16, noise_correlation=kwargs.pop("noise_correlation", 0.0))
+    config = TrainConfig(**kwargs, total_steps=9 * 64, eval_presets=4, checkpoint_every=3, ppo=ppo)
     train(config, tmp_path / "a")
 
     def stop(step: int, total: int) -> None:

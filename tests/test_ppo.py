@@ -6,7 +6,7 @@ import pytest
 import torch
 
 import unn  # noqa: F401
-from unn.algorithm.ppo import PPO, PPOConfig, clipped_surrogate, gae
+from unn.algorithm.ppo import PPO, CorrelatedNoise, PPOConfig, clipped_surrogate, gae
 from unn.bases.analytical import AnalyticalInputBase, AnalyticalOutputBase
 from unn.envs.physics import VX, VY, X, Y
 from unn.evaluation import RandomPolicy, evaluate
@@ -123,7 +123,10 @@ def test_ppo_config_validation():
         PPOConfig(num_minibatches=0)
 
 
-def _train_notice(steps: int, seed: int, num_envs: int = 32) -> tuple[ModularPolicy, PPO]:
+def _train_notice(
+    steps: int, seed: int, num_envs: int = 32, config: PPOConfig | None = None, iterations: int = 4
+) -> tuple[ModularPolicy, PPO]:
+    """A notice trained on the catcher for ``steps`` env steps (negative: ``iterations`` iterations)."""
     generator = torch.Generator().manual_seed(seed)
     arm = preset_arm("arm3")
     env = gym.make_vec(
@@ -136,8 +139,9 @@ def _train_notice(steps: int, seed: int, num_envs: int = 32) -> tuple[ModularPol
     signature = NoticeSignature("unn/Catcher-v1", 0, 1, env.unwrapped.task.task_obs)
     notice, critic = Notice(signature, generator=generator), Critic(2 * arm.n_joints + 5, generator=generator)
     agent = ModularPolicy(notice, [AnalyticalInputBase(arm)], [AnalyticalOutputBase(arm)], critic)
-    ppo = PPO(agent, env, PPOConfig(num_steps=32), steps, seed)
-    while ppo.iteration < 4 if steps < 0 else ppo.iteration < ppo.iterations:
+    config = config or PPOConfig(num_steps=32)
+    ppo = PPO(agent, env, config, steps if steps > 0 else 4 * num_envs * config.num_steps, seed)
+    while ppo.iteration < iterations if steps < 0 else ppo.iteration < ppo.iterations:
         ppo.iterate()
     return agent, ppo
 
@@ -156,3 +160,50 @@ def test_notice_learns_to_beat_random():
     random = evaluate("unn/Catcher-v1", RandomPolicy(0), 128, robot="arm3")
     # Measured: trained mean return ~7-30 after 300k steps, random ~0.5.
     assert trained.returns.mean() > 4 * random.returns.mean() + 2.0
+
+
+# ------------------------------------------------------------- correlated exploration noise
+def test_correlated_noise_by_hand_and_fresh_at_each_episode():
+    noise = CorrelatedNoise(num_envs=2, rho=0.6)
+    first = noise(torch.tensor([[1.0], [2.0]]))
+    assert first.tolist() == [[1.0], [2.0]]  # the first draw of an episode is the draw itself
+    noise.restart(np.array([False, True]))  # env 1's episode ended
+    second = noise(torch.tensor([[0.5], [-1.0]]))
+    assert second[0, 0].item() == pytest.approx(0.6 * 1.0 + 0.8 * 0.5)  # sqrt(1 - 0.36) = 0.8
+    assert second[1, 0].item() == -1.0
+
+
+def test_correlated_noise_is_standard_normal_with_lag_one_correlation_rho():
+    generator, noise = torch.Generator().manual_seed(0), CorrelatedNoise(num_envs=256, rho=0.8)
+    draws = []
+    for _ in range(400):
+        draws.append(noise(torch.randn(256, 2, generator=generator)))
+        noise.restart(np.zeros(256, dtype=bool))
+    e = torch.stack(draws)  # (T, N, 2)
+    assert e.mean().abs() < 0.03 and (e.var() - 1).abs() < 0.03
+    lag1 = (e[1:] * e[:-1]).mean() / e.var()
+    assert lag1 == pytest.approx(0.8, abs=0.02)
+
+
+def test_correlated_noise_over_split_halves_is_the_noise_over_the_whole_batch():
+    whole, halves = CorrelatedNoise(4, 0.5), CorrelatedNoise(4, 0.5)
+    generator = torch.Generator().manual_seed(1)
+    for _ in range(3):
+        draw = torch.randn(4, 3, generator=generator)
+        expected = whole(draw)
+        got = torch.cat([halves(draw[:2]), halves(draw[2:])])
+        assert torch.equal(got, expected)
+        for n in (whole, halves):
+            n.restart(np.array([False, False, True, False]))
+
+
+def test_correlated_noise_changes_training_and_white_noise_is_the_default():
+    correlated, _ = _train_notice(-1, seed=2, num_envs=4, config=PPOConfig(num_steps=8, noise_correlation=0.9))
+    white, ppo = _train_notice(-1, seed=2, num_envs=4, config=PPOConfig(num_steps=8))
+    assert ppo.noise is None
+    assert not torch.equal(white.state_dict()["notice.log_std"], correlated.state_dict()["notice.log_std"])
+
+
+def test_noise_correlation_must_be_below_one():
+    with pytest.raises(ValueError, match=r"noise_correlation must be in \[0, 1\), got 1.0"):
+        PPOConfig(noise_correlation=1.0)

@@ -12,6 +12,7 @@ time limit, never when it terminates.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -52,6 +53,11 @@ class PPOConfig:
     """Global gradient-norm clipping."""
     scale_rewards: bool = True
     """Divide rewards by the running std of the discounted return."""
+    noise_correlation: float = 0.0
+    """Correlation from one step to the next of each env's exploration noise, in [0, 1): an AR(1)
+    (Ornstein-Uhlenbeck) process of unit variance, restarted with each episode, so that exploration
+    moves coherently for about 1 / (1 - rho) steps (colored noise in PPO: Hollenstein et al. 2024).
+    0: independent draws every step (white noise)."""
 
     def __post_init__(self) -> None:
         for name in ("num_steps", "num_minibatches", "update_epochs"):
@@ -66,6 +72,42 @@ class PPOConfig:
         for name in ("ent_coef", "vf_coef"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"PPOConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if not 0.0 <= self.noise_correlation < 1.0:
+            raise ValueError(f"PPOConfig.noise_correlation must be in [0, 1), got {self.noise_correlation}")
+
+
+class CorrelatedNoise:
+    """Each env's exploration noise as an AR(1) process: ``e_t = rho * e_(t-1) + sqrt(1 - rho^2) * x_t``
+    with ``x_t`` the policy's standard normal draw, so every ``e_t`` is still standard normal (the
+    Gaussian's log-probabilities stay those of the sampled actions' marginals) but consecutive ones
+    agree. A new episode starts from a fresh draw. The rows of one env step may come in several
+    calls (the halves of a split env, `unn.envs.workers`), in env order."""
+
+    def __init__(self, num_envs: int, rho: float) -> None:
+        self.num_envs, self.rho = num_envs, rho
+        self.previous: torch.Tensor | None = None  # (num_envs, action size), known at the first draw
+        self.fresh = torch.ones(num_envs, dtype=torch.bool)
+        self.cursor = 0  # the env row the next call starts at
+
+    def __call__(self, draw: torch.Tensor) -> torch.Tensor:
+        rows = slice(self.cursor, self.cursor + draw.shape[0])
+        if self.previous is None:
+            self.previous = torch.zeros(self.num_envs, draw.shape[1])
+        mixed = self.rho * self.previous[rows] + math.sqrt(1.0 - self.rho**2) * draw
+        noise = torch.where(self.fresh[rows, None], draw, mixed)
+        self.previous[rows] = noise
+        self.cursor = rows.stop % self.num_envs
+        return noise
+
+    def restart(self, done: np.ndarray) -> None:
+        """After an env step: the envs whose episode ended start their next one from a fresh draw."""
+        self.fresh = torch.as_tensor(done, dtype=torch.bool).clone()
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"previous": self.previous, "fresh": self.fresh.clone(), "cursor": self.cursor}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.previous, self.fresh, self.cursor = state["previous"], state["fresh"].clone(), int(state["cursor"])
 
 
 def gae(
@@ -207,6 +249,7 @@ class PPO:
         self.obs, _ = env.reset(seed=seed)
         self._episode_return = np.zeros(self.num_envs)
         self._episode_length = np.zeros(self.num_envs, dtype=np.int64)
+        self.noise = CorrelatedNoise(self.num_envs, config.noise_correlation) if config.noise_correlation else None
 
     def _critic_x(self, obs: dict[str, np.ndarray]) -> torch.Tensor:
         return self.critic.norm(self.critic.inputs(obs))
@@ -224,7 +267,7 @@ class PPO:
         def act(obs: dict[str, np.ndarray]) -> np.ndarray:
             # One decision per call: per half of a split env (`unn.envs.workers`), whose halves are
             # consecutive envs, so the decisions still concatenate in (step, env) order.
-            steps.append(agent.sample(obs, self.generator))
+            steps.append(agent.sample(obs, self.generator, self.noise))
             return steps[-1].env_action
 
         # Observation statistics stay fixed during a rollout (so every stored input is normalized
@@ -233,6 +276,8 @@ class PPO:
             self.obs = next_obs
             raw_critic.append(critic.inputs(obs))
             done = terminated | truncated
+            if self.noise is not None:
+                self.noise.restart(done)
             r = np.array(reward, dtype=np.float32)  # a copy: the bootstrap below writes into it
             if cfg.scale_rewards:
                 r = self.reward_scale(r, done)
@@ -300,6 +345,7 @@ class PPO:
             "global_step": self.global_step,
             "episode_return": torch.from_numpy(self._episode_return.copy()),
             "episode_length": torch.from_numpy(self._episode_length.copy()),
+            **({"noise": self.noise.state_dict()} if self.noise is not None else {}),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -312,3 +358,5 @@ class PPO:
         if "episode_return" in state:  # absent from checkpoints written before episodes were resumable
             self._episode_return = state["episode_return"].numpy().copy()
             self._episode_length = state["episode_length"].numpy().copy()
+        if self.noise is not None and "noise" in state:
+            self.noise.load_state_dict(state["noise"])

@@ -22,7 +22,7 @@ has its own statistics and is never part of the notice.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, cast
 
@@ -125,9 +125,14 @@ class ModularPolicy(nn.Module):
 
     # ------------------------------------------------------------------ stochastic, for PPO
     @torch.no_grad()
-    def sample(self, obs: dict[str, np.ndarray], generator: torch.Generator | None = None) -> Decision:
-        """One rollout step: the frozen parts run once, the Gaussian is sampled (from ``generator``),
-        the env action follows."""
+    def sample(
+        self,
+        obs: dict[str, np.ndarray],
+        generator: torch.Generator | None = None,
+        noise: Callable[[torch.Tensor], torch.Tensor] | None = None,
+    ) -> Decision:
+        """One rollout step: the frozen parts run once, the Gaussian is sampled (from ``generator``,
+        its standard normal draw shaped by ``noise``: `DiagonalGaussian.sample`), the env action follows."""
         s_prime = self._notice_inputs(obs)
         if self.trained:  # under the frozen notice: its instructions are the trained bases' inputs
             instructions = self._instructions(s_prime)
@@ -136,7 +141,7 @@ class ModularPolicy(nn.Module):
             raw = self.notice.inputs(s_prime)
         x = self.normalize(raw)
         dist = self.distribution(x)
-        action = dist.sample(generator)
+        action = dist.sample(generator, noise)
         if self.trained:
             env_action = self._env_actions(obs, instructions, trained_actions=action.numpy())
         else:  # the sample is the instructions

@@ -9,6 +9,7 @@ rollout step on the 64-env catcher.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import torch
 
@@ -24,11 +25,18 @@ class DiagonalGaussian:
         self.mean = mean
         self.std = log_std.exp().expand_as(mean)
 
-    def sample(self, generator: torch.Generator | None = None) -> torch.Tensor:
+    def sample(
+        self, generator: torch.Generator | None = None, noise: Callable[[torch.Tensor], torch.Tensor] | None = None
+    ) -> torch.Tensor:
+        """A draw; ``noise`` (such as `unn.algorithm.ppo.CorrelatedNoise`) turns the standard normal
+        draw into the noise used, which must stay standard normal per entry."""
         with torch.no_grad():
             # torch.normal(mean, std)'s own steps (a standard normal draw, scaled, then shifted:
             # the same numbers, tested), without its dispatch, which cost twice the arithmetic.
-            return torch.empty_like(self.mean).normal_(generator=generator).mul_(self.std).add_(self.mean)
+            draw = torch.empty_like(self.mean).normal_(generator=generator)
+            if noise is not None:
+                draw = noise(draw)
+            return draw.mul_(self.std).add_(self.mean)
 
     def log_prob(self, value: torch.Tensor) -> torch.Tensor:
         """Per-dimension log densities (sum over the last axis for the action's)."""
