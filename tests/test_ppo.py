@@ -8,8 +8,10 @@ import torch
 import unn  # noqa: F401
 from unn.algorithm.ppo import PPO, CorrelatedNoise, PPOConfig, clipped_surrogate, gae
 from unn.bases.analytical import AnalyticalInputBase, AnalyticalOutputBase
+from unn.envs.double_catcher import beam_potential
 from unn.envs.physics import VX, VY, X, Y
 from unn.evaluation import RandomPolicy, evaluate
+from unn.experiments.train import TrainConfig
 from unn.policy.agents import Critic, ModularPolicy
 from unn.policy.notice import Notice, NoticeSignature
 from unn.robots import preset_arm
@@ -207,3 +209,54 @@ def test_correlated_noise_changes_training_and_white_noise_is_the_default():
 def test_noise_correlation_must_be_below_one():
     with pytest.raises(ValueError, match=r"noise_correlation must be in \[0, 1\), got 1.0"):
         PPOConfig(noise_correlation=1.0)
+
+
+# ------------------------------------------------------------- potential-based reward shaping
+def test_the_beam_potential_by_hand():
+    def obs(beam, target):
+        (bx, by, ba), (tx, ty, ta) = beam, target
+        task = [bx, by, np.cos(ba), np.sin(ba), 0, 0, 0, tx, ty, np.cos(ta), np.sin(ta), 0, 0]
+        return {"task": np.array([task])}
+
+    assert beam_potential(obs((0.1, 0.8, 0.2), (0.1, 0.8, 0.2)))[0] == pytest.approx(0.0, abs=1e-12)
+    assert beam_potential(obs((0.4, 1.2, 0.7), (0.1, 0.8, 0.2)))[0] == pytest.approx(-(0.5 + 0.5))
+    assert beam_potential(obs((0.1, 0.8, 3.0), (0.1, 0.8, -3.0)))[0] == pytest.approx(-(2 * np.pi - 6.0))  # wrapped
+
+
+def test_shaping_by_hand_after_a_step_a_termination_and_a_truncation():
+    def phi(obs):
+        return obs["phi"][:, 0]
+
+    ppo = PPO.__new__(PPO)  # only the shaping arithmetic: no env or agent is needed
+    ppo.config, ppo.potential = PPOConfig(gamma=0.5, shaping=2.0), phi
+    before, after = {"phi": np.array([[-1.0], [-1.0], [-1.0]])}, {"phi": np.array([[-0.5], [-9.0], [-9.0]])}
+    final = {"phi": np.array([[-9.0], [-9.0], [-0.2]])}  # env 2's truncated episode's last state
+    terminated, truncated = np.array([False, True, False]), np.array([False, False, True])
+    got = ppo._shaping(before, after, terminated, truncated, {"final_obs": final})
+    assert got.tolist() == pytest.approx([2 * (0.5 * -0.5 + 1), 2 * (0 + 1), 2 * (0.5 * -0.2 + 1)])
+
+
+def test_shaping_changes_what_ppo_learns_from_not_the_returns_it_reports():
+    def collect(shaping):
+        generator = torch.Generator().manual_seed(0)
+        robots = (preset_arm("arm3"), preset_arm("arm3"))
+        env = gym.make_vec(
+            "unn/DoubleCatcher-v1", num_envs=4, vectorization_mode="vector_entry_point", robots=robots,
+            autoreset_mode="SameStep",
+        )  # fmt: skip
+        signature = NoticeSignature("unn/DoubleCatcher-v1", 1, 2, env.unwrapped.task.task_obs)
+        critic = Critic(2 * 6 + 13, generator=generator)
+        bases = [AnalyticalInputBase(a) for a in robots], [AnalyticalOutputBase(a) for a in robots]
+        agent = ModularPolicy(Notice(signature, generator=generator), *bases, critic)
+        config = PPOConfig(num_steps=200, scale_rewards=False, shaping=shaping)
+        return PPO(agent, env, config, 800, 0, beam_potential).collect()
+
+    (plain, plain_log), (shaped, shaped_log) = collect(0.0), collect(5.0)
+    assert plain_log.returns and plain_log.returns == shaped_log.returns  # the same episodes, the task's reward
+    assert not torch.equal(plain.rewards, shaped.rewards)
+
+
+def test_shaping_needs_a_task_potential():
+    with pytest.raises(ValueError, match="the catcher has no potential for reward shaping"):
+        TrainConfig(ppo={"shaping": 1.0})
+    assert TrainConfig(env={"task": "double-catcher"}, ppo={"shaping": 1.0}).ppo.shaping == 1.0

@@ -13,6 +13,7 @@ time limit, never when it terminates.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -58,6 +59,11 @@ class PPOConfig:
     (Ornstein-Uhlenbeck) process of unit variance, restarted with each episode, so that exploration
     moves coherently for about 1 / (1 - rho) steps (colored noise in PPO: Hollenstein et al. 2024).
     0: independent draws every step (white noise)."""
+    shaping: float = 0.0
+    """Weight k of potential-based reward shaping (Ng, Harada & Russell 1999): each transition's reward gains
+    ``k * (gamma * phi(s') - phi(s))`` with the task's potential phi (`TaskSpec.potential`; phi = 0 after a
+    termination), which leaves the optimal policies unchanged. Training only: episode returns, evaluations and
+    metrics are the task's reward. 0: none."""
 
     def __post_init__(self) -> None:
         for name in ("num_steps", "num_minibatches", "update_epochs"):
@@ -72,6 +78,8 @@ class PPOConfig:
         for name in ("ent_coef", "vf_coef"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"PPOConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if not self.shaping >= 0:
+            raise ValueError(f"PPOConfig.shaping must be >= 0, got {self.shaping}")
         if not 0.0 <= self.noise_correlation < 1.0:
             raise ValueError(f"PPOConfig.noise_correlation must be in [0, 1), got {self.noise_correlation}")
 
@@ -231,7 +239,18 @@ class PPO:
     observation statistics. `state_dict` / `load_state_dict` cover everything a checkpoint needs.
     """
 
-    def __init__(self, agent: ModularPolicy, env: VectorEnv, config: PPOConfig, total_steps: int, seed: int) -> None:
+    def __init__(
+        self,
+        agent: ModularPolicy,
+        env: VectorEnv,
+        config: PPOConfig,
+        total_steps: int,
+        seed: int,
+        potential: Callable[[dict[str, np.ndarray]], np.ndarray] | None = None,
+    ) -> None:
+        if config.shaping and potential is None:
+            raise ValueError("PPOConfig.shaping needs the task's potential (TaskSpec.potential)")
+        self.potential = potential if config.shaping else None
         if env.metadata.get("autoreset_mode") != AutoresetMode.SAME_STEP:
             raise ValueError("PPO needs a vector env with autoreset_mode='SameStep' (it reads info['final_obs'])")
         self.critic = _critic(agent)
@@ -279,6 +298,8 @@ class PPO:
             if self.noise is not None:
                 self.noise.restart(done)
             r = np.array(reward, dtype=np.float32)  # a copy: the bootstrap below writes into it
+            if self.potential is not None:
+                r += self._shaping(obs, next_obs, terminated, truncated, info)
             if cfg.scale_rewards:
                 r = self.reward_scale(r, done)
             if truncated.any():  # the time limit is not part of the task: bootstrap from V(s_T)
@@ -322,6 +343,25 @@ class PPO:
             dones=done_t,
         )
         return batch, log
+
+    def _shaping(
+        self,
+        obs: dict[str, np.ndarray],
+        next_obs: dict[str, np.ndarray],
+        terminated: np.ndarray,
+        truncated: np.ndarray,
+        info: dict[str, Any],
+    ) -> np.ndarray:
+        """``k * (gamma * phi(s') - phi(s))`` per env; s' is the episode's last state where it ended (the
+        autoreset put the next episode's first in ``next_obs``), with phi = 0 after a termination."""
+        assert self.potential is not None
+        after = np.asarray(self.potential(next_obs), dtype=np.float64)
+        if truncated.any():
+            final = {k: v[truncated] for k, v in info["final_obs"].items()}
+            after[truncated] = self.potential(final)
+        after[terminated] = 0.0
+        before = np.asarray(self.potential(obs), dtype=np.float64)
+        return (self.config.shaping * (self.config.gamma * after - before)).astype(np.float32)
 
     def iterate(self) -> tuple[dict[str, float], EpisodeLog]:
         """One PPO iteration: anneal, collect, update."""

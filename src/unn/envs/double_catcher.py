@@ -116,6 +116,16 @@ def target_errors(beam: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.
     return d_pos, d_ori
 
 
+def beam_potential(obs: dict[str, np.ndarray]) -> np.ndarray:
+    """``-(d_pos + d_ori)`` of the beam to its target, from observations ``{"task": (N, 13), ...}``: a
+    potential for reward shaping (`unn.algorithm.ppo.PPOConfig.shaping`), highest at the target."""
+    task = np.asarray(obs["task"], dtype=np.float64)
+    beam = np.stack([task[:, 0], task[:, 1], np.arctan2(task[:, 3], task[:, 2])], axis=-1)
+    target = np.stack([task[:, 7], task[:, 8], np.arctan2(task[:, 10], task[:, 9])], axis=-1)
+    d_pos, d_ori = target_errors(beam, target)
+    return -(d_pos + d_ori)
+
+
 def double_catcher_reward(
     contact_0: np.ndarray, contact_1: np.ndarray, beam: np.ndarray, target: np.ndarray
 ) -> np.ndarray:

@@ -78,6 +78,9 @@ class TaskSpec:
     from which a notice can see the task in each bar's frame (`unn.policy.frames`). Empty: no object."""
     task_frame: bool = False
     """Whether its notices see that frame by default (`NetworkConfig.task_frame` overrides)."""
+    potential: str | Callable[..., Any] | None = None
+    """A potential for reward shaping (`PPOConfig.shaping`): ``"module:attribute"`` or a callable from a
+    batch of observations to one number per env, higher nearer the goal; None if the task has none."""
 
     def __post_init__(self) -> None:
         if not re.fullmatch(r"[a-z][a-z0-9-]*", self.name):
@@ -150,6 +153,12 @@ class TaskSpec:
             raise ValueError(f"the {self.name} has no scripted oracle")
         factory = _load(self.oracle) if isinstance(self.oracle, str) else self.oracle
         return factory(self._robot_argument(self.arms(robots)))
+
+    def potential_function(self) -> Callable[[dict[str, Any]], Any]:
+        """The task's shaping potential (`potential`); a task without one is a ValueError."""
+        if self.potential is None:
+            raise ValueError(f"the {self.name} has no potential for reward shaping")
+        return _load(self.potential) if isinstance(self.potential, str) else self.potential
 
     def preset_count(self, requested: int | None = None) -> int:
         """``requested`` presets (all of them when None), refused beyond the task's own."""
@@ -238,6 +247,7 @@ DOUBLE_CATCHER = register_task(
         oracle="unn.control.double_oracle:DoubleCatcherOracle",
         takes_changes=True,
         frame=("beam", "target"),  # off by default: it did not make the catch reliable (README, issue 10)
+        potential="unn.envs.double_catcher:beam_potential",
     )
 )
 """The paper's double-catcher (section IV-D): two arms catch a falling beam and carry it to a target."""

@@ -167,6 +167,8 @@ class TrainConfig:
                 raise ValueError("agent=bases needs notice_path: the frozen notice to train bases under")
             if not set(self.bases.types) & {"C", "D"}:
                 raise ValueError(f"agent=bases trains C or D bases, got {list(self.bases.types)}")
+        if self.ppo.shaping and self.env.spec.potential is None:
+            raise ValueError(f"PPOConfig.shaping: the {self.env.task} has no potential for reward shaping")
         if self.network.task_frame is not None and self.agent != "notice":
             raise ValueError(f"NetworkConfig.task_frame is what a trained notice sees: agent={self.agent} has none")
         if self.network.task_frame and not self.env.spec.frame:
@@ -374,7 +376,8 @@ def train(
             remove_stale_temp_files(run_dir)  # what a writer killed mid-write left
             atomic_write(run_dir / CONFIG, config.to_toml())
             agent = build_agent(config, env, run_dir, notice)
-            ppo = PPO(agent, env, config.ppo, config.total_steps, config.seed)
+            potential = config.env.spec.potential_function() if config.ppo.shaping else None
+            ppo = PPO(agent, env, config.ppo, config.total_steps, config.seed, potential)
             seconds_before = 0.0
             if previous is not None and previous.checkpoint is not None:
                 seconds_before = load_checkpoint(previous.checkpoint, ppo, config.seed, run_dir / CHECKPOINT)
