@@ -213,14 +213,17 @@ def test_noise_correlation_must_be_below_one():
 
 # ------------------------------------------------------------- potential-based reward shaping
 def test_the_beam_potential_by_hand():
-    def obs(beam, target):
+    def obs(beam, target, held=(1, 1)):
         (bx, by, ba), (tx, ty, ta) = beam, target
-        task = [bx, by, np.cos(ba), np.sin(ba), 0, 0, 0, tx, ty, np.cos(ta), np.sin(ta), 0, 0]
+        task = [bx, by, np.cos(ba), np.sin(ba), 0, 0, 0, tx, ty, np.cos(ta), np.sin(ta), *held]
         return {"task": np.array([task])}
 
-    assert beam_potential(obs((0.1, 0.8, 0.2), (0.1, 0.8, 0.2)))[0] == pytest.approx(0.0, abs=1e-12)
-    assert beam_potential(obs((0.4, 1.2, 0.7), (0.1, 0.8, 0.2)))[0] == pytest.approx(-(0.5 + 0.5))
-    assert beam_potential(obs((0.1, 0.8, 3.0), (0.1, 0.8, -3.0)))[0] == pytest.approx(-(2 * np.pi - 6.0))  # wrapped
+    at_target = obs((0.1, 0.8, 0.2), (0.1, 0.8, 0.2))
+    assert beam_potential(at_target)[0] == pytest.approx(1.1)  # MASK_POSITION + MASK_ANGLE
+    assert beam_potential(obs((0.4, 1.2, 0.4), (0.1, 0.8, 0.2)))[0] == pytest.approx(1.1 - 0.5 - 0.2)
+    assert beam_potential(obs((0.1, 0.8, 3.0), (0.1, 0.8, -3.0)))[0] == pytest.approx(1.1 - (2 * np.pi - 6.0))
+    assert beam_potential(obs((0.1, 2.0, 0.2), (0.1, 0.8, 0.2)))[0] == 0.0  # held, but too far
+    assert beam_potential(obs((0.1, 0.8, 0.2), (0.1, 0.8, 0.2), held=(1, 0)))[0] == 0.0  # one bar only
 
 
 def test_shaping_by_hand_after_a_step_a_termination_and_a_truncation():
@@ -249,7 +252,7 @@ def test_shaping_changes_what_ppo_learns_from_not_the_returns_it_reports():
         bases = [AnalyticalInputBase(a) for a in robots], [AnalyticalOutputBase(a) for a in robots]
         agent = ModularPolicy(Notice(signature, generator=generator), *bases, critic)
         config = PPOConfig(num_steps=200, scale_rewards=False, shaping=shaping)
-        return PPO(agent, env, config, 800, 0, beam_potential).collect()
+        return PPO(agent, env, config, 800, 0, lambda obs: -obs["task"][:, 1]).collect()  # the beam's height
 
     (plain, plain_log), (shaped, shaped_log) = collect(0.0), collect(5.0)
     assert plain_log.returns and plain_log.returns == shaped_log.returns  # the same episodes, the task's reward

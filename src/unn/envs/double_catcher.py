@@ -117,13 +117,17 @@ def target_errors(beam: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.
 
 
 def beam_potential(obs: dict[str, np.ndarray]) -> np.ndarray:
-    """``-(d_pos + d_ori)`` of the beam to its target, from observations ``{"task": (N, 13), ...}``: a
-    potential for reward shaping (`unn.algorithm.ppo.PPOConfig.shaping`), highest at the target."""
+    """A potential for reward shaping (`unn.algorithm.ppo.PPOConfig.shaping`), from observations
+    ``{"task": (N, 13), ...}``: ``max(0, D - d_pos - d_ori)`` while both bars hold the beam, with
+    ``D = MASK_POSITION + MASK_ANGLE``, and 0 otherwise. It grows as a held beam nears its target
+    and is the same, 0, for a beam in free fall and after a fall (the episode's end), so shaping
+    pays for carrying the beam, not for letting it drop (a potential of the distance alone did)."""
     task = np.asarray(obs["task"], dtype=np.float64)
     beam = np.stack([task[:, 0], task[:, 1], np.arctan2(task[:, 3], task[:, 2])], axis=-1)
     target = np.stack([task[:, 7], task[:, 8], np.arctan2(task[:, 10], task[:, 9])], axis=-1)
     d_pos, d_ori = target_errors(beam, target)
-    return -(d_pos + d_ori)
+    held = (task[:, 11] > 0.5) & (task[:, 12] > 0.5)
+    return np.where(held, np.maximum(0.0, MASK_POSITION + MASK_ANGLE - d_pos - d_ori), 0.0)
 
 
 def double_catcher_reward(
