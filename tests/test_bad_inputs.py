@@ -455,7 +455,7 @@ def test_a_file_without_a_checksum_loads_with_a_warning_naming_its_format(tmp_pa
         k: v for k, v in torch.load(notice.save(tmp_path / "n.pt"), weights_only=True).items() if k != "checksum"
     }
     torch.save(payload, tmp_path / "old.pt")
-    with pytest.warns(UserWarning, match=r"old.pt \(notice file, format 'unn-notice/2'\) has no checksum"):
+    with pytest.warns(UserWarning, match=r"old.pt \(notice file, format 'unn-notice/3'\) has no checksum"):
         old = Notice.load(tmp_path / "old.pt")
     for (name, a), (_, b) in zip(old.state_dict().items(), notice.state_dict().items(), strict=True):
         assert torch.equal(a, b), name
