@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from gymnasium.vector import AutoresetMode, VectorEnv
 
-from unn.envs.workers import rollout
+from unn.envs.workers import SplitVectorEnv, rollout
 from unn.nets import RunningReturnScale
 from unn.policy.agents import Critic, Decision, ModularPolicy
 
@@ -254,6 +254,11 @@ class PPO:
         if env.metadata.get("autoreset_mode") != AutoresetMode.SAME_STEP:
             raise ValueError("PPO needs a vector env with autoreset_mode='SameStep' (it reads info['final_obs'])")
         self.critic = _critic(agent)
+        if agent.stateful and isinstance(env, SplitVectorEnv):  # its halves' episode starts reach act too late
+            raise ValueError(
+                "a base of this policy remembers each world's commands in flight (an S output base on a delayed "
+                "robot): train it with env.stepping = batch, not an env stepped in halves"
+            )
         self.agent, self.env, self.config = agent, env, config
         self.num_envs = env.num_envs
         self.batch_size = self.num_envs * config.num_steps
@@ -266,6 +271,7 @@ class PPO:
         self.iteration = 0
         self.global_step = 0
         self.obs, _ = env.reset(seed=seed)
+        agent.reset(np.arange(self.num_envs))
         self._episode_return = np.zeros(self.num_envs)
         self._episode_length = np.zeros(self.num_envs, dtype=np.int64)
         self.noise = CorrelatedNoise(self.num_envs, config.noise_correlation) if config.noise_correlation else None
@@ -307,6 +313,8 @@ class PPO:
                 r[truncated] += cfg.gamma * critic(self._critic_x(final)).numpy()
             rewards.append(r)
             dones.append(done)
+            if done.any():  # the next obs of these envs starts an episode (SameStep autoreset): bases forget theirs
+                agent.reset(np.flatnonzero(done))
 
             self._episode_return += reward
             self._episode_length += 1
@@ -386,6 +394,7 @@ class PPO:
             "episode_return": torch.from_numpy(self._episode_return.copy()),
             "episode_length": torch.from_numpy(self._episode_length.copy()),
             **({"noise": self.noise.state_dict()} if self.noise is not None else {}),
+            "base_memory": self.agent.memory_state(),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -400,3 +409,5 @@ class PPO:
             self._episode_length = state["episode_length"].numpy().copy()
         if self.noise is not None and "noise" in state:
             self.noise.load_state_dict(state["noise"])
+        if "base_memory" in state:  # absent from checkpoints written before bases could remember
+            self.agent.load_memory_state(state["base_memory"])

@@ -11,6 +11,13 @@ An output base also says whether PPO trains it (``trainable``): a fixed one (typ
 deterministic part of the pipeline; a trainable one (types C, D) carries a Gaussian over its joint
 actions (`TrainableOutputBase`), and the notice above it is then frozen. Input bases are never
 trained: the forward model is known (DESIGN.md section 2).
+
+Bases are stateless calls, except where a robot's actuation delay makes an output base remember
+what it sent (the S output base: `unn.bases.prediction`). Such a base has a ``memory`` (an
+`EpisodeMemory`) that whoever runs the episodes resets when they start (`episode_memory`; the policy
+relays it: `unn.policy.agents.ModularPolicy.reset`), and a ``predicted_observation`` that the
+policy gives the robot's input base in place of the observation (`observation_for_inputs`). A base
+without them is stateless: for it both hooks are no-ops.
 """
 
 from __future__ import annotations
@@ -70,6 +77,38 @@ class TrainableOutputBase(OutputBase, Protocol):
 def is_trainable(base: OutputBase) -> TypeGuard[TrainableOutputBase]:
     """Whether PPO trains ``base`` (its ``trainable``), telling the type checker what that implies."""
     return base.trainable
+
+
+class EpisodeMemory(Protocol):
+    """Per-world state a base keeps from one step of an episode to the next (``base.memory``)."""
+
+    @property
+    def active(self) -> bool:
+        """False when there is nothing to remember: the base is then stateless."""
+        ...
+
+    def reset(self, worlds: np.ndarray) -> None:
+        """The episodes of ``worlds`` (indices into the batch the base acts on) start: it forgets their state."""
+        ...
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        """The memory as tensors, for a training checkpoint (episodes in flight continue on resume)."""
+        ...
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None: ...
+
+
+def episode_memory(base: object) -> EpisodeMemory | None:
+    """The base's `EpisodeMemory` when it remembers something across steps, else None (a stateless base)."""
+    memory = getattr(base, "memory", None)
+    return memory if memory is not None and memory.active else None
+
+
+def observation_for_inputs(output_base: object, robot_obs: np.ndarray) -> np.ndarray:
+    """What a robot's input base is given: the state its output base predicts for when the command chosen
+    now arrives (``predicted_observation``, across an actuation delay), or the observation itself."""
+    predict = getattr(output_base, "predicted_observation", None)
+    return robot_obs if predict is None else predict(robot_obs)
 
 
 def check_robot_obs(robot_obs: np.ndarray, n: int) -> None:

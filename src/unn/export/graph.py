@@ -37,6 +37,7 @@ from torch.nn import functional as F
 
 from unn.bases.analytical import AnalyticalInputBase, AnalyticalOutputBase, default_smoothing
 from unn.bases.identity import DirectOutput, RawObservation
+from unn.bases.interface import episode_memory
 from unn.bases.learned import LearnedInputBase, LearnedOutputBase, RLOutputBase
 from unn.evaluation import Policy
 from unn.experiments.artifacts import load_policy
@@ -164,9 +165,18 @@ A_OUTPUT_REFUSED = (
 """Why a type A output base is refused (see `unn.export.torch_bases`)."""
 
 
+STATEFUL_REFUSED = (
+    "remembers each world's commands in flight from one step to the next (it compensates an actuation "
+    "delay); an ONNX graph of one step is stateless and would act as if the robot had no delay"
+)
+"""Why a base with an `unn.bases.interface.EpisodeMemory` is refused."""
+
+
 def check_exportable(policy: ModularPolicy, robots: list[str] | tuple[str, ...]) -> None:
     """Refuse (ValueError) a policy with a part that has no ONNX form, before the export's work."""
     for robot, base in zip(robots, policy.outputs, strict=True):
+        if episode_memory(base) is not None:
+            raise ValueError(f"the type {base.kind} output base of {robot} {STATEFUL_REFUSED}")
         if type(base) is AnalyticalOutputBase:
             raise ValueError(f"the type A output base of {robot} {A_OUTPUT_REFUSED}")
     for input_base in policy.inputs:

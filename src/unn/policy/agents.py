@@ -31,7 +31,15 @@ import torch
 from torch import nn
 
 from unn.bases.identity import DirectOutput, RawObservation
-from unn.bases.interface import InputBase, OutputBase, TrainableOutputBase, is_trainable
+from unn.bases.interface import (
+    EpisodeMemory,
+    InputBase,
+    OutputBase,
+    TrainableOutputBase,
+    episode_memory,
+    is_trainable,
+    observation_for_inputs,
+)
 from unn.nets import RunningNorm, mlp
 from unn.policy.gaussian import DiagonalGaussian
 from unn.policy.notice import PolicyNetwork
@@ -116,6 +124,36 @@ class ModularPolicy(nn.Module):
         """The trained parts, where the Gaussian sits: the trainable output bases, or else the notice."""
         self.critic = critic
 
+    # ------------------------------------------------------------------ episodes
+    def memories(self) -> dict[str, EpisodeMemory]:
+        """The bases that remember something across steps (`unn.bases.interface.episode_memory`), by name."""
+        bases = {f"input_{k}": b for k, b in enumerate(self.inputs)} | {
+            f"output_{k}": b for k, b in enumerate(self.outputs)
+        }
+        return {name: memory for name, base in bases.items() if (memory := episode_memory(base)) is not None}
+
+    @property
+    def stateful(self) -> bool:
+        """Whether a base keeps per-world state: the caller must then `reset` the worlds whose episodes start."""
+        return bool(self.memories())
+
+    def reset(self, worlds: np.ndarray) -> None:
+        """Episodes start in ``worlds`` (indices into the batch acted on): the bases that
+        remember (an S output base's commands in flight) forget them. A no-op for stateless bases."""
+        for memory in self.memories().values():
+            memory.reset(worlds)
+
+    def memory_state(self) -> dict[str, dict[str, torch.Tensor]]:
+        """The bases' memories (empty for stateless bases): a training checkpoint's episodes in flight."""
+        return {name: memory.state_dict() for name, memory in self.memories().items()}
+
+    def load_memory_state(self, state: Mapping[str, dict[str, torch.Tensor]]) -> None:
+        memories = self.memories()
+        if set(state) != set(memories):
+            raise ValueError(f"the saved base memories {sorted(state)} are not this policy's {sorted(memories)}")
+        for name, memory in memories.items():
+            memory.load_state_dict(state[name])
+
     # ------------------------------------------------------------------ deterministic
     @torch.no_grad()
     def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
@@ -171,8 +209,9 @@ class ModularPolicy(nn.Module):
 
     # ------------------------------------------------------------------ the pipeline
     def _notice_inputs(self, obs: dict[str, np.ndarray]) -> torch.Tensor:
-        """``s' = concat[B_in(s_i) for every robot, s_t]``."""
-        features = [base.features(obs[key]) for base, key in zip(self.inputs, robot_keys(obs), strict=True)]
+        """``s' = concat[B_in(s_i) for every robot, s_t]``, ``s_i`` as its output base predicts it across a delay."""
+        robots = zip(self.inputs, self.outputs, robot_keys(obs), strict=True)
+        features = [base.features(observation_for_inputs(out, obs[key])) for base, out, key in robots]
         return torch.as_tensor(np.concatenate([*features, obs["task"]], axis=-1), dtype=torch.float32)
 
     def _instructions(self, s_prime: torch.Tensor) -> list[np.ndarray]:
