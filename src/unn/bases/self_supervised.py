@@ -12,7 +12,12 @@ and twist read from the physics, `CatcherTask.tracked_bar`) measures its bar. Fr
   kinematics. It inverts the *measured* behaviour: weak motors, friction, a payload, drifted links,
   offset encoders are inside it. An actuation delay is measured first (`measured_latency`: the lag
   at which commands best explain the joint speeds) and the command paired with a twist is the one
-  sent that many steps before.
+  sent that many steps before. On a delayed robot the base also compensates the delay, as a Smith
+  predictor does: it remembers the commands it sent that are still in flight, predicts the joint
+  state at which the command it chooses now will arrive (per-joint gains fitted on the same log,
+  `unn.bases.prediction`) and solves the inverse kinematics there; the policy gives the
+  robot's input base that predicted state too (`predicted_observation`), so the notice instructs
+  for where the bar will be. With no delay measured the base is stateless, as before.
 
 What the fit knows of the robot beyond the log: its joint count, joint ranges and top speed
 (from its datasheet, `ArmSpec`), used to scale inputs and keep the babbling inside the ranges.
@@ -22,15 +27,17 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import cast
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
 import torch
 
 from unn.bases.analytical import AnalyticalOutputBase
-from unn.bases.interface import FEATURES, INSTRUCTION
+from unn.bases.interface import FEATURES, INSTRUCTION, split_robot_obs
 from unn.bases.learned import LearnedInputBase, _ArmNet, regress, rmse
+from unn.bases.prediction import CommandsInFlight, datasheet_gains, fit_joint_gains, predicted_joint_state
+from unn.envs.physics import PhysicsConfig
 from unn.nets import mlp
 from unn.robots.changes import RobotChange
 from unn.robots.spec import ArmSpec
@@ -229,12 +236,19 @@ class SelfSupervisedOutputBase(_ArmNet):
     ``jacobian=``) then inverts ``M(q) / top speed``: on a redundant arm it picks the minimum-norm
     command among those that give the twist, where regressing command on twist averaged over
     the null space (the first S design: median cosine 0.49 with A's commands, 1 success of 200 on arm5).
+
+    With a measured latency ``k > 0`` the base is stateful (module docstring): ``memory`` (a
+    `CommandsInFlight`) holds each world's last ``k`` commands, every `joint_actions` call is one
+    control step of those worlds (it sends its commands into the memory), and the caller must
+    ``memory.reset(worlds)`` when their episodes start (`unn.policy.agents.ModularPolicy.reset` does).
+    The memory is not part of the base's file (``state_dict``): it is per episode, not per robot.
     """
 
     kind = "S"
     trainable = False
     twist_scale: torch.Tensor
     latency: torch.Tensor
+    joint_gains: torch.Tensor
 
     def __init__(self, arm: ArmSpec, hidden: tuple[int, ...] = (64, 64), seed: int = 0) -> None:
         super().__init__(arm)
@@ -244,7 +258,19 @@ class SelfSupervisedOutputBase(_ArmNet):
         """The spread of the tracked twist (m/s, m/s, rad/s): the network's output units."""
         self.register_buffer("latency", torch.zeros((), dtype=torch.int64))
         """The actuation delay measured in the log (control steps)."""
+        gains = datasheet_gains(n, PhysicsConfig().dt, arm.max_joint_speed)
+        self.register_buffer("joint_gains", torch.as_tensor(gains, dtype=torch.float64))
+        """Joint motion per unit of arriving command over one control step, ``(2, n)``: angle (rad), speed
+        (rad/s) (`unn.bases.prediction.fit_joint_gains`)."""
         self.inverse = AnalyticalOutputBase(arm, jacobian=self.joint_jacobian)
+        self._memory = CommandsInFlight(0, n)
+
+    @property
+    def memory(self) -> CommandsInFlight:
+        """The commands in flight of each world (inactive, and the base stateless, with no latency)."""
+        if self._memory.latency != int(self.latency):  # a fit or a load changed the latency: a new memory
+            self._memory = CommandsInFlight(int(self.latency), self.arm.n_joints)
+        return self._memory
 
     def measured_jacobian(self, q: torch.Tensor) -> torch.Tensor:
         """``M(q)``: bar twist per unit joint command, ``(..., 3, n)``."""
@@ -262,8 +288,25 @@ class SelfSupervisedOutputBase(_ArmNet):
         jac = self.measured_jacobian(torch.as_tensor(q, dtype=torch.float32)).numpy().astype(np.float64)
         return jac / self.arm.max_joint_speed
 
+    def predicted_observation(self, robot_obs: np.ndarray) -> np.ndarray:
+        """The robot observation ``[q, qdot]`` expected when the command chosen now reaches the motors:
+        the joint gains run through the commands in flight. ``robot_obs`` itself with no latency."""
+        memory = self.memory
+        if not memory.active:
+            return robot_obs
+        q, qdot = split_robot_obs(robot_obs, self.arm.n_joints)
+        q, qdot = predicted_joint_state(self.joint_gains.numpy(), q, qdot, memory.pending(len(q)))
+        return np.concatenate([q, qdot], axis=-1)
+
     def joint_actions(self, instruction: np.ndarray, robot_obs: np.ndarray) -> np.ndarray:
-        return self.inverse.joint_actions(instruction, robot_obs)
+        """The inverse of the measured Jacobian at the predicted state (the observed one with no latency);
+        with a latency, the commands also join the memory (one control step of these worlds)."""
+        if not self.memory.active:
+            return self.inverse.joint_actions(instruction, robot_obs)
+        action = self.inverse.joint_actions(instruction, self.predicted_observation(robot_obs))
+        # What reaches the motors: the env's float32 action, clipped to the action range.
+        self.memory.send(np.clip(action, -1.0, 1.0).astype(np.float32))
+        return action
 
     def fit_log(self, log: MotionLog, steps: int = 3000, seed: int = 0) -> dict[str, float]:
         """Fit to ``log``; returns (and keeps) the held-out twist RMSE of ``M(q) command`` and the latency found."""
@@ -277,7 +320,14 @@ class SelfSupervisedOutputBase(_ArmNet):
         regress(self.predicted_twist, split, x, y, steps, seed, self)
         self.fit_error = rmse(self.predicted_twist, split, *_response_pairs(log, latency, held), INSTRUCTION)
         self.fit_error["latency_steps"] = float(latency)
+        self.joint_gains.copy_(torch.as_tensor(fit_joint_gains(*_joint_steps(log, latency, train))))
+        self.fit_error["prediction_rad"] = _prediction_error(self.joint_gains.numpy(), log, latency, held)
         return self.fit_error
+
+    def _load_from_state_dict(self, state_dict: dict[str, Any], prefix: str, *args: Any, **kwargs: Any) -> None:
+        # torch's per-module loading hook. Files saved before the joint gains were fitted: the datasheet's motors.
+        state_dict.setdefault(prefix + "joint_gains", self.joint_gains.clone())
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
 
 def _response_pairs(log: MotionLog, latency: int, worlds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -289,6 +339,36 @@ def _response_pairs(log: MotionLog, latency: int, worlds: np.ndarray) -> tuple[n
     sent[latency:] = log.command[: len(log.command) - latency, worlds]
     x = np.concatenate([log.robot_obs[:-1, worlds, :n], sent], axis=-1)[valid]
     return x, log.bar[1:, worlds, 3:][valid]
+
+
+def _joint_steps(log: MotionLog, latency: int, worlds: np.ndarray) -> tuple[np.ndarray, ...]:
+    """`fit_joint_gains`'s samples: the command arriving (sent ``latency`` steps before), the joint-angle
+    change and the next joint speeds, over the transitions that stay in one episode."""
+    n = log.command.shape[-1]
+    valid = _lagged_transitions(log, latency)[:, worlds]
+    arriving = np.zeros_like(log.command[:, worlds])
+    arriving[latency:] = log.command[: len(log.command) - latency, worlds]
+    q, qdot = log.robot_obs[:, worlds, :n], log.robot_obs[:, worlds, n:]
+    return arriving[valid], (q[1:] - q[:-1])[valid], qdot[1:][valid]
+
+
+def _prediction_error(gains: np.ndarray, log: MotionLog, latency: int, worlds: np.ndarray) -> float:
+    """RMSE (rad, over joints and samples) of the joint angles predicted ``latency`` steps ahead through the
+    commands in flight, on the log's ``worlds``; 0 with no latency (nothing is predicted)."""
+    if latency == 0:
+        return 0.0
+    n = log.command.shape[-1]
+    steps = len(log.command)
+    # A prediction from step t needs steps t .. t + latency - 1 in one episode, with their commands sent in it.
+    ok = np.ones((steps - latency + 1, int(worlds.sum())), dtype=bool)
+    for i in range(latency):
+        ok &= _lagged_transitions(log, latency)[i : steps - latency + 1 + i, worlds]
+    t, w = np.nonzero(ok)
+    commands = log.command[:, worlds]
+    pending = np.stack([commands[t + i - latency, w] for i in range(latency)], axis=1)
+    obs = log.robot_obs[:, worlds]
+    q, _ = predicted_joint_state(gains, obs[t, w, :n], obs[t, w, n:], pending)
+    return float(np.sqrt(((q - obs[t + latency, w, :n]) ** 2).mean()))
 
 
 def fit_self_supervised_bases(
