@@ -3,7 +3,7 @@
 On a robot whose commands reach the motors ``k`` control steps late, the command chosen now acts
 on the state the robot will be in ``k`` steps from now, and a controller that decides for the
 state it observes chases a past that its own commands in flight have already changed (a notice
-trained without delay keeps 0 of 100 presets at k = 2, README). Robotics' standard answer to a
+trained without delay keeps 0 of 100 presets of arm3 at k = 2, README). Robotics' standard answer to a
 known dead time is a predictor (O. J. M. Smith, 1957; here in its state form): remember the ``k``
 commands sent that have not arrived yet, run a model of the robot through them from the observed
 state, and decide for the predicted state. Two parts:
@@ -15,10 +15,12 @@ state, and decide for the predicted state. Two parts:
   moves per unit of the command arriving at its motors over one control step, ``q' = q + b u`` and
   ``qdot' = d u``, fitted by least squares on the babbling log. Ideal velocity motors have
   ``b = dt x top speed`` and ``d = top speed`` (`datasheet_gains`); weak motors, friction and
-  locked joints show as smaller gains (arm3's and arm5's shoulders, which carry the arm: measured
-  ``b`` 0.88 of the ideal, ``d`` 0.93). A first-order model that also weighs the observed joint
-  speeds (``q' = q + a qdot + b u``) predicts most joints better, but weighs arm5's noisy shoulder
-  speed: through it the notice kept 145 of 200 delayed presets, 193 through the gains (README).
+  locked joints show as smaller gains, and so does a shoulder that carries the arm (measured at the
+  default budget, delay 2: arm5's ``b`` 0.88 of the ideal and ``d`` 0.93, arm3's 0.90 and 0.96). A
+  first-order model that also weighs the observed joint speeds (``q' = q + a qdot + b u``, a
+  prototype not kept) predicted most joints better, but carried arm5's noisy shoulder speed into the
+  prediction: through it the arm3 notice kept 145 of 200 presets of arm5 delayed by 2 steps, 193
+  through the gains.
 """
 
 from __future__ import annotations
