@@ -11,7 +11,8 @@ is written (`check_job`): a refused job leaves no folder and no file.
 
 Three kinds of job (``agent``):
 
-* ``notice``: train a notice through fixed bases of type A or B, one per robot;
+* ``notice``: train a notice through fixed bases of type A or B, one per robot (from random weights, or
+  fine-tuned from the notice file ``notice_path``);
 * ``baseline``: the paper's R_j, plain PPO from the whole observation to joint velocities;
 * ``bases``: under a frozen notice (``notice_path``), train output bases of type C or D.
 """
@@ -128,7 +129,8 @@ class TrainConfig:
     agent: Agent = "notice"
     """notice (trained through A/B bases), baseline (plain PPO, no bases) or bases (C/D under a frozen notice)."""
     notice_path: str | None = None
-    """The frozen notice file, for agent=bases."""
+    """A notice file: the frozen notice of agent=bases; for agent=notice, the notice to fine-tune (its weights,
+    statistics, log-std and task frame; network.hidden and task_frame are then the file's), instead of a new one."""
     total_steps: int = 3_000_000
     """Training budget in env steps: at least one rollout batch, at most 1e10."""
     seed: int = 0
@@ -160,6 +162,8 @@ class TrainConfig:
                 self.bases = replace(self.bases, types=types * 2)
             if len(self.bases.types) != expected:
                 raise ValueError(f"give one base type per robot ({expected}), got {list(types)}")
+        if self.agent == "baseline" and self.notice_path is not None:
+            raise ValueError("agent=baseline has no notice: notice_path is for agent=bases or agent=notice")
         if self.agent == "notice" and not set(self.bases.types) <= set(FIXED_TYPES):
             raise ValueError(f"a notice is trained through fixed bases (A, B or S), got {list(self.bases.types)}")
         if self.agent == "bases":
@@ -257,7 +261,8 @@ def signature_for(env: gym.vector.VectorEnv, env_id: str) -> NoticeSignature:
 def build_agent(config: TrainConfig, env: gym.vector.VectorEnv, run_dir: Path, notice: Notice | None) -> ModularPolicy:
     """The policy a job trains, with its critic, its bases built (B fitted, C initialized) and saved to the run
     folder. Where its Gaussian sits follows from the bases (`ModularPolicy`): on the notice through A/B bases,
-    on the C/D output bases under the frozen ``notice`` of an ``agent=bases`` job (`frozen_notice`). The
+    on the C/D output bases under the frozen ``notice`` of an ``agent=bases`` job (`given_notice`; a notice
+    job fine-tunes the ``notice`` it is given, else starts a new one). The
     trained networks are initialized from one generator seeded with ``config.seed`` (the bases draw from
     their own), so they depend on the seed alone, not on the bases built before them.
     """
@@ -280,13 +285,13 @@ def build_agent(config: TrainConfig, env: gym.vector.VectorEnv, run_dir: Path, n
             save_bases(path, arm, input_base, output_base)
         inputs.append(input_base)
         outputs.append(output_base)
-    if config.agent == "notice":
+    if config.agent == "notice" and notice is None:  # else it fine-tunes the notice it is given
         frame = config.notice_frame()
         notice = Notice(
             signature_for(env, config.env_id), net.hidden, generator=generator, frame=frame, **net.log_std_kwargs()
         )
     if notice is None:
-        raise ValueError("an agent=bases job trains under a frozen notice: give it (frozen_notice)")
+        raise ValueError("an agent=bases job trains under a frozen notice: give it (given_notice)")
     return ModularPolicy(notice, inputs, outputs, Critic(n_obs, net.critic_hidden, generator))
 
 
@@ -295,12 +300,13 @@ def observation_size(env: gym.vector.VectorEnv) -> int:
     return gym.spaces.flatdim(env.single_observation_space)
 
 
-def frozen_notice(config: TrainConfig, env: gym.vector.VectorEnv) -> Notice | None:
-    """The notice an ``agent=bases`` job trains under, checked against the task (None for other jobs)."""
-    if config.agent != "bases":
+def given_notice(config: TrainConfig, env: gym.vector.VectorEnv) -> Notice | None:
+    """The notice file of the job (``notice_path``), checked against the task: the frozen notice of an
+    ``agent=bases`` job, the notice an ``agent=notice`` job fine-tunes (None when there is none)."""
+    if config.notice_path is None:
+        if config.agent == "bases":  # refused at construction; a config changed since may lack it
+            raise ValueError("agent=bases needs notice_path: the frozen notice to train bases under")
         return None
-    if config.notice_path is None:  # refused at construction; a config changed since may lack it
-        raise ValueError("agent=bases needs notice_path: the frozen notice to train bases under")
     return Notice.load(config.notice_path, expected=signature_for(env, config.env_id))
 
 
@@ -323,13 +329,16 @@ def check_job(config: TrainConfig, run_dir: str | Path, resume: bool = False) ->
     check_run_folder(Path(run_dir), config, resume)
     env = make_train_env(config)
     try:
-        frozen_notice(config, env)
+        given_notice(config, env)
     finally:
         env.close()
 
 
-EVAL_KEYS = ("eval_successes", "eval_success_rate", "eval_mean_return")
-"""The metrics of an evaluation during training (``eval_every``)."""
+EVAL_KEYS = ("eval_successes", "eval_success_rate", "eval_mean_return", "eval_seconds")
+"""The metrics of an evaluation during training (``eval_every``); ``eval_seconds`` is the evaluation's wall time.
+With them every row also has ``seconds``, the training's wall time so far (evaluations included), so that
+the evaluations can be placed in wall time (`unn.experiments.adapt`). Rows of runs without evaluations carry
+no time: their metrics are the same, to the byte, for the same seed."""
 
 
 class TrainingInterrupted(KeyboardInterrupt):
@@ -365,7 +374,7 @@ def train(
     run_dir = Path(run_dir)
     check_run_folder(run_dir, config, resume)
     env = make_train_env(config)
-    notice = frozen_notice(config, env)
+    notice = given_notice(config, env)
     ppo = None
     # The step of the last checkpoint on disk, kept up to date by the loop.
     checkpoint: dict[str, int | None] = {"step": None}
@@ -427,6 +436,7 @@ def _train_loop(
         }
         if config.eval_every:
             row.update(_evaluation_during_training(config, agent, ppo))
+            row["seconds"] = seconds_before + time.perf_counter() - start
         metrics.write(row)
         if ppo.iteration % config.checkpoint_every == 0 or ppo.iteration == ppo.iterations:
             save()
@@ -460,9 +470,11 @@ def _evaluation_during_training(config: TrainConfig, agent: ModularPolicy, ppo: 
     if not due or ppo.iteration == ppo.iterations:
         return dict.fromkeys(EVAL_KEYS, float("nan"))
     # The deterministic policy on fixed presets: no sampling, so training's random streams are untouched.
+    start = time.perf_counter()
     result = evaluate(config.env_id, agent, config.eval_presets, num_envs=config.env.num_envs, **config.env_kwargs())
     s = result.summary()
-    return dict(zip(EVAL_KEYS, (float(s["successes"]), float(s["success_rate"]), float(s["mean_return"])), strict=True))
+    values = (float(s["successes"]), float(s["success_rate"]), float(s["mean_return"]), time.perf_counter() - start)
+    return dict(zip(EVAL_KEYS, values, strict=True))
 
 
 def save_artifacts(agent: ModularPolicy, config: TrainConfig, run_dir: Path) -> None:
