@@ -40,6 +40,7 @@ from typing import Any, TypeAlias
 
 import numpy as np
 
+from unn.config import toml_value
 from unn.files import read_toml
 from unn.robots.spec import ArmSpec
 
@@ -159,6 +160,17 @@ class RobotChange:
             if f.name == "locked_joints":
                 out[f.name] = list(value)
         return out
+
+    def to_toml(self) -> str:
+        """The change as a change file (`load_change` reads it back to an equal change)."""
+        lines = ["[change]"]
+        for key, value in self.to_dict().items():
+            if isinstance(value, dict):
+                value = "{ " + ", ".join(f'"{j}" = {toml_value(v)}' for j, v in value.items()) + " }"
+            else:
+                value = toml_value(value)
+            lines.append(f"{key} = {value}")
+        return "\n".join(lines) + "\n"
 
     def label(self) -> str:
         """A short description for tables, e.g. ``torque_loss 1:0.6, delay 2`` (``unchanged`` when null)."""
