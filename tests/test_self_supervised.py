@@ -1,8 +1,7 @@
-"""Self-supervised (type S) bases (issue 13 item 2) and `unn adapt` (item 3) on tiny budgets."""
+"""Self-supervised (type S) bases (issue 13 item 2) on tiny budgets (`unn adapt`: test_adapt.py)."""
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -10,7 +9,7 @@ import pytest
 import torch
 
 from unn.bases.analytical import AnalyticalInputBase, AnalyticalOutputBase
-from unn.bases.files import BasesConfig, load_bases, save_bases
+from unn.bases.files import load_bases, save_bases
 from unn.bases.self_supervised import (
     BabblingConfig,
     SelfSupervisedInputBase,
@@ -19,8 +18,6 @@ from unn.bases.self_supervised import (
     fit_self_supervised_bases,
     measured_latency,
 )
-from unn.cli import main
-from unn.experiments.adapt import AdaptConfig, adapt
 from unn.robots.changes import RobotChange
 from unn.robots.kinematics import bar_jacobian
 from unn.robots.spec import preset_arm
@@ -161,38 +158,3 @@ def test_s_bases_save_and_load(arm3_bases, tmp_path):
     np.testing.assert_array_equal(f2.features(obs), forward.features(obs))
     np.testing.assert_array_equal(i2.joint_actions(u, obs), inverse.joint_actions(u, obs))
     assert i2.fit_error == inverse.fit_error and int(i2.latency) == int(inverse.latency)
-
-
-# ---------------------------------------------------------------------- unn adapt
-def test_adapt_end_to_end_on_a_tiny_budget(tmp_path):
-    change = tmp_path / "weak.toml"
-    change.write_text("[change]\ntorque_loss = { 1 = 0.6 }\n")
-    config = AdaptConfig(
-        run=str(NOTICE),
-        change=(str(change),),
-        out=str(tmp_path / "out"),
-        robots=("arm3",),
-        presets=8,
-        c_steps=8 * 8,
-        num_envs=8,
-        bases=BasesConfig(babble_samples=512, babble_fit_steps=50, init_samples=1000, init_steps=20),
-    )
-    config.ppo.num_steps = 8
-    result = adapt(config, log=lambda m: None)
-    rows = json.loads(result.path.read_text())["rows"]
-    assert [r["method"].split(" (")[0] for r in rows] == ["before", "after", "S bases", "C bases"]
-    assert all(r["episodes"] == 8 for r in rows)
-    assert [r["env_steps"] for r in rows] == [0, 0, 512, 64]
-    assert rows[2]["robot_seconds"] == pytest.approx(512 * 0.02)
-    assert (tmp_path / "out" / "s_bases_0.pt").exists() and (tmp_path / "out" / "c_bases" / "bases_0.pt").exists()
-
-
-def test_adapt_refuses_bad_input_before_writing(tmp_path, capsys):
-    bad = tmp_path / "bad.toml"
-    bad.write_text("[change]\ntorque_loss = { 7 = 0.6 }\n")
-    out = tmp_path / "out"
-    code = main(["adapt", str(NOTICE), "--robot", "arm3", "--change", str(bad), "--out", str(out)])
-    assert code == 2 and "joint 7 does not exist" in capsys.readouterr().err
-    assert not out.exists()
-    code = main(["adapt", str(NOTICE), "--change", str(bad), "--out", str(out)])
-    assert code == 2 and "give the robot(s)" in capsys.readouterr().err

@@ -5,7 +5,7 @@ unn tune --agent notice|baseline [--config FILE.toml] --trials 50 --trial-steps 
 unn oracle [--robots arm3 arm4 arm5 arm6] [--presets 2000] [--gif runs/oracle/catcher.gif]
 unn render --policy oracle --robot arm5 --preset 3 --out episode.gif
 unn export runs/c_arm5 --robot arm5 --onnx policy.onnx
-unn adapt runs/notice_arm3 --change experiments/changes/weak_motor.toml
+unn adapt runs/notice_arm3 --change experiments/changes/weak_motor.toml [--c-steps 2e5 --baseline-steps 3e6 ...]
 """
 
 from __future__ import annotations
@@ -238,35 +238,46 @@ def cmd_transfer(args: argparse.Namespace, console: Console) -> int:
 def cmd_adapt(args: argparse.Namespace, console: Console) -> int:
     from unn.algorithm.ppo import PPOConfig
     from unn.bases.files import BasesConfig
-    from unn.experiments.adapt import AdaptConfig, adapt
+    from unn.experiments.adapt import TARGET, AdaptConfig, adapt
 
     out = args.out or f"runs/adapt_{Path(args.run).stem}_{'-'.join(Path(c).stem for c in args.change)}"
     config = AdaptConfig(
         run=args.run,
         change=tuple(args.change),
-        out=out,
         robots=tuple(args.robot or ()),
         task=args.task.name,
         presets=args.presets,
         c_steps=args.c_steps,
+        finetune_steps=args.finetune_steps,
+        baseline_steps=args.baseline_steps,
+        scratch_steps=args.scratch_steps,
+        evaluations=args.evaluations,
         bases=BasesConfig(babble_samples=args.babble_samples),
         ppo=PPOConfig(num_steps=args.rollout),
         seed=args.seed,
         num_envs=args.num_envs,
     )
-    result = adapt(config, log=lambda m: console.print(m, markup=False, highlight=False))
-    table = Table(title=f"{args.run} on the changed robot: successes on {args.presets} presets")
-    for column in ("", "successes", "env steps", "robot time (s)", "wall time (s)"):
+    result = adapt(config, out, log=lambda m: console.print(m, markup=False, highlight=False))
+    target = "no target" if not result.target else f"target {result.target:g}"
+    table = Table(title=f"{args.run} on the changed robot: successes on {args.presets} presets ({target})")
+    share = f"{TARGET * 100:g} %"
+    table.add_column("", no_wrap=True)
+    for column in ("successes", "env steps", f"steps to {share}", "robot time", "wall time"):
         table.add_column(column, justify="right")
     for row in result.rows:
-        successes = f"{row['successes']}/{row['episodes']}"
+        reached = row["steps_to_target"] is not None
         table.add_row(
-            row["method"], successes, str(row["env_steps"]), f"{row['robot_seconds']:.0f}", f"{row['wall_seconds']:.0f}"
+            row["method"],
+            f"{row['successes']}/{row['episodes']}",
+            str(row["env_steps"]),
+            str(row["steps_to_target"]) if reached else "not reached",
+            f"{row['robot_seconds_to_target']:.0f} s" if reached else "-",
+            f"{row['wall_seconds_to_target']:.1f} s" if reached else "-",
         )
     console.print(table)
-    console.print(f"table: {result.path}")
+    console.print(f"rows and curves: {result.path}; figure: {result.figure}")
     if args.json:
-        print(json.dumps(result.rows))
+        print(json.dumps([{k: v for k, v in row.items() if k != "curve"} for row in result.rows]))
     return 0
 
 
@@ -430,23 +441,30 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser(
         "adapt",
-        help="a deployed notice on a changed robot: its drop, and its recovery by S bases and by C bases",
+        help="a deployed notice on a changed robot: its drop, and the cost of each way to recover",
         description="Measure a trained notice's successes before and after a robot change, then recover them "
-        "with the notice frozen: (a) self-supervised S bases fitted on babbling of the changed robot, (b) C "
-        "output bases trained by PPO on it. Writes adapt.json (and the bases) in --out.",
+        "on the changed robot by (a) self-supervised S bases fitted on babbling (no reward), (b) C output bases "
+        "trained by PPO under the frozen notice, (c) the notice fine-tuned by PPO through its bases, (d) a "
+        "baseline trained from scratch, (e) a notice trained from scratch. Each row reports the env steps, "
+        "robot time and wall time to reach 95 % of the successes before the change. Writes adapt.json, "
+        "recovery.png / .csv and every row's run folder in --out.",
     )
     p.add_argument("run", help="run folder of a trained notice, or a notice file (then --robot; A bases deployed)")
     p.add_argument("--change", nargs="+", required=True, metavar="FILE", help=CHANGE_HELP)
     p.add_argument("--robot", nargs="+", help="robot(s) a notice file is deployed on")
     p.add_argument("--task", type=_task, default=CATCHER, metavar="TASK", help="task of a notice file: " + task_help())
     p.add_argument("--presets", type=_positive, default=200, help="evaluate on presets 0 .. N-1 (default 200)")
-    p.add_argument("--c-steps", type=_steps, default=200_000, help="env steps of the C bases' PPO (default 2e5)")
-    p.add_argument("--rollout", type=_positive, default=64, help="PPO rollout steps per env of the C bases")
-    p.add_argument("--babble-samples", type=_positive, default=32_768, help="S bases: babbling transitions")
+    p.add_argument("--c-steps", type=_steps, default=200_000, help="(b) env steps of the C bases' PPO (default 2e5)")
+    p.add_argument("--finetune-steps", type=_steps, default=200_000, help="(c) env steps of fine-tuning (2e5)")
+    p.add_argument("--baseline-steps", type=_steps, default=3_000_000, help="(d) env steps of the baseline (3e6)")
+    p.add_argument("--scratch-steps", type=_steps, default=3_000_000, help="(e) env steps of the new notice (3e6)")
+    p.add_argument("--evaluations", type=_positive, default=20, help="evaluations during each of (b)-(e) (20)")
+    p.add_argument("--rollout", type=_positive, default=64, help="PPO rollout steps per env of (b)-(e)")
+    p.add_argument("--babble-samples", type=_positive, default=32_768, help="(a) S bases: babbling transitions")
     p.add_argument("--num-envs", type=_positive, default=64, help="episodes simulated together")
     p.add_argument("--seed", type=_whole(0, MAX_SEED), default=0)
     p.add_argument("--out", help="output folder (default runs/adapt_<run>_<change>)")
-    p.add_argument("--json", action="store_true", help="also print the rows as JSON")
+    p.add_argument("--json", action="store_true", help="also print the rows (without their curves) as JSON")
     p.set_defaults(func=cmd_adapt)
 
     p = sub.add_parser(
@@ -475,7 +493,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_render)
 
     p = sub.add_parser("reproduce", help="the paper's tables and figures as resumable jobs (experiments/*.toml)")
-    p.add_argument("target", help="table1 .. table4, fig5, fig6, fig8, all, or a path to an experiment .toml file")
+    p.add_argument(
+        "target",
+        help="table1 .. table4, fig5, fig6, fig8, all (those seven), adapt, or a path to an experiment .toml file",
+    )
     p.add_argument("--preset", choices=("quick", "full"), default="quick", help="budgets: quick (minutes) or full")
     p.add_argument("--out", help="output folder (default results/<preset>); finished jobs there are skipped")
     p.add_argument("--workers", type=_positive, default=2, help="local worker processes (1: run in this process)")
