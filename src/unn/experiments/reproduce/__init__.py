@@ -1,7 +1,8 @@
 """``unn reproduce TARGET``: the paper's tables and figures as a graph of hashed, resumable jobs.
 
-A target (``table1`` ... ``table4``, ``fig5``, ``fig6``, ``fig8``, or ``all``) is defined by a
-TOML file in ``experiments/`` (or any TOML file given by path): its rows, and per preset
+A target (``table1`` ... ``table4``, ``fig5``, ``fig6``, ``fig8``, or ``all`` of those seven; and
+``adapt``, lifelong adaptation, issue 13) is defined by a TOML file in ``experiments/`` (or any TOML
+file given by path): its rows, and per preset
 (``quick``, ``full``) its budgets, seeds and number of evaluation presets. Nothing about an
 experiment is a code constant. One module per job:
 
@@ -24,6 +25,8 @@ far too short to learn the task (expect zero successes). Full (estimated from ~7
 per catcher worker, ~2.3k per double-catcher worker, ~2 min per 2000-preset evaluation):
 table1 2 h, table2 2 h (1 h after table1), table3 1.5 h, table4 3 h, fig5 45 min (nothing after
 table1), fig6 45 min (25 min after table1), fig8 2 h (nothing after table4); ``all`` about 7 h.
+``adapt``: quick 5.4 min of CPU (18 min of wall time at load average 8-10); full not run,
+estimated 8-10 h.
 """
 
 from __future__ import annotations
@@ -40,7 +43,7 @@ from unn.experiments.reproduce.jobs import Job, Plan, Planner, config_hash, plan
 from unn.experiments.reproduce.provenance import git_commit, git_dirty, run_entry, write_provenance
 from unn.experiments.reproduce.runner import JobFailed, execute
 from unn.experiments.reproduce.tables import write_outputs
-from unn.experiments.reproduce.targets import PRESETS, TARGETS, Budget, Target, load_target
+from unn.experiments.reproduce.targets import PAPER_TARGETS, PRESETS, TARGETS, Budget, Target, load_target
 
 
 @dataclass
@@ -68,7 +71,7 @@ def reproduce(
     """Plan, run (skipping finished jobs) and report one target, ``all``, or a TOML file's target."""
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; presets are {list(PRESETS)}")
-    names = TARGETS if target == "all" else (target,)
+    names = PAPER_TARGETS if target == "all" else (target,)
     targets = [load_target(name, directory) for name in names]
     out = Path(out or f"results/{preset}")
     planner = Planner()

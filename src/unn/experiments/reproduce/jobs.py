@@ -5,31 +5,41 @@ on another one names it by that hash, so changing a notice's budget changes the 
 transfer built on it. Targets planned by one `Planner` share their common jobs (fig5's runs are
 table1's, table2 reuses table1's baselines).
 
-Four kinds of job:
+Five kinds of job:
 
 * ``train``: one `unn.experiments.train.train` run (a notice, a baseline, or C/D bases under the
-  frozen notice of another train job);
+  frozen notice of another train job; for adapt targets, a recovery run on a changed robot);
 * ``evaluate``: a finished run's policy on presets 0 .. N-1, per-preset outcomes saved;
 * ``transfer``: a notice zero-shot through new A or B bases on other robot(s), evaluated;
-* ``oracle``: the task's scripted oracle on the same presets.
+* ``oracle``: the task's scripted oracle on the same presets (on changed robots, for adapt targets);
+* ``adapt``: a deployed notice before and after a robot change, and through S bases fitted on the
+  changed robot (`unn.experiments.adapt.deployed_rows`).
+
+A job's spec names what it reads by content, so that its hash does not depend on where the
+checkout or the output folder lies: another job as ``job:<hash>``, a file of the checkout as
+``repo:<path>`` (with its SHA-256 beside it), robot changes as their [change] tables (``changes``),
+written into the job's folder when it runs.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-from collections.abc import Iterable
-from dataclasses import dataclass, replace
+from collections.abc import Iterable, Sequence
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
 from unn.envs.tasks import get_task
-from unn.experiments.reproduce.targets import Budget, PolicySpec, Target
+from unn.experiments.adapt import NOTICE_ROWS, AdaptConfig, Deployment, recovery_configs
+from unn.experiments.reproduce.provenance import REPO_ROOT
+from unn.experiments.reproduce.targets import Budget, PolicySpec, Row, Target
 from unn.experiments.train import Agent, EnvConfig, TrainConfig
+from unn.robots.changes import resolve_change
 
 JOB_FORMAT = "unn-job/1"
 """Part of every job hash: bump it when a job's meaning changes, so old results are not reused."""
-JOB_KINDS = ("train", "evaluate", "transfer", "oracle")
+JOB_KINDS = ("train", "evaluate", "transfer", "oracle", "adapt")
 
 
 @dataclass(frozen=True)
@@ -125,14 +135,75 @@ class Planner:
         run = self.train_job(target, budget, spec, seed)
         return self.add(Job("evaluate", {"train_job": run, **presets}, f"evaluate {_name(spec)} s{seed}", (run,)))
 
-    def oracle_job(self, target: Target, budget: Budget, robots: tuple[str, ...]) -> str:
-        spec = {
+    def oracle_job(self, target: Target, budget: Budget, robots: tuple[str, ...], changes: Sequence[str] = ()) -> str:
+        """The task's oracle on ``robots`` (changed by the ``changes`` files: it is not told of them)."""
+        spec: dict[str, Any] = {
             "task": target.task,
             "robots": list(robots),
             "presets": budget.eval_presets,
             "num_envs": budget.num_envs,
         }
-        return self.add(Job("oracle", spec, f"oracle {_short(robots)}"))
+        label = f"oracle {_short(robots)}"
+        if changes:
+            spec["changes"] = change_tables(changes)
+            label += f" changed ({_short(changes)})"
+        return self.add(Job("oracle", spec, label))
+
+    def adapt_jobs(self, target: Target, budget: Budget, row: Row, seed: int) -> dict[str, str]:
+        """An adapt row's jobs for one seed (`unn.experiments.adapt`): ``deployed`` (before, after and S
+        bases), and one train job per recovery run (`recovery_configs`), by row key."""
+        spec = row.policies["deployed"]
+        robots, tables = spec.robots, change_tables(row.changes)
+        if target.notice_file:  # a notice file, deployed through A bases
+            path = Path(target.notice_file.format(seed=seed))
+            if not path.is_file():
+                raise ValueError(f"{target.path}: the notice of seed {seed}, {path}, does not exist")
+            notice = run = file_reference(path)
+            reads: dict[str, Any] = {"notice_sha256": hashlib.sha256(path.read_bytes()).hexdigest()}
+            deps: tuple[str, ...] = ()
+        else:  # the notice trained on the row's robots: its run folder is the deployed policy
+            notice_job = self.train_job(target, budget, spec, seed)
+            notice = run = f"job:{notice_job}"
+            reads, deps = {}, (notice_job,)
+        config = AdaptConfig(
+            run=run,
+            change=row.changes,
+            robots=robots,
+            task=target.task,
+            presets=budget.eval_presets,
+            c_steps=budget.bases_steps or budget.total_steps,
+            finetune_steps=budget.finetune_steps or budget.bases_steps or budget.total_steps,
+            baseline_steps=budget.total_steps,
+            scratch_steps=budget.total_steps,
+            evaluations=budget.evaluations,
+            bases=budget.bases,
+            ppo=budget.ppo,
+            network=budget.network,
+            seed=seed,
+            num_envs=budget.num_envs,
+        )
+        deployment = Deployment(notice, target.task, robots, spec.bases or ())
+        trains = recovery_configs(deployment, config, {role: budget.sections(role) for role in ("notice", "baseline")})
+        name = f"{row.name} s{seed}"
+        deployed = {
+            "run": run,
+            "task": target.task,
+            "robots": list(robots),
+            "presets": budget.eval_presets,
+            "num_envs": budget.num_envs,
+            "seed": seed,
+            "bases": asdict(budget.bases),
+            "changes": tables,
+            **reads,
+        }
+        jobs = {"deployed": self.add(Job("adapt", deployed, f"adapt {name}: before, after, S bases", deps))}
+        for key, train_config in trains.items():
+            uses_notice = key in NOTICE_ROWS
+            data = train_config.to_dict()
+            data["env"]["change"] = []  # the runner writes the tables' files into the job folder
+            job_spec = {"config": data, "changes": tables, **(reads if uses_notice else {})}
+            jobs[key] = self.add(Job("train", job_spec, f"adapt {name}: {key}", deps if uses_notice else ()))
+        return jobs
 
 
 @dataclass
@@ -155,11 +226,15 @@ def plan_target(planner: Planner, target: Target, preset: str) -> Plan:
     cells, oracle = {}, {}
     for row in target.rows:
         for seed in budget.seeds:
+            if target.kind == "adapt":
+                jobs = planner.adapt_jobs(target, budget, row, seed)
+                cells.update({(row.name, seed, key): job for key, job in jobs.items()})
+                continue
             for key, spec in row.policies.items():
                 make = planner.train_job if target.kind == "curves" else planner.eval_job
                 cells[(row.name, seed, key)] = make(target, budget, spec, seed)
         if row.oracle:
-            oracle[row.name] = planner.oracle_job(target, budget, row.oracle)
+            oracle[row.name] = planner.oracle_job(target, budget, row.oracle, row.changes)
     return Plan(target, budget, preset, cells, oracle)
 
 
@@ -174,6 +249,32 @@ def _name(spec: PolicySpec) -> str:
     if spec.role == "notice":
         return f"notice {_short(spec.robots, spec.bases)}"
     return f"notice {_short(spec.notice_robots, spec.notice_bases)} -> {_short(spec.robots, spec.bases)}"
+
+
+def change_tables(files: Sequence[str]) -> list[dict[str, Any] | None]:
+    """Each robot's change as its [change] table (None: unchanged), what a job's spec holds of change files."""
+    tables = []
+    for file in files:
+        change = None if file.lower() == "none" else resolve_change(file)
+        tables.append(None if change is None else change.to_dict())
+    return tables
+
+
+def file_reference(path: Path) -> str:
+    """How a job's spec names an input file: ``repo:<path>`` inside the checkout (the same wherever it is
+    cloned), else its absolute path."""
+    path = path.resolve()
+    return f"repo:{path.relative_to(REPO_ROOT).as_posix()}" if path.is_relative_to(REPO_ROOT) else str(path)
+
+
+def resolve_reference(reference: str, jobs_root: Path, name: str = "notice.pt") -> Path:
+    """The file a spec's reference names: ``job:<hash>`` is that train job's run folder (its file ``name``;
+    the folder itself for ``name=""``), ``repo:<path>`` a file of the checkout; anything else a path."""
+    if reference.startswith("job:"):
+        return (jobs_root / f"train-{reference[4:]}" / "run" / name).resolve()
+    if reference.startswith("repo:"):
+        return REPO_ROOT / reference[5:]
+    return Path(reference)
 
 
 def with_dependencies(hashes: Iterable[str], jobs: dict[str, Job]) -> set[str]:

@@ -22,7 +22,7 @@ import numpy as np
 
 from unn.envs.tasks import get_task
 from unn.evaluation import EvalResult
-from unn.experiments.reproduce.jobs import JOB_KINDS, Job
+from unn.experiments.reproduce.jobs import JOB_KINDS, Job, resolve_reference
 from unn.experiments.train import TrainConfig
 from unn.files import FolderBusy, atomic_write, folder_lock
 
@@ -47,7 +47,8 @@ def run_job(kind: str, spec: dict[str, Any], job_hash: str, jobs_root: str) -> d
             return done
         atomic_write(folder / "job.json", json.dumps({"hash": job_hash, "kind": kind, "spec": spec}, indent=2))
         start = time.perf_counter()
-        output = _run_train(spec, folder, root) if kind == "train" else _run_evaluation(kind, spec, folder, root)
+        run = {"train": _run_train, "adapt": _run_adapt}.get(kind)
+        output = run(spec, folder, root) if run else _run_evaluation(kind, spec, folder, root)
         result = {"hash": job_hash, "kind": kind, "seconds": time.perf_counter() - start, **output}
         atomic_write(folder / "result.json", json.dumps(result, indent=2))
     return result
@@ -87,12 +88,52 @@ def _run_train(spec: dict[str, Any], folder: Path, root: Path) -> dict[str, Any]
     from unn.experiments.train import train
 
     config = dict(spec["config"])
-    if config.get("notice_path", "") and config["notice_path"].startswith("job:"):
-        config["notice_path"] = str((root / f"train-{config['notice_path'][4:]}" / "run" / "notice.pt").resolve())
+    if config.get("notice_path"):
+        config["notice_path"] = str(resolve_reference(config["notice_path"], root))
+    if "changes" in spec:
+        config["env"] = {**config["env"], "change": _change_files(spec["changes"], folder)}
     run_dir = folder / "run"
     resume = run_dir.exists() and any(run_dir.iterdir())  # an interrupted run continues from its checkpoint
     result = train(TrainConfig.from_dict(config), run_dir, resume=resume)
     return {"run_dir": "run", "global_step": result.global_step, "train_seconds": result.seconds}
+
+
+def _change_files(tables: list[dict[str, Any] | None], folder: Path) -> list[str]:
+    """The spec's [change] tables as files in the job's folder (written once: a resumed run finds them
+    unchanged), one per robot, 'none' for an unchanged one."""
+    from unn.robots.changes import change_from_dict
+
+    files = []
+    for k, table in enumerate(tables):
+        if table is None:
+            files.append("none")
+            continue
+        path = folder / f"change_{k}.toml"
+        text = change_from_dict(table).to_toml()
+        if not path.is_file() or path.read_text() != text:
+            atomic_write(path, text)
+        files.append(str(path.resolve()))
+    return files
+
+
+def _run_adapt(spec: dict[str, Any], folder: Path, root: Path) -> dict[str, Any]:
+    """Before, after and S bases of an adapt row (`unn.experiments.adapt.deployed_rows`)."""
+    from unn.bases.files import BasesConfig
+    from unn.experiments.adapt import AdaptConfig, deployed_rows, deployment_of
+
+    config = AdaptConfig(
+        run=str(resolve_reference(spec["run"], root, name="")),
+        change=tuple(_change_files(spec["changes"], folder)),
+        robots=tuple(spec["robots"]),
+        task=spec["task"],
+        presets=spec["presets"],
+        bases=BasesConfig(**spec["bases"]),
+        seed=spec["seed"],
+        num_envs=spec["num_envs"],
+    )
+    deployment, policy = deployment_of(config)
+    rows = deployed_rows(config, deployment, policy, folder / "adapt", log=lambda _: None, require_successes=False)
+    return {"rows": rows}
 
 
 def _run_evaluation(kind: str, spec: dict[str, Any], folder: Path, root: Path) -> dict[str, Any]:
@@ -106,7 +147,7 @@ def _run_evaluation(kind: str, spec: dict[str, Any], folder: Path, root: Path) -
     else:
         task = get_task(spec["task"])
         arms = task.arms(spec["robots"])
-        env_id, env_kwargs = task.env_id, task.env_kwargs(arms)
+        env_id, env_kwargs = task.env_id, task.env_kwargs(arms, _change_files(spec.get("changes", []), folder))
         if kind == "transfer":
             from unn.experiments.artifacts import transfer_policy
 

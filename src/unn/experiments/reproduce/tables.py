@@ -2,7 +2,9 @@
 
 ``<target>.md`` and ``<target>.csv`` hold mean ± std over seeds (ddof=1), ``<target>.json`` the
 per-seed values; a curves target is drawn by `unn.experiments.figures` (``<target>.png`` and the
-plotted numbers as ``<target>.csv``).
+plotted numbers as ``<target>.csv``). An adapt target's table has one line per changed robot and
+recovery, its steps to 95 % of the successes before the change, and its recovery curves are drawn
+as ``<target>_recovery.png`` (and ``.csv``).
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from unn.evaluation import compare
-from unn.experiments import figures
+from unn.experiments import adapt, figures
 from unn.experiments.reproduce.jobs import Job, Plan
 from unn.experiments.reproduce.runner import load_eval
 from unn.experiments.reproduce.targets import Target
@@ -50,9 +52,7 @@ def table_rows(plan: Plan, jobs: dict[str, Job], jobs_root: Path) -> list[dict[s
                 per_seed.setdefault(key, []).append(value)
         entry: dict[str, Any] = {"row": row.name, "seeds": len(plan.budget.seeds), "presets": plan.budget.eval_presets}
         for key, samples in per_seed.items():
-            entry[f"{key}_mean"] = float(np.mean(samples))
-            entry[f"{key}_std"] = float(np.std(samples, ddof=1)) if len(samples) > 1 else 0.0
-            entry[f"{key}_per_seed"] = samples
+            entry.update(_over_seeds(key, samples))
         if row.name in plan.oracle:
             oracle = load_eval(jobs_root, jobs[plan.oracle[row.name]])
             entry["oracle_successes"] = int(oracle.success.sum())
@@ -60,6 +60,13 @@ def table_rows(plan: Plan, jobs: dict[str, Job], jobs_root: Path) -> list[dict[s
             entry["paper"] = " / ".join(f"{v:g}" for v in row.paper)
         rows.append(entry)
     return rows
+
+
+def _over_seeds(key: str, values: list[float]) -> dict[str, Any]:
+    """``<key>_mean``, ``<key>_std`` (ddof=1; 0 for one value, None for none) and ``<key>_per_seed``."""
+    mean = float(np.mean(values)) if values else None
+    std = (float(np.std(values, ddof=1)) if len(values) > 1 else 0.0) if values else None
+    return {f"{key}_mean": mean, f"{key}_std": std, f"{key}_per_seed": values}
 
 
 def _headers(target: Target) -> list[tuple[str, str]]:
@@ -131,6 +138,11 @@ def write_outputs(
     plan: Plan, jobs: dict[str, Job], jobs_root: Path, out: Path, provenance: dict[str, Any]
 ) -> tuple[list[dict[str, Any]], list[Path]]:
     """The target's table (or figure, for curves): its rows as written to the CSV, and the files written."""
+    if plan.target.kind == "adapt":
+        rows, goals, panels = adapt_rows(plan, jobs, jobs_root)
+        files = write_adapt_table(plan, rows, goals, out, provenance)
+        figure = f"{plan.target.name}_recovery"
+        return rows, files + figures.write_recovery_figure(figure, plan.target.title, panels, out)[1]
     if plan.target.kind == "curves":
         runs = {
             row.name: [
@@ -141,3 +153,138 @@ def write_outputs(
         return figures.write_figure(plan.target.name, plan.target.title, runs, out)
     rows = table_rows(plan, jobs, jobs_root)
     return rows, write_table(plan, rows, out, provenance)
+
+
+# ---------------------------------------------------------------------- adapt targets
+GOAL_SHARE = 0.1
+"""Issue 13's goal: base-only recovery (a or b) within this share of the env steps that (d), the baseline
+from scratch, needs to reach the same 95 %."""
+ADAPT_KEYS = ("successes", "steps_to_target", "robot_seconds_to_target", "wall_seconds_to_target")
+
+
+def adapt_rows(
+    plan: Plan, jobs: dict[str, Job], jobs_root: Path
+) -> tuple[list[dict[str, Any]], list[dict[str, Any]], list[figures.RecoveryPanel]]:
+    """Per changed robot and recovery, its successes and costs to 95 % over seeds (means over the seeds that
+    reached it, and how many did); per changed robot, the goal of issue 13 item 4 and the oracle's
+    successes on it; and the recovery figure's panels."""
+    rows, goals, panels = [], [], []
+    for row in plan.target.rows:
+        seeds = []
+        for seed in plan.budget.seeds:
+            deployed = jobs[plan.cells[(row.name, seed, "deployed")]]
+            entries = json.loads((jobs_root / deployed.folder / "result.json").read_text())["rows"]
+            target = adapt.target_of(entries[0]["successes"])
+            for key in adapt.TRAINED:
+                run = jobs_root / jobs[plan.cells[(row.name, seed, key)]].folder / "run"
+                entries.append(adapt.recovery_row(key, run, target))
+            seeds.append({"seed": seed, "target": target, "rows": {e["key"]: e for e in entries}})
+        for key, method in adapt.METHODS.items():
+            per_seed = [s["rows"][key] for s in seeds]
+            entry: dict[str, Any] = {"row": row.name, "method": method, "key": key}
+            for name in ADAPT_KEYS:
+                values = [r[name] for r in per_seed if r[name] is not None]
+                entry.update(_over_seeds(name, values))
+            entry.update(
+                reached=sum(r["steps_to_target"] is not None for r in per_seed),
+                seeds=len(per_seed),
+                env_steps=max(r["env_steps"] for r in per_seed),
+                presets=plan.budget.eval_presets,
+            )
+            rows.append(entry)
+        oracle = None
+        if row.name in plan.oracle:
+            oracle = int(load_eval(jobs_root, jobs[plan.oracle[row.name]]).success.sum())
+        goals.append({"row": row.name, "oracle_successes": oracle, **_goal(seeds), "per_seed": seeds})
+        panels.append(_panel(row.name, seeds))
+    return rows, goals, panels
+
+
+def _goal(seeds: list[dict[str, Any]]) -> dict[str, int]:
+    """Seeds where (d) reached 95 % (``goal_seeds``), and among them those where (a) or (b) reached it
+    within `GOAL_SHARE` of (d)'s env steps (``goal_met``)."""
+    met = counted = 0
+    for seed in seeds:
+        baseline = seed["rows"]["baseline"]["steps_to_target"]
+        if baseline is None:
+            continue
+        counted += 1
+        own = [seed["rows"][k]["steps_to_target"] for k in ("S", "C")]
+        met += any(steps is not None and steps <= GOAL_SHARE * baseline for steps in own)
+    return {"goal_seeds": counted, "goal_met": met}
+
+
+def _panel(name: str, seeds: list[dict[str, Any]]) -> figures.RecoveryPanel:
+    """One changed robot's recovery curves, every seed's, with the seeds' mean before / after / target lines."""
+    targets = [s["target"] for s in seeds if s["target"] is not None]
+    levels = {key: float(np.mean([s["rows"][key]["successes"] for s in seeds])) for key in ("before", "after")}
+    curves = {
+        adapt.METHODS[key]: [[(p["step"], p["successes"]) for p in s["rows"][key]["curve"]] for s in seeds]
+        for key in ("S", *adapt.TRAINED)
+    }
+    return figures.RecoveryPanel(name, float(np.mean(targets)) if targets else None, levels, curves)
+
+
+def _cell(entry: dict[str, Any], key: str, digits: int = 0) -> str:
+    mean, std = entry[f"{key}_mean"], entry[f"{key}_std"]
+    return "-" if mean is None else f"{mean:,.{digits}f} ± {std:,.{digits}f}"
+
+
+def write_adapt_table(
+    plan: Plan, rows: list[dict[str, Any]], goals: list[dict[str, Any]], out: Path, provenance: dict[str, Any]
+) -> list[Path]:
+    """``<target>.md`` (the recoveries and the goal), ``<target>.csv`` (the recoveries) and ``<target>.json``
+    (everything per seed, curves included)."""
+    target, budget = plan.target, plan.budget
+    out.mkdir(parents=True, exist_ok=True)
+    csv_path, md_path, json_path = out / f"{target.name}.csv", out / f"{target.name}.md", out / f"{target.name}.json"
+    keys = ["row", "method", *(f"{k}_{s}" for k in ADAPT_KEYS for s in ("mean", "std"))]
+    keys += ["reached", "seeds", "env_steps", "presets"]
+    buffer = io.StringIO()
+    writer = csv.DictWriter(buffer, fieldnames=keys, extrasaction="ignore", lineterminator="\n")
+    writer.writeheader()
+    writer.writerows(rows)
+    atomic_write(csv_path, buffer.getvalue())
+
+    share = f"{adapt.TARGET * 100:g} %"
+    lines = [f"# {target.title}", ""]
+    if target.note:
+        lines += [target.note.strip(), ""]
+    lines += [
+        f"{len(budget.seeds)} seeds {list(budget.seeds)}, {budget.eval_presets} presets, preset `{plan.preset}`, "
+        f"{budget.evaluations} evaluations per training run. Steps, robot time (steps x {adapt.CONTROL_DT:g} s) and "
+        f"wall time (the PPO loop's, evaluations left out) to reach {share} of the successes before the change: "
+        "mean ± std (ddof=1) over the seeds that reached it, how many did under 'reached'. Successes and env "
+        "steps: at the end of each row's budget ((a): its babbling).",
+        "",
+        f"| changed robot | row | successes | env steps | steps to {share} | robot time (s) | wall time (s) "
+        "| reached |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        cells = [r["row"], r["method"], _cell(r, "successes", 1), f"{r['env_steps']:,}", _cell(r, "steps_to_target")]
+        cells += [_cell(r, "robot_seconds_to_target", 1), _cell(r, "wall_seconds_to_target", 1)]
+        lines.append("| " + " | ".join([*cells, f"{r['reached']}/{r['seeds']}"]) + " |")
+    lines += [
+        "",
+        f"Goal (issue 13 item 4): (a) or (b) reaches {share} within {GOAL_SHARE * 100:g} % of the env steps (d) needs; "
+        "counted over the seeds where (d) reached it. The oracle is not told of the change: where it still "
+        f"succeeds on 80 % of the {budget.eval_presets} presets, the changed task is feasible.",
+        "",
+        "| changed robot | oracle successes (changed robot) | goal met / seeds where (d) reached |",
+        "|---|---|---|",
+    ]
+    for g in goals:
+        oracle = "-" if g["oracle_successes"] is None else str(g["oracle_successes"])
+        goal = f"{g['goal_met']}/{g['goal_seeds']}" if g["goal_seeds"] else f"n/a: (d) did not reach {share}"
+        lines.append(f"| {g['row']} | {oracle} | {goal} |")
+    lines += [
+        "",
+        f"Generated by `{provenance['command']}` at git commit `{provenance['git_commit']}` "
+        f"({provenance['finished']}); per-seed values and curves in `{json_path.name}`, job folders in `jobs/`.",
+        "",
+    ]
+    atomic_write(md_path, "\n".join(lines))
+    payload = {"target": target.name, "preset": plan.preset, "rows": rows, "goals": goals}
+    atomic_write(json_path, json.dumps(payload, indent=2))
+    return [md_path, csv_path, json_path]

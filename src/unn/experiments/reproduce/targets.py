@@ -2,8 +2,8 @@
 
 A file's schema is the dataclasses below, read by `unn.config.from_table` like a train config:
 an unknown key, a missing one, a wrong type or a bad value is a one-line ValueError naming the
-file and the key. The top level is one of `VersusFile`, `TransferFile`, `RewardsFile` or
-`CurvesFile`, chosen by its ``kind``; each ``[presets.NAME]`` table is a `Budget`; each
+file and the key. The top level is one of `VersusFile`, `TransferFile`, `RewardsFile`,
+`CurvesFile` or `AdaptFile`, chosen by its ``kind``; each ``[presets.NAME]`` table is a `Budget`; each
 ``[[rows]]`` table is the kind's row. ``experiments/table1.toml`` is an example of each part: the
 top level (``target``, ``kind``, ``task``, ``bases``, ``title``, ``note``), ``[presets.quick]``
 (``seeds``, ``total_steps``, ``num_envs``, ``eval_presets``, and optionally the ``ppo``,
@@ -14,7 +14,7 @@ Reading a file gives a `Target`: its rows as the policies they compare, each a `
 the paper's notation R_j^X. A policy ``(robots, bases)`` under a notice ``(notice_robots,
 notice_bases)`` is the notice's own run when both match, a zero-shot transfer when its bases are
 all A/B, and C/D bases trained under the frozen notice otherwise (``bases`` may mix, e.g.
-["A", "C"]).
+["A", "C"]). An adapt row (`AdaptFile`) is a deployed notice and a robot change (`unn adapt`).
 """
 
 from __future__ import annotations
@@ -33,8 +33,10 @@ from unn.experiments.train import TrainConfig
 from unn.files import read_toml
 from unn.nets import NetworkConfig
 
-TARGETS = ("table1", "table2", "table3", "table4", "fig5", "fig6", "fig8")
+PAPER_TARGETS = ("table1", "table2", "table3", "table4", "fig5", "fig6", "fig8")
 """The paper's tables and figures, in the order ``all`` runs them."""
+TARGETS = (*PAPER_TARGETS, "adapt")
+"""Every target with a definition in ``experiments/``: the paper's, and lifelong adaptation (issue 13)."""
 PRESETS = ("quick", "full")
 FIXED_BASES = frozenset({"A", "B"})
 """The base types a notice is trained through (and a zero-shot transfer uses)."""
@@ -63,6 +65,11 @@ class Budget:
     """Evaluate every policy on presets 0 .. N-1 (tables; figures need no evaluation)."""
     bases_steps: int | None = None
     """Training budget of C/D bases under a frozen notice (default total_steps)."""
+    finetune_steps: int | None = None
+    """Adapt targets: budget of the notice's fine-tuning on the changed robot (default bases_steps). Their
+    baseline and notice from scratch take total_steps, their C bases bases_steps."""
+    evaluations: int = 20
+    """Adapt targets: evaluations on the presets during each recovery run (steps to 95 %)."""
     num_envs: int = 64
     """Envs stepped together, in training and evaluation."""
     estimated_runtime: str = ""
@@ -81,7 +88,7 @@ class Budget:
     def __post_init__(self) -> None:
         if not self.seeds or len(set(self.seeds)) < len(self.seeds):
             raise ValueError(f"seeds must be distinct integers, got {list(self.seeds)}")
-        for name in ("total_steps", "bases_steps", "num_envs"):
+        for name in ("total_steps", "bases_steps", "finetune_steps", "num_envs", "evaluations"):
             if (value := getattr(self, name)) is not None and value < 1:
                 raise ValueError(f"{name} must be at least 1, got {value}")
         if self.eval_presets < 0:
@@ -134,6 +141,8 @@ class Row:
     """Robots to evaluate the task's scripted oracle on beside the row (comparisons of a task that has one)."""
     paper: tuple[float, ...] = ()
     """The paper's numbers for this row (one run), printed beside ours; not part of any job."""
+    changes: tuple[str, ...] = ()
+    """Adapt rows: each robot's [change] file (its path, 'none' for an unchanged robot)."""
 
 
 @dataclass(frozen=True)
@@ -150,6 +159,9 @@ class Target:
     rows: tuple[Row, ...]
     presets: dict[str, Budget]
     path: Path
+    notice_file: str = ""
+    """Adapt targets: the deployed notice file's path, ``{seed}`` in it replaced by the seed ('': a notice is
+    trained per seed on the row's robots through A bases)."""
 
 
 # ---------------------------------------------------------------------- the files' rows
@@ -194,6 +206,16 @@ class RewardsRow(_TableRow):
 
 
 @dataclass(frozen=True, kw_only=True)
+class AdaptRow:
+    """A row of an adapt table: a deployed notice on ``robot``, changed by ``change``."""
+
+    name: str
+    robot: str | tuple[str, ...]
+    change: str | tuple[str, ...]
+    """The [change] file of each robot (one for all robots), relative to the experiment file ('none': unchanged)."""
+
+
+@dataclass(frozen=True, kw_only=True)
 class CurvesRow:
     """A curve of a figure: one trained policy (``bases = "baseline"`` or its base types), optionally under its
     own notice."""
@@ -215,7 +237,7 @@ class TargetFile(ABC):
     target: str
     """The name of the outputs (``<target>.md``, ``.csv``, ``.json``, ``.png``)."""
     kind: str
-    """versus | transfer | rewards | curves: which of these classes reads the file."""
+    """versus | transfer | rewards | curves | adapt: which of these classes reads the file."""
     task: str
     """A task of the registry (`unn.envs.tasks`): catcher, double-catcher."""
     title: str | None = None
@@ -248,8 +270,9 @@ class TargetFile(ABC):
         return ("first", "second")
 
     @abstractmethod
-    def read_rows(self, task: TaskSpec) -> tuple[Row, ...]:
-        """The rows as the policies they show (errors name the row and its key)."""
+    def read_rows(self, task: TaskSpec, folder: Path) -> tuple[Row, ...]:
+        """The rows as the policies they show (errors name the row and its key); files they name are
+        relative to ``folder``, the experiment file's."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -275,7 +298,7 @@ class VersusFile(_ComparisonFile):
     columns: tuple[str, ...] = ("baseline", "notice")
     rows: tuple[VersusRow, ...]
 
-    def read_rows(self, task: TaskSpec) -> tuple[Row, ...]:
+    def read_rows(self, task: TaskSpec, folder: Path) -> tuple[Row, ...]:
         bases = _bases(self.bases, "bases", task)
         if not set(bases) <= FIXED_BASES:
             raise ValueError(f"bases: the notice is trained through A or B bases, got {list(bases)}")
@@ -296,7 +319,7 @@ class TransferFile(_ComparisonFile):
     """Seed offset of the native R_j^A run (0: the same run as the source notice when source = target)."""
     rows: tuple[TransferRow, ...]
 
-    def read_rows(self, task: TaskSpec) -> tuple[Row, ...]:
+    def read_rows(self, task: TaskSpec, folder: Path) -> tuple[Row, ...]:
         native = ("A",) * task.n_robots
         rows = []
         for i, row in enumerate(self.rows):
@@ -320,7 +343,7 @@ class _PolicyRowsFile(TargetFile):
     notice_bases: tuple[str, ...] = ()
     """Its base types (A or B)."""
 
-    def read_rows(self, task: TaskSpec) -> tuple[Row, ...]:
+    def read_rows(self, task: TaskSpec, folder: Path) -> tuple[Row, ...]:
         notice = (
             _robots(self.notice_robots, "notice_robots", task, allow_empty=True),
             _bases(self.notice_bases, "notice_bases", task, allow_empty=True),
@@ -373,11 +396,53 @@ class CurvesFile(_PolicyRowsFile):
         )
 
 
+@dataclass(frozen=True, kw_only=True)
+class AdaptFile(TargetFile):
+    """``kind = "adapt"`` (issue 13): a deployed notice on a changed robot, its drop and the cost of each way
+    to recover (`unn.experiments.adapt`). The budget's eval_presets are the presets of every row and
+    evaluation; total_steps trains the baseline and the notice from scratch (and the deployed notice, when
+    trained), bases_steps the C bases, finetune_steps the fine-tuning."""
+
+    notice: str = "train"
+    """The deployed notice: "train" (trained per seed on the row's robots through A bases, total_steps), or a
+    notice file relative to the experiment file, ``{seed}`` in its name replaced by each seed (deployed
+    through A bases on the row's robots)."""
+    rows: tuple[AdaptRow, ...]
+
+    def read_rows(self, task: TaskSpec, folder: Path) -> tuple[Row, ...]:
+        if not task.takes_changes:
+            raise ValueError(f"the {task.name} does not take robot changes: it has no adapt target")
+        native = ("A",) * task.n_robots
+        rows = []
+        for i, row in enumerate(self.rows):
+            where = f"rows[{i}]"
+            robots = _robots(row.robot, f"{where}.robot", task)
+            files = (row.change,) * task.n_robots if isinstance(row.change, str) else tuple(row.change)
+            paths = tuple(c if c.lower() == "none" else str(folder / c) for c in files)
+            try:
+                if not any(task.robot_changes(paths, robots)):
+                    raise ValueError(f"the change files {list(files)} change nothing")
+            except ValueError as e:
+                raise ValueError(f"{where}.change: {e}") from None
+            deployed = PolicySpec(robots, native, robots, native)
+            rows.append(Row(row.name, {"deployed": deployed}, robots if task.has_oracle else None, changes=paths))
+        return tuple(rows)
+
+    def notice_file(self, folder: Path) -> str:
+        """`Target.notice_file`: the notice file's path template, or '' for notices trained per seed."""
+        if self.notice == "train":
+            return ""
+        if set("{}") & set(self.notice.replace("{seed}", "")):
+            raise ValueError(f"notice: 'train' or a file name whose only braces are {{seed}}, got {self.notice!r}")
+        return str(folder / self.notice)
+
+
 FILES: dict[str, type[TargetFile]] = {
     "versus": VersusFile,
     "transfer": TransferFile,
     "rewards": RewardsFile,
     "curves": CurvesFile,
+    "adapt": AdaptFile,
 }
 """The schema of each kind of experiment file."""
 KINDS = tuple(FILES)
@@ -451,7 +516,8 @@ def parse_target(data: dict[str, Any], path: Path) -> Target:
     table = from_table(FILES[kind], data, where)
     task = get_task(table.task)
     try:
-        rows = table.read_rows(task)
+        rows = table.read_rows(task, path.parent)
+        notice_file = table.notice_file(path.parent) if isinstance(table, AdaptFile) else ""
     except ValueError as e:
         raise ValueError(f"{where}: {e}") from None
     for key, budget in table.presets.items():
@@ -467,6 +533,7 @@ def parse_target(data: dict[str, Any], path: Path) -> Target:
         rows=rows,
         presets=table.presets,
         path=path,
+        notice_file=notice_file,
     )
 
 
