@@ -155,7 +155,7 @@ class AdaptResult:
 
 
 # ---------------------------------------------------------------------- the deployed policy
-def deployment_of(config: AdaptConfig) -> tuple[Deployment, Policy]:
+def deployment_of(config: AdaptConfig) -> tuple[Deployment, ModularPolicy]:
     """The deployed notice (`Deployment`) and the deployed policy, from a run folder or a notice file."""
     path = Path(config.run)
     if path.is_dir():
@@ -283,7 +283,7 @@ def recovery_row(key: str, run_dir: str | Path, target: float | None) -> dict[st
 def deployed_rows(
     config: AdaptConfig,
     deployment: Deployment,
-    policy: Policy,
+    policy: ModularPolicy,
     out: Path,
     log: Callable[[str], None] = print,
     require_successes: bool = True,

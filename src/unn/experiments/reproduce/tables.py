@@ -180,9 +180,11 @@ def adapt_rows(
     """Per changed robot and recovery, its successes and costs to 95 % over seeds (means over the seeds that
     reached it, and how many did); per changed robot, the goal of issue 13 item 4 and the oracle's
     successes on it; and the recovery figure's panels."""
-    rows, goals, panels = [], [], []
+    rows: list[dict[str, Any]] = []
+    goals: list[dict[str, Any]] = []
+    panels: list[figures.RecoveryPanel] = []
     for row in plan.target.rows:
-        seeds = []
+        seeds: list[dict[str, Any]] = []  # per seed: its target and its rows by key (JSON values)
         for seed in plan.budget.seeds:
             deployed = jobs[plan.cells[(row.name, seed, "deployed")]]
             entries = json.loads((jobs_root / deployed.folder / "result.json").read_text())["rows"]
