@@ -162,8 +162,6 @@ class TrainConfig:
                 self.bases = replace(self.bases, types=types * 2)
             if len(self.bases.types) != expected:
                 raise ValueError(f"give one base type per robot ({expected}), got {list(types)}")
-        if self.agent == "baseline" and self.notice_path is not None:
-            raise ValueError("agent=baseline has no notice: notice_path is for agent=bases or agent=notice")
         if self.agent == "notice" and not set(self.bases.types) <= set(FIXED_TYPES):
             raise ValueError(f"a notice is trained through fixed bases (A, B or S), got {list(self.bases.types)}")
         if self.agent == "bases":
@@ -175,6 +173,8 @@ class TrainConfig:
             raise ValueError(f"PPOConfig.shaping: the {self.env.task} has no potential for reward shaping")
         if self.network.task_frame is not None and self.agent != "notice":
             raise ValueError(f"NetworkConfig.task_frame is what a trained notice sees: agent={self.agent} has none")
+        if self.agent == "baseline" and self.notice_path is not None:
+            raise ValueError("agent=baseline has no notice: notice_path is for agent=bases or agent=notice")
         if self.network.task_frame and not self.env.spec.frame:
             raise ValueError(f"NetworkConfig.task_frame: the {self.env.task} names no object to see from the bars")
         n_presets = self.env.spec.n_presets
