@@ -37,6 +37,7 @@ def diagnose(run: str, n_presets: int, num_envs: int = 64) -> dict[str, float]:
     height = {t: [] for t in CHECKPOINTS}
     for start in range(0, n_presets, num_envs):
         presets = [min(p, n_presets - 1) for p in range(start, start + num_envs)]
+        k = min(num_envs, n_presets - start)
         obs, _ = vec.reset(options={"preset": presets})
         live = np.ones(num_envs, dtype=bool)
         steps, first = np.zeros(num_envs, dtype=int), np.full(num_envs, -1)
@@ -50,12 +51,13 @@ def diagnose(run: str, n_presets: int, num_envs: int = 64) -> dict[str, float]:
             for key, value in (("held", info["held"]), ("d_pos", pos), ("d_ori", ori), ("success", info["success"])):
                 last[key] = np.where(live, value, last[key])
             if t in height:
-                holding = live & both
-                height[t] += list((task.beam_pose[:, 1] - task.target[:, 1])[holding][: max(0, n_presets - start)])
+                holding = (live & both)[: n_presets - start]  # the padding's repeated presets left out
+                height[t] += list(
+                    (task.beam_pose[: n_presets - start, 1] - task.target[: n_presets - start, 1])[holding]
+                )
             live &= ~(terminated | truncated)
             if not live.any():
                 break
-        k = min(num_envs, n_presets - start)
         length += list(steps[:k])
         first_both += list(first[:k])
         held += list(last["held"][:k])

@@ -31,7 +31,14 @@ from unn.bases.self_supervised import (
 from unn.envs.catcher import CatcherTask
 from unn.envs.tasks import CATCHER
 from unn.envs.workers import SplitVectorEnv
-from unn.experiments.train import TrainConfig, TrainingInterrupted, observation_size, signature_for, train
+from unn.experiments.train import (
+    TrainConfig,
+    TrainingInterrupted,
+    _evaluation_during_training,
+    observation_size,
+    signature_for,
+    train,
+)
 from unn.export.graph import check_exportable
 from unn.files import atomic_torch_save, read_torch_file
 from unn.policy.agents import Critic, ModularPolicy
@@ -255,3 +262,27 @@ def test_predicted_joint_state_by_hand():
     q_next, qdot_next = predicted_joint_state(gains, q, qdot, pending)
     np.testing.assert_allclose(q_next, [[0.1 + 0.06 * 0.5, -0.2 + 0.03 * 1.5]])
     np.testing.assert_allclose(qdot_next, [[-1.5, 1.5]])
+
+
+def test_an_evaluation_during_training_leaves_training_s_commands_in_flight(tmp_path):
+    """An evaluation runs its own episodes through the same bases: training's memory comes back after it."""
+    env = gym.make_vec(
+        CATCHER.env_id, num_envs=4, vectorization_mode="vector_entry_point", autoreset_mode="SameStep",
+        robot=ARM3, change=RobotChange(delay=2),
+    )  # fmt: skip
+    agent = delayed_policy(2, env)
+    ppo = PPO(agent, env, PPOConfig(num_steps=8), 4 * 8 * 4, seed=0)
+    ppo.collect()
+    ppo.global_step, ppo.iteration = 32, 1  # an eval_every of 32 is due here, before the last iteration
+    before = agent.outputs[0].memory.commands.copy()
+    assert (before != 0).any()
+    change = tmp_path / "delay.toml"
+    change.write_text("[change]\ndelay = 2\n")
+    config = TrainConfig(
+        total_steps=4 * 8 * 4, eval_presets=4, eval_every=32,
+        env={"num_envs": 4, "change": (str(change),)}, ppo={"num_steps": 8},
+    )  # fmt: skip
+    row = _evaluation_during_training(config, agent, ppo)
+    assert row["eval_successes"] == row["eval_successes"]  # an evaluation ran (not NaN)
+    np.testing.assert_array_equal(agent.outputs[0].memory.commands, before)
+    env.close()

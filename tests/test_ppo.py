@@ -187,16 +187,11 @@ def test_correlated_noise_is_standard_normal_with_lag_one_correlation_rho():
     assert lag1 == pytest.approx(0.8, abs=0.02)
 
 
-def test_correlated_noise_over_split_halves_is_the_noise_over_the_whole_batch():
-    whole, halves = CorrelatedNoise(4, 0.5), CorrelatedNoise(4, 0.5)
-    generator = torch.Generator().manual_seed(1)
-    for _ in range(3):
-        draw = torch.randn(4, 3, generator=generator)
-        expected = whole(draw)
-        got = torch.cat([halves(draw[:2]), halves(draw[2:])])
-        assert torch.equal(got, expected)
-        for n in (whole, halves):
-            n.restart(np.array([False, False, True, False]))
+def test_correlated_noise_draws_for_every_env_at_once_and_is_refused_on_halves():
+    with pytest.raises(ValueError, match="draws for all 4 envs at once, got 2"):
+        CorrelatedNoise(4, 0.5)(torch.zeros(2, 3))
+    with pytest.raises(ValueError, match="noise_correlation follows each env's episodes step by step"):
+        TrainConfig(env={"stepping": "halves"}, ppo={"noise_correlation": 0.5})
 
 
 def test_correlated_noise_changes_training_and_white_noise_is_the_default():

@@ -88,34 +88,34 @@ class CorrelatedNoise:
     """Each env's exploration noise as an AR(1) process: ``e_t = rho * e_(t-1) + sqrt(1 - rho^2) * x_t``
     with ``x_t`` the policy's standard normal draw, so every ``e_t`` is still standard normal (the
     Gaussian's log-probabilities stay those of the sampled actions' marginals) but consecutive ones
-    agree. A new episode starts from a fresh draw. The rows of one env step may come in several
-    calls (the halves of a split env, `unn.envs.workers`), in env order."""
+    agree. A new episode starts from a fresh draw. It is called once per env step with every env's
+    draw (so not on an env stepped in halves, whose episode starts arrive a step late: refused)."""
 
     def __init__(self, num_envs: int, rho: float) -> None:
         self.num_envs, self.rho = num_envs, rho
         self.previous: torch.Tensor | None = None  # (num_envs, action size), known at the first draw
         self.fresh = torch.ones(num_envs, dtype=torch.bool)
-        self.cursor = 0  # the env row the next call starts at
 
     def __call__(self, draw: torch.Tensor) -> torch.Tensor:
-        rows = slice(self.cursor, self.cursor + draw.shape[0])
+        if draw.shape[0] != self.num_envs:
+            raise ValueError(f"correlated noise draws for all {self.num_envs} envs at once, got {draw.shape[0]}")
         if self.previous is None:
-            self.previous = torch.zeros(self.num_envs, draw.shape[1])
-        mixed = self.rho * self.previous[rows] + math.sqrt(1.0 - self.rho**2) * draw
-        noise = torch.where(self.fresh[rows, None], draw, mixed)
-        self.previous[rows] = noise
-        self.cursor = rows.stop % self.num_envs
-        return noise
+            self.previous = torch.zeros_like(draw)
+        mixed = self.rho * self.previous + math.sqrt(1.0 - self.rho**2) * draw
+        self.previous = torch.where(self.fresh[:, None], draw, mixed)
+        return self.previous.clone()
 
     def restart(self, done: np.ndarray) -> None:
         """After an env step: the envs whose episode ended start their next one from a fresh draw."""
         self.fresh = torch.as_tensor(done, dtype=torch.bool).clone()
 
     def state_dict(self) -> dict[str, Any]:
-        return {"previous": self.previous, "fresh": self.fresh.clone(), "cursor": self.cursor}
+        previous = None if self.previous is None else self.previous.clone()
+        return {"previous": previous, "fresh": self.fresh.clone()}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.previous, self.fresh, self.cursor = state["previous"], state["fresh"].clone(), int(state["cursor"])
+        self.previous = None if state["previous"] is None else state["previous"].clone()
+        self.fresh = state["fresh"].clone()
 
 
 def gae(
@@ -254,6 +254,8 @@ class PPO:
         if env.metadata.get("autoreset_mode") != AutoresetMode.SAME_STEP:
             raise ValueError("PPO needs a vector env with autoreset_mode='SameStep' (it reads info['final_obs'])")
         self.critic = _critic(agent)
+        if config.noise_correlation and isinstance(env, SplitVectorEnv):  # the same: episode starts come late
+            raise ValueError("PPOConfig.noise_correlation needs an env stepped as one batch, not in halves")
         if agent.stateful and isinstance(env, SplitVectorEnv):  # its halves' episode starts reach act too late
             raise ValueError(
                 "a base of this policy remembers each world's commands in flight (an S output base on a delayed "

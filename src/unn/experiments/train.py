@@ -19,6 +19,7 @@ Three kinds of job (``agent``):
 
 from __future__ import annotations
 
+import copy
 import io
 import json
 import math
@@ -171,6 +172,11 @@ class TrainConfig:
                 raise ValueError(f"agent=bases trains C or D bases, got {list(self.bases.types)}")
         if self.ppo.shaping and self.env.spec.potential is None:
             raise ValueError(f"PPOConfig.shaping: the {self.env.task} has no potential for reward shaping")
+        if self.ppo.noise_correlation and self.env.stepping != "batch":
+            raise ValueError(
+                "PPOConfig.noise_correlation follows each env's episodes step by step: "
+                f"use env.stepping = batch, not {self.env.stepping}"
+            )
         if self.network.task_frame is not None and self.agent != "notice":
             raise ValueError(f"NetworkConfig.task_frame is what a trained notice sees: agent={self.agent} has none")
         if self.agent == "baseline" and self.notice_path is not None:
@@ -471,7 +477,9 @@ def _evaluation_during_training(config: TrainConfig, agent: ModularPolicy, ppo: 
         return dict.fromkeys(EVAL_KEYS, float("nan"))
     # The deterministic policy on fixed presets: no sampling, so training's random streams are untouched.
     start = time.perf_counter()
+    in_flight = copy.deepcopy(agent.memory_state())  # the evaluation's episodes go through the bases' memories too
     result = evaluate(config.env_id, agent, config.eval_presets, num_envs=config.env.num_envs, **config.env_kwargs())
+    agent.load_memory_state(in_flight)  # training's episodes go on from where they were
     s = result.summary()
     values = (float(s["successes"]), float(s["success_rate"]), float(s["mean_return"]), time.perf_counter() - start)
     return dict(zip(EVAL_KEYS, values, strict=True))

@@ -4,7 +4,8 @@ A notice's input ``s'`` gives every bar's pose and twist and the task's object (
 the double-catcher's beam) in the world frame. A notice with a *frame* also sees, computed from
 ``s'`` alone (so they stay robot-independent):
 
-* per robot: the object's position and velocity relative to the bar, in the bar's frame, and (if
+* per robot: the object's position and velocity relative to the bar's (world-frame differences,
+  expressed in the bar's frame; the bar's own turning is not subtracted), and (if
   the object has an orientation) its angle relative to the bar as cos, sin;
 * once: the target's position relative to the object, in the world frame, and (if both have one)
   the angle from the object to the target as cos, sin.
