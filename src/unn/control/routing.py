@@ -37,18 +37,41 @@ class ThroughOutputBases:
     def reset(self, worlds: np.ndarray) -> None:
         self.oracle.reset(worlds)
 
-    def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+    def commands_and_instructions(self, obs: dict[str, np.ndarray]) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """The oracle's joint commands and, per arm, the instruction its base needs to send them
+        (`commanded_instruction`): what `act` routes, and what a policy imitating the oracle is fitted to."""
         commands = self.oracle.act(obs).astype(np.float64)
-        keys = ["robot"] if len(self.arms) == 1 else [f"robot_{k}" for k in range(len(self.arms))]
-        actions, start = [], 0
-        for arm, base, key in zip(self.arms, self.bases, keys, strict=True):
-            n = arm.n_joints
-            own = commands[:, start : start + n]
-            q = obs[key][:, :n].astype(np.float64)
-            twist = np.einsum("bij,bj->bi", bar_jacobian(arm, q), own * arm.max_joint_speed)
-            routed = base.joint_actions(twist / self.scale, obs[key])
+        own = np.split(commands, np.cumsum([arm.n_joints for arm in self.arms])[:-1], axis=-1)
+        keys = robot_keys(len(self.arms))
+        instructions = [
+            commanded_instruction(arm, base, c, obs[key][:, : arm.n_joints].astype(np.float64), self.scale)
+            for arm, base, c, key in zip(self.arms, self.bases, own, keys, strict=True)
+        ]
+        return own, instructions
+
+    def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        own, instructions = self.commands_and_instructions(obs)
+        actions, keys = [], robot_keys(len(self.arms))
+        for base, key, command, instruction in zip(self.bases, keys, own, instructions, strict=True):
+            routed = base.joint_actions(instruction, obs[key])
             if self.phases == "hold":
-                routed = np.where(self.oracle.caught[:, None], routed, own)
+                routed = np.where(self.oracle.caught[:, None], routed, command)
             actions.append(routed)
-            start += n
         return np.concatenate(actions, axis=-1).astype(np.float32)
+
+
+def robot_keys(n_robots: int) -> list[str]:
+    """The observation's robot entries of a task with ``n_robots`` arms."""
+    return ["robot"] if n_robots == 1 else [f"robot_{k}" for k in range(n_robots)]
+
+
+def commanded_instruction(
+    arm: ArmSpec, base: OutputBase, commands: np.ndarray, q: np.ndarray, scale: np.ndarray
+) -> np.ndarray:
+    """The instruction ``base`` needs to send joint ``commands`` (in [-1, 1]) at joint angles ``q``:
+    the bar twist they make, ``J(q) qdot``, in instruction units, or the commands themselves for
+    the baseline's pass-through base, whose "instruction" is the joint action."""
+    if base.kind == "direct":
+        return commands
+    twist = np.einsum("bij,bj->bi", bar_jacobian(arm, q), commands * arm.max_joint_speed)
+    return twist / scale

@@ -33,6 +33,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from unn.algorithm.imitation import ImitationConfig, imitate
 from unn.algorithm.ppo import PPO, PPOConfig
 from unn.bases.files import FIXED_TYPES, BasesConfig, load_bases, make_bases, save_bases
 from unn.config import from_table, to_toml
@@ -149,6 +150,7 @@ class TrainConfig:
     bases: BasesConfig = field(default_factory=BasesConfig)
     network: NetworkConfig = field(default_factory=NetworkConfig)
     ppo: PPOConfig = field(default_factory=PPOConfig)
+    imitation: ImitationConfig = field(default_factory=ImitationConfig)
 
     def __post_init__(self) -> None:
         for f in fields(self):  # sections given as plain tables from Python are validated alike
@@ -181,6 +183,12 @@ class TrainConfig:
             raise ValueError(f"NetworkConfig.task_frame is what a trained notice sees: agent={self.agent} has none")
         if self.agent == "baseline" and self.notice_path is not None:
             raise ValueError("agent=baseline has no notice: notice_path is for agent=bases or agent=notice")
+        if self.imitation.episodes and self.agent == "bases":
+            raise ValueError("ImitationConfig.episodes: imitation starts a notice or a baseline, not C/D bases")
+        if self.imitation.episodes and not self.env.spec.has_oracle:
+            raise ValueError(f"ImitationConfig.episodes: the {self.env.task} has no oracle to imitate")
+        if self.imitation.episodes and "S" in self.bases.types and self.agent == "notice":
+            raise ValueError("ImitationConfig.episodes: imitation needs stateless output bases, not S")
         if self.network.task_frame and not self.env.spec.frame:
             raise ValueError(f"NetworkConfig.task_frame: the {self.env.task} names no object to see from the bars")
         n_presets = self.env.spec.n_presets
@@ -397,6 +405,8 @@ def train(
             if previous is not None and previous.checkpoint is not None:
                 seconds_before = load_checkpoint(previous.checkpoint, ppo, config.seed, run_dir / CHECKPOINT)
                 checkpoint["step"] = ppo.global_step
+            elif config.imitation.episodes:  # a fresh start (or one killed before its first checkpoint)
+                start_by_imitation(config, agent, run_dir)
             metrics = MetricsLog(run_dir, previous)
             try:
                 result = _train_loop(
@@ -409,6 +419,22 @@ def train(
     finally:
         env.close()
     return result
+
+
+def start_by_imitation(config: TrainConfig, agent: ModularPolicy, run_dir: Path) -> None:
+    """Clone the task's oracle into ``agent`` before PPO (`unn.algorithm.imitation`), from episodes of
+    their own seed, and write what it did to ``imitation.json``."""
+    arms = [resolve_arm(r) for r in config.env.robots]
+    seed = int(np.random.SeedSequence((config.seed, IMITATION_STREAM)).generate_state(1)[0])
+    oracle = config.env.spec.make_oracle(config.env.robots)
+    done = imitate(
+        config.env_id, agent, oracle, arms, config.imitation, config.env.num_envs, seed, **config.env_kwargs()
+    )
+    atomic_write(run_dir / "imitation.json", json.dumps(done.to_dict(), indent=2))
+
+
+IMITATION_STREAM = 1
+"""Tag of the demonstrations' seed, so that their episodes are not the training episodes of the same seed."""
 
 
 def _train_loop(

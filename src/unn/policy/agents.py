@@ -171,20 +171,20 @@ class ModularPolicy(nn.Module):
     ) -> Decision:
         """One rollout step: the frozen parts run once, the Gaussian is sampled (from ``generator``,
         its standard normal draw shaped by ``noise``: `DiagonalGaussian.sample`), the env action follows."""
-        s_prime = self._notice_inputs(obs)
-        if self.trained:  # under the frozen notice: its instructions are the trained bases' inputs
-            instructions = self._instructions(s_prime)
-            raw = torch.cat([base.inputs(u, obs[key]) for base, u, key in self._trained_robots(obs, instructions)], -1)
-        else:
-            raw = self.notice.inputs(s_prime)
+        raw, instructions = self._trained_inputs(obs)
         x = self.normalize(raw)
         dist = self.distribution(x)
         action = dist.sample(generator, noise)
-        if self.trained:
+        if instructions is not None:  # under the frozen notice: the sample is the trained bases' joint actions
             env_action = self._env_actions(obs, instructions, trained_actions=action.numpy())
         else:  # the sample is the instructions
             env_action = self._env_actions(obs, self._split(action.numpy()))
         return Decision(raw, x, dist, action, env_action)
+
+    @torch.no_grad()
+    def trained_inputs(self, obs: dict[str, np.ndarray]) -> torch.Tensor:
+        """The trained parts' raw (unnormalized) input for a batch of observations, as `sample` sees it."""
+        return self._trained_inputs(obs)[0]
 
     def evaluate(self, x: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Log-probabilities of ``actions`` and the entropies (each summed over the action's dimensions)
@@ -213,6 +213,15 @@ class ModularPolicy(nn.Module):
         robots = zip(self.inputs, self.outputs, robot_keys(obs), strict=True)
         features = [base.features(observation_for_inputs(out, obs[key])) for base, out, key in robots]
         return torch.as_tensor(np.concatenate([*features, obs["task"]], axis=-1), dtype=torch.float32)
+
+    def _trained_inputs(self, obs: dict[str, np.ndarray]) -> tuple[torch.Tensor, list[np.ndarray] | None]:
+        """The trained parts' raw input and, under a frozen notice, its instructions (the trained bases' inputs)."""
+        s_prime = self._notice_inputs(obs)
+        if not self.trained:
+            return self.notice.inputs(s_prime), None
+        instructions = self._instructions(s_prime)
+        raw = torch.cat([base.inputs(u, obs[key]) for base, u, key in self._trained_robots(obs, instructions)], -1)
+        return raw, instructions
 
     def _instructions(self, s_prime: torch.Tensor) -> list[np.ndarray]:
         return self._split(self.notice(s_prime).numpy())
