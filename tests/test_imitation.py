@@ -1,0 +1,107 @@
+"""Imitation of the oracle as the start of a PPO run (`unn.algorithm.imitation`): the labels by hand,
+the fit, DAgger's rounds, the config's refusals, and `unn train --imitation.*` end to end."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from unn.algorithm.imitation import ImitationConfig, clone, imitate
+from unn.bases.analytical import AnalyticalOutputBase
+from unn.bases.identity import DirectOutput
+from unn.bases.interface import INSTRUCTION_SCALE
+from unn.cli import main
+from unn.control import CatcherOracle
+from unn.control.routing import commanded_instruction
+from unn.envs import CATCHER_ID
+from unn.experiments.train import TrainConfig, build_agent, make_train_env
+from unn.robots import preset_arm
+from unn.robots.kinematics import bar_pose
+
+SCALE = np.asarray(INSTRUCTION_SCALE)
+
+
+def test_the_label_of_a_command_is_the_bar_twist_it_makes():
+    """By finite differences: joint speeds qdot for dt move the bar by about twist * dt."""
+    arm = preset_arm("arm3")
+    q = np.array([[0.4, -0.7, 0.9]])
+    commands = np.array([[0.3, -0.5, 0.2]])
+    instruction = commanded_instruction(arm, AnalyticalOutputBase(arm), commands, q, SCALE)
+    dt = 1e-6
+    moved = bar_pose(arm, q + dt * commands * arm.max_joint_speed) - bar_pose(arm, q)
+    np.testing.assert_allclose(instruction * SCALE, moved / dt, rtol=1e-4, atol=1e-6)
+    # the baseline's pass-through base: the "instruction" is the command itself
+    assert commanded_instruction(arm, DirectOutput(arm), commands, q, SCALE) is commands
+
+
+def _agent(kind: str, tmp_path, **imitation):
+    config = TrainConfig.from_dict(
+        {"agent": kind, "env": {"num_envs": 8}, "imitation": {"episodes": 8, "epochs": 5, **imitation}}
+    )
+    env = make_train_env(config)
+    try:
+        return config, build_agent(config, env, tmp_path, None)
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("kind", ["notice", "baseline"])
+def test_imitation_fits_the_oracle_and_repeats_itself(kind, tmp_path):
+    config, agent = _agent(kind, tmp_path / "a", rounds=2)
+    arm = preset_arm("arm3")
+    done = imitate(CATCHER_ID, agent, CatcherOracle(arm), [arm], config.imitation, 8, seed=5, robot=arm)
+    assert len(done.success_rates) == 2 and len(done.losses) == 2 * 5
+    assert done.success_rates[0] >= 0.75  # the routed oracle drives the first round (8 of 8 measured)
+    assert done.env_steps > 8 * 50  # both rounds' steps: catcher episodes last 50 steps or more
+    assert done.losses[4] < 0.75 * done.losses[0]  # the first round's fit: measured 0.59 x (baseline), 0.36 x (notice)
+    _, again = _agent(kind, tmp_path / "b", rounds=2)
+    assert imitate(CATCHER_ID, again, CatcherOracle(arm), [arm], config.imitation, 8, seed=5, robot=arm) == done
+    for a, b in zip(agent.state_dict().values(), again.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+
+
+def test_the_fit_moves_the_mean_only(tmp_path):
+    _, agent = _agent("notice", tmp_path)
+    raw = torch.randn(256, agent.notice.norm.mean.shape[0])
+    target = torch.full((256, 3), 0.1)
+    log_std, critic = agent.notice.log_std.clone(), [p.clone() for p in agent.critic.parameters()]
+    losses = clone(agent, raw, target, ImitationConfig(episodes=1, epochs=30), torch.Generator().manual_seed(0))
+    assert losses[-1] < 0.1 * losses[0]
+    assert torch.equal(agent.notice.log_std, log_std)
+    assert all(torch.equal(a, b) for a, b in zip(agent.critic.parameters(), critic, strict=True))
+
+
+@pytest.mark.parametrize(
+    ("table", "message"),
+    [
+        ({"imitation": {"episodes": -1}}, "ImitationConfig.episodes must be a whole number >= 0"),
+        ({"imitation": {"episodes": 2, "rounds": 0}}, "ImitationConfig.rounds must be a whole number >= 1"),
+        ({"imitation": {"episodes": 2.5}}, "imitation.episodes: expected an integer, got 2.5"),
+        ({"imitation": {"learning_rate": 0.0}}, "ImitationConfig.learning_rate must be positive"),
+        (
+            {"agent": "bases", "notice_path": "x.pt", "bases": {"types": ["C"]}, "imitation": {"episodes": 2}},
+            "imitation starts a notice or a baseline",
+        ),
+        ({"bases": {"types": ["S"]}, "imitation": {"episodes": 2}}, "imitation needs stateless output bases"),
+    ],
+)
+def test_bad_imitation_configs_are_refused(table, message):
+    with pytest.raises(ValueError, match=message):
+        TrainConfig.from_dict(table)
+
+
+def test_train_starts_by_imitation_and_resumes_without_it(tmp_path, capsys):
+    run = tmp_path / "run"
+    args = ["train", "--steps", "1024", "--num-envs", "8", "--rollout", "64", "--eval-presets", "4"]
+    args += ["--imitation.episodes", "4", "--imitation.epochs", "2", "--run-dir", str(run)]
+    assert main([*args, "--checkpoint-every", "1"]) == 0
+    first = json.loads((run / "imitation.json").read_text())
+    assert first["episodes"] == 4 and len(first["losses"]) == 2 and first["env_steps"] >= 4 * 50
+    # a run killed after its first checkpoint resumes from it: no second imitation
+    (run / "train.json").unlink()
+    (run / "imitation.json").unlink()
+    assert main([*args, "--checkpoint-every", "1", "--resume"]) == 0
+    assert not (run / "imitation.json").exists()
