@@ -45,6 +45,11 @@ class ImitationConfig:
     """Transitions per gradient step of the fit."""
     learning_rate: float = 1e-3
     """Adam's learning rate for the fit."""
+    fit_spread: bool = True
+    """Set the Gaussian's log-std to the fit's residuals (per dimension, the maximum-likelihood spread of
+    the cloned policy), so that PPO explores around the clone at the size of its own errors; False keeps
+    the configured initial log-std (measured: e^-2 of the instruction range shook the beam out of a
+    cloned double-catcher's bars at once)."""
 
     def __post_init__(self) -> None:
         for name, low in (("episodes", 0), ("rounds", 1), ("epochs", 1), ("minibatch_size", 1)):
@@ -68,6 +73,8 @@ class Imitation:
     """Successes of each round's driver: the routed oracle, then the policy as fitted so far."""
     losses: list[float] = field(default_factory=list)
     """Mean squared error of the Gaussian's mean to the labels, after each epoch of each round."""
+    log_std: list[float] = field(default_factory=list)
+    """The Gaussian's log-std PPO starts from."""
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -158,4 +165,16 @@ def imitate(
             done.losses += clone(agent, torch.cat(raws), torch.cat(targets), config, generator)
     finally:
         vec.close()
+    if config.fit_spread:
+        fit_spread(agent, torch.cat(raws), torch.cat(targets))
+    done.log_std = torch.cat([part.log_std for part in agent.gaussian_on]).tolist()
     return done
+
+
+@torch.no_grad()
+def fit_spread(agent: ModularPolicy, raw: torch.Tensor, target: torch.Tensor) -> None:
+    """Each trained part's log-std set to the log of the root-mean-square residual of its mean to ``target``."""
+    residual = (agent.distribution(agent.normalize(raw)).mean - target).pow(2).mean(0).sqrt()
+    widths = [part.log_std.shape[0] for part in agent.gaussian_on]
+    for part, spread in zip(agent.gaussian_on, residual.split(widths), strict=True):
+        part.log_std.copy_(spread.clamp_min(1e-3).log())
