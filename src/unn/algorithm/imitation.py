@@ -113,7 +113,7 @@ def clone(
     """Fit the Gaussian's mean to ``target`` at the normalized ``raw`` inputs; the log-std and the
     critic are left as they are. The epoch losses."""
     x = agent.normalize(raw)
-    parameters = [p for part in agent.gaussian_on for p in part.parameters() if p.requires_grad]
+    parameters = [p for p in agent.notice.parameters() if p.requires_grad]  # imitate refuses trained bases
     optimizer = torch.optim.Adam(parameters, lr=config.learning_rate)
     losses = []
     for _ in range(config.epochs):
