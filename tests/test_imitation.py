@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from unn.algorithm.imitation import ImitationConfig, clone, imitate
+from unn.algorithm.imitation import ImitationConfig, clone, fit_spread, imitate
 from unn.bases.analytical import AnalyticalOutputBase
 from unn.bases.identity import DirectOutput
 from unn.bases.interface import INSTRUCTION_SCALE
@@ -72,6 +72,12 @@ def test_the_fit_moves_the_mean_only(tmp_path):
     assert losses[-1] < 0.1 * losses[0]
     assert torch.equal(agent.notice.log_std, log_std)
     assert all(torch.equal(a, b) for a, b in zip(agent.critic.parameters(), critic, strict=True))
+    # fit_spread: the log-std becomes the log of each dimension's root-mean-square residual
+    fit_spread(agent, raw, target)
+    with torch.no_grad():
+        residual = agent.distribution(agent.normalize(raw)).mean - target
+    expected = torch.sqrt((residual**2).mean(0))
+    torch.testing.assert_close(agent.notice.log_std.exp(), expected)
 
 
 @pytest.mark.parametrize(

@@ -45,11 +45,10 @@ class ImitationConfig:
     """Transitions per gradient step of the fit."""
     learning_rate: float = 1e-3
     """Adam's learning rate for the fit."""
-    fit_spread: bool = True
+    fit_spread: bool = False
     """Set the Gaussian's log-std to the fit's residuals (per dimension, the maximum-likelihood spread of
-    the cloned policy), so that PPO explores around the clone at the size of its own errors; False keeps
-    the configured initial log-std (measured: e^-2 of the instruction range shook the beam out of a
-    cloned double-catcher's bars at once)."""
+    the clone) instead of the configured initial log-std. Off by default: on the double-catcher it made
+    the notice's PPO slower (pilots in the README)."""
 
     def __post_init__(self) -> None:
         for name, low in (("episodes", 0), ("rounds", 1), ("epochs", 1), ("minibatch_size", 1)):
