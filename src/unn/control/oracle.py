@@ -39,6 +39,15 @@ that lag oscillates and tosses the ball.
 The oracle keeps per-env state (the committed plan, whether it caught the ball, the moving
 reference, the last command), so call `reset(worlds)` at the start of episodes, as
 `unn.evaluation.evaluate` does.
+
+**Told of a robot change** (``change=``, `unn.robots.changes.RobotChange`), it plans with it
+(`unn.control.told.ToldModel`): on the drifted links, from the true angles behind an encoder
+offset, without the locked joints and, under an actuation delay, from the state (joints and free
+ball) at which its command will arrive. An arm left with fewer than three free joints (arm3 with a
+joint locked) reaches a level bar only along a curve: it catches where the ball's path meets it (a
+finer grid of heights and some room along the bar) and holds the ball where it caught it. Weak
+motors, friction and a payload are outside its kinematic model. Without a change the commands are
+bit for bit the untold oracle's.
 """
 
 from __future__ import annotations
@@ -48,10 +57,11 @@ from pathlib import Path
 
 import numpy as np
 
+from unn.control.told import ToldModel
 from unn.envs.catcher import BALL_RADIUS
-from unn.envs.physics import BAR_RADIUS
+from unn.envs.physics import BAR_RADIUS, PhysicsConfig
+from unn.robots.changes import RobotChange
 from unn.robots.kinematics import (
-    bar_jacobian,
     bar_pose,
     bar_twist,
     damped_least_squares,
@@ -62,9 +72,14 @@ from unn.robots.kinematics import (
 from unn.robots.spec import ArmSpec, resolve_arm
 
 GRAVITY = 9.81
-DT = 0.02
+DT = PhysicsConfig().dt
+"""The env's control step (s), by default."""
 CONTACT_GAP = BALL_RADIUS + BAR_RADIUS
 """Distance from the bar's axis to the centre of a ball resting on it (m)."""
+UNDERACTUATED_GRID = 4
+"""How many times more candidate heights an arm with fewer than three free joints plans over."""
+UNDERACTUATED_ROOM = 0.05
+"""How far (m) along the bar from its centre such an arm may catch the ball (the bar is 0.3 m long)."""
 
 
 class CatcherOracle:
@@ -85,7 +100,9 @@ class CatcherOracle:
       following the ball sideways within ``hold_follow`` (m); ``hold_gain`` (1/s) of the bar's
       feedback, ``posture_gain`` (1/s) of the null-space posture pull, ``hold_accel`` (rad/s^2)
       of the command ramp; the tilt law's ``tilt_gains`` (rad/m, rad s/m), ``tilt_rate`` (1/s)
-      and ``max_tilt`` (rad).
+      and ``max_tilt`` (rad);
+    * ``change``: the robot change it is told of (module docstring; None: it plans on the nominal arm),
+      ``dt`` (s) the env's control step.
     """
 
     def __init__(
@@ -112,9 +129,13 @@ class CatcherOracle:
         tilt_gains: tuple[float, float] = (2.0, 1.0),
         tilt_rate: float = 7.0,
         max_tilt: float = 0.35,
+        change: RobotChange | None = None,
+        dt: float = DT,
     ) -> None:
-        self.arm = resolve_arm(arm)
+        self.model = ToldModel(resolve_arm(arm), change)
+        self.arm = self.model.arm  # the arm it plans on (the drifted one, when told)
         self.n = self.arm.n_joints
+        self.dt = dt
         self.slack = slack
         self.lag = lag
         self.joint_gain = joint_gain
@@ -148,6 +169,9 @@ class CatcherOracle:
         # stop lower.
         if top_fraction is None:
             top_fraction = 0.9 if self.n < 6 else 0.75
+        # An arm with fewer than three free joints reaches a level bar only along a curve: a finer grid
+        # finds where the ball's path meets it.
+        n_heights *= UNDERACTUATED_GRID if self.model.underactuated else 1
         self.heights = self.base[1] + np.linspace(0.3, self.last_link + top_fraction * self.wrist_reach, n_heights)
         # One holding point for every arm: centred over the base and low enough that even the
         # shortest wrist reach (arm3: 0.8 m) keeps its elbow well bent, away from the limits.
@@ -166,6 +190,7 @@ class CatcherOracle:
         self._state["caught"][worlds] = False
         self._state["fresh"][worlds] = True
         self._state["cmd"][worlds] = 0.0
+        self._state["sent"][worlds] = 0.0
 
     def _ensure_state(self, batch: int) -> dict[str, np.ndarray]:
         if self._state is None or self._state["caught"].shape[0] != batch:
@@ -180,6 +205,8 @@ class CatcherOracle:
                 "seed": np.zeros(batch, dtype=np.int64),  # the committed IK branch (seed index)
                 "height": np.zeros(batch, dtype=np.int64),  # the committed interception height
                 "q_plan": np.zeros((batch, 3, len(self.heights), self.n)),  # IK solutions (warm starts)
+                "sent": np.zeros((batch, self.model.delay, self.n)),  # commands in flight (a told delay)
+                "anchor": np.zeros((batch, 2)),  # where the ball was caught (an underactuated arm holds it there)
             }
         return self._state
 
@@ -195,9 +222,16 @@ class CatcherOracle:
         """Joint velocity commands in [-1, 1], shape ``(B, n)``, for a batch of observations."""
         robot = np.asarray(obs["robot"], dtype=np.float64)
         task = np.asarray(obs["task"], dtype=np.float64)
-        q, qdot = robot[:, : self.n], robot[:, self.n :]
+        q, qdot = self.model.angles(robot[:, : self.n]), robot[:, self.n :]
         ball_p, ball_v, contact = task[:, 0:2], task[:, 2:4], task[:, 4] > 0.5
         state = self._ensure_state(q.shape[0])
+        if self.model.delay:
+            # Plan for the moment this command arrives: the joints after the commands in flight, the
+            # free ball after as long a flight (a ball on the bar moves with it: left where it is).
+            q, qdot = self.model.ahead(q, qdot, state["sent"], self.dt)
+            t = self.model.delay * self.dt
+            ball_p = np.where(contact[:, None], ball_p, ball_p + ball_v * t - [0.0, 0.5 * GRAVITY * t * t])
+            ball_v = np.where(contact[:, None], ball_v, ball_v - [0.0, GRAVITY * t])
         pose = bar_pose(self.arm, q)
         fresh = state["fresh"].copy()
         if fresh.any():
@@ -206,7 +240,7 @@ class CatcherOracle:
         bar_v = bar_twist(self.arm, q, qdot)
         newly = ~state["caught"] & (contact | self._resting(pose, ball_p, ball_v))
         if newly.any():
-            state["ref"][newly] = pose[newly, :2]
+            state["ref"][newly] = state["anchor"][newly] = pose[newly, :2]
             # Start with the bar's velocity, so it brakes smoothly under the ball, but bounded: a
             # bar still swinging sideways must not drag the reference (and the ball) away.
             state["ref_v"][newly] = np.clip(bar_v[newly, :2], -self.catch_speed, self.catch_speed)
@@ -223,10 +257,12 @@ class CatcherOracle:
         # chain whose joints all jump to full speed at once overpowers its base motor (measured:
         # arm6's joint 1 overshooting its goal by 0.4 rad). Limited joint accelerations keep the
         # torques, and the tracking errors, small.
-        accel = np.where(state["caught"], self.hold_accel, self.joint_accel)[:, None] * DT
+        accel = np.where(state["caught"], self.hold_accel, self.joint_accel)[:, None] * self.dt
         command = state["cmd"] + np.clip(command - state["cmd"], -accel, accel)
         command = np.clip(command, -self.arm.max_joint_speed, self.arm.max_joint_speed)
         state["cmd"] = command
+        if self.model.delay:
+            state["sent"] = np.concatenate([state["sent"][:, 1:], command[:, None]], axis=1)
         state["fresh"][:] = False
         return np.clip(command / self.arm.max_joint_speed, -1.0, 1.0).astype(np.float32)
 
@@ -335,7 +371,8 @@ class CatcherOracle:
                 ],
                 axis=-1,
             )
-            qdot = np.where(near[:, None], inverse_kinematics(self.arm, q, twist), qdot)
+            cushion = inverse_kinematics(self.arm, q, twist, jac=self.model.jacobian(q))
+            qdot = np.where(near[:, None], cushion, qdot)
         return qdot
 
     def _seeds(self, q: np.ndarray) -> np.ndarray:
@@ -345,7 +382,10 @@ class CatcherOracle:
         rest = (np.pi / 2 - lean)[:, None] / max(self.n - 1, 1) * np.ones(self.n - 1)
         postures = np.concatenate([lean[:, None], rest], axis=-1)
         postures = np.clip(postures, self.lower, self.upper)
-        seeds = np.concatenate([q[:, None], np.broadcast_to(postures, (q.shape[0],) + postures.shape)], axis=1)
+        postures = np.broadcast_to(postures, (q.shape[0],) + postures.shape)
+        if self.model.locked:  # a locked joint stays where it is in every seed
+            postures = np.where(self.model.free, postures, q[:, None])
+        seeds = np.concatenate([q[:, None], postures], axis=1)
         return np.repeat(seeds[:, :, None], len(self.heights), axis=2)
 
     def _solve_ik(
@@ -373,7 +413,7 @@ class CatcherOracle:
         middle = 0.5 * (self.lower + self.upper)
         for _ in range(iterations):
             err = goal - bar_pose(self.arm, sol)
-            jac = bar_jacobian(self.arm, sol)
+            jac = self.model.jacobian(sol)
             delta = damped_least_squares(jac, err, 1e-3)
             if prefer:
                 delta += null_space_project(jac, 0.3 * (middle - sol))
@@ -382,8 +422,11 @@ class CatcherOracle:
                 d = sol - origin
                 weight = (np.abs(d) / np.maximum(np.abs(d).max(axis=-1, keepdims=True), 1e-9)) ** 4
                 delta += null_space_project(jac, -0.5 * d * weight)
+            delta = self.model.hold_locked(delta)
             sol = np.clip(sol + np.clip(delta, -0.5, 0.5), self.lower, self.upper)
         err = goal - bar_pose(self.arm, sol)
+        if self.model.underactuated:  # the ball may land off the bar's centre, within UNDERACTUATED_ROOM
+            err[..., 0] = np.maximum(np.abs(err[..., 0]) - UNDERACTUATED_ROOM, 0.0)
         return sol, np.linalg.norm(err[..., :2], axis=-1) + 0.1 * np.abs(err[..., 2])
 
     # ------------------------------------------------------------------ holding
@@ -415,6 +458,8 @@ class CatcherOracle:
             ball_p[:, 0], self.hold_point[0] - self.hold_follow, self.hold_point[0] + self.hold_follow
         )
         state["hold"][:, 1] = self.hold_point[1]
+        if self.model.underactuated:  # a level bar reaches only a curve: hold the ball where it was caught
+            state["hold"][:] = state["anchor"]
         self._advance_reference(state)
         kp, kd = self.tilt_gains
         # A positive tilt raises the bar's +x end and rolls the ball towards -x.
@@ -422,9 +467,9 @@ class CatcherOracle:
         twist = np.zeros_like(pose)
         twist[:, :2] = state["ref_v"] + self.hold_gain * (state["ref"] - pose[:, :2])
         twist[:, 2] = self.tilt_rate * (tilt - pose[:, 2])
-        jac = bar_jacobian(self.arm, q)
+        jac = self.model.jacobian(q)
         qdot = inverse_kinematics(self.arm, q, twist, jac=jac)
-        posture = null_space_project(jac, self.posture_gain * (state["q_rest"] - q))
+        posture = self.model.hold_locked(null_space_project(jac, self.posture_gain * (state["q_rest"] - q)))
         qdot = qdot + posture
         peak = np.abs(qdot).max(axis=-1, keepdims=True)
         return qdot * np.minimum(1.0, self.arm.max_joint_speed / np.maximum(peak, 1e-12))
@@ -442,8 +487,8 @@ class CatcherOracle:
         wanted = to_go / np.maximum(distance, 1e-9) * speed
         change = wanted - state["ref_v"]
         norm = np.linalg.norm(change, axis=-1, keepdims=True)
-        state["ref_v"] += change * np.minimum(1.0, self.max_accel * DT / np.maximum(norm, 1e-9))
-        state["ref"] += state["ref_v"] * DT
+        state["ref_v"] += change * np.minimum(1.0, self.max_accel * self.dt / np.maximum(norm, 1e-9))
+        state["ref"] += state["ref_v"] * self.dt
 
 
 def oracle_table(
