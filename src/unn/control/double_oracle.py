@@ -30,6 +30,12 @@ Every joint command is then ramped (limited joint accelerations, gentler for lon
 each motor's reaction loads the joints below it, and a long chain tracks sudden jumps badly.
 The oracle keeps per-env state, so call ``reset(worlds)`` whenever episodes start (as
 `unn.evaluation.evaluate` does).
+
+Told of robot changes (``change=``, one `unn.robots.changes.RobotChange` or None per arm), each
+arm plans with its own (`unn.control.told.ToldModel`): on its drifted links, from the true angles
+behind an encoder offset, without its locked joints, and under an actuation delay from the joint
+angles at which its command will arrive (the beam itself is not predicted). Without changes the
+commands are bit for bit the untold oracle's.
 """
 
 from __future__ import annotations
@@ -39,8 +45,10 @@ from pathlib import Path
 
 import numpy as np
 
+from unn.control.told import ToldModel
 from unn.envs.double_catcher import BEAM_RADIUS, place_arms
-from unn.envs.physics import BAR_RADIUS
+from unn.envs.physics import BAR_RADIUS, PhysicsConfig
+from unn.robots.changes import RobotChange
 from unn.robots.kinematics import bar_jacobian, bar_pose, inverse_kinematics, null_space_project, wrap_angle
 from unn.robots.spec import ArmSpec
 
@@ -65,7 +73,7 @@ class DoubleCatcherOracle:
     def __init__(
         self,
         robots: Sequence[str | Path | ArmSpec] = ("arm3", "arm4"),
-        dt: float = 0.02,
+        dt: float = PhysicsConfig().dt,
         gain: float = 2.0,
         joint_gain: float = 15.0,
         ik_iterations: int = 4,
@@ -81,8 +89,15 @@ class DoubleCatcherOracle:
         hold_accel: float = 60.0,
         limit_weight: float = 3.0,
         limit_margin: float = 0.2,
+        change: Sequence[RobotChange | None] | None = None,
     ) -> None:
-        self.arms = place_arms(robots)
+        placed = place_arms(robots)
+        changes = [None] * len(placed) if change is None else list(change)
+        if len(changes) != len(placed):
+            raise ValueError(f"give the oracle one change (or None) per arm: {len(placed)} arms, {len(changes)} given")
+        self.models = [ToldModel(arm, c) for arm, c in zip(placed, changes, strict=True)]
+        """What each arm plans with (module docstring)."""
+        self.arms = [model.arm for model in self.models]
         self.dt = dt
         """The env's control period (s)."""
         self.gain = gain
@@ -131,6 +146,7 @@ class DoubleCatcherOracle:
         self.height = np.full(size, CATCH_HEIGHTS[0])  # the committed catch height
         self.goals = [np.zeros((size, arm.n_joints)) for arm in self.arms]
         self.cmd = [np.zeros((size, arm.n_joints)) for arm in self.arms]
+        self.sent = [np.zeros((size, m.delay, m.arm.n_joints)) for m in self.models]  # commands in flight
 
     def reset(self, worlds: np.ndarray) -> None:
         """Forget the episodes of ``worlds``: they start anew."""
@@ -140,8 +156,9 @@ class DoubleCatcherOracle:
         self.caught[worlds] = False
         self.fresh[worlds] = True
         self.bias[worlds] = 0.0
-        for cmd in self.cmd:
+        for cmd, sent in zip(self.cmd, self.sent, strict=True):
             cmd[worlds] = 0.0
+            sent[worlds] = 0.0
 
     def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         """Joint velocity commands in [-1, 1], shape ``(B, n_0 + n_1)``, for a batch of observations."""
@@ -151,7 +168,12 @@ class DoubleCatcherOracle:
         beam = np.stack([task[:, 0], task[:, 1], np.arctan2(task[:, 3], task[:, 2])], axis=-1)
         velocity = task[:, 4:7]
         target = np.stack([task[:, 7], task[:, 8], np.arctan2(task[:, 10], task[:, 9])], axis=-1)
-        q = [np.asarray(obs[f"robot_{k}"], dtype=np.float64)[:, : arm.n_joints] for k, arm in enumerate(self.arms)]
+        q = []
+        for k, model in enumerate(self.models):
+            robot = np.asarray(obs[f"robot_{k}"], dtype=np.float64)
+            n = model.arm.n_joints
+            angles = model.angles(robot[:, :n])
+            q.append(model.ahead(angles, robot[:, n:], self.sent[k], self.dt)[0])
         bars = [bar_pose(arm, qk) for arm, qk in zip(self.arms, q, strict=True)]
 
         newly = ~self.caught & (task[:, 11] > 0.5) & (task[:, 12] > 0.5)
@@ -188,12 +210,13 @@ class DoubleCatcherOracle:
             # Catching: run to the committed configuration that puts the bar at its grip, every
             # joint on its own (a Cartesian path is slower from a far start), braking in time
             # to stop there under the command ramp.
-            self.goals[slot] = goal = solve_pose(arm, self.goals[slot], wanted, self.ik_iterations)
+            model = self.models[slot]
+            self.goals[slot] = goal = solve_pose(arm, self.goals[slot], wanted, self.ik_iterations, free=model.free)
             error = goal - q[slot]
             accel = self.joint_accel[slot]
             speed = np.minimum(self.joint_gain * np.abs(error), np.sqrt(2.0 * accel * np.abs(error)))
             reach = np.sign(error) * np.minimum(speed, arm.max_joint_speed)
-            jac = bar_jacobian(arm, q[slot])
+            jac = model.jacobian(q[slot])
             reach += inverse_kinematics(arm, q[slot], feed, jac=jac)
 
             # Carrying: track the reference beam's grip point, its twist as feed-forward.
@@ -202,12 +225,14 @@ class DoubleCatcherOracle:
             hold = inverse_kinematics(arm, q[slot], feed + self.gain * pose_error, jac=jac)
             if arm.n_joints > 3:
                 middle_q = 0.5 * (np.asarray(arm.joint_lower) + np.asarray(arm.joint_upper))
-                hold += null_space_project(jac, self.posture_gain * (middle_q - q[slot]))
+                hold += model.hold_locked(null_space_project(jac, self.posture_gain * (middle_q - q[slot])))
 
             command = np.where(caught, hold, reach)
             step = np.where(caught, self.hold_accel, accel) * self.dt
             command = self.cmd[slot] + np.clip(command - self.cmd[slot], -step, step)
             self.cmd[slot] = command = np.clip(command, -arm.max_joint_speed, arm.max_joint_speed)
+            if model.delay:
+                self.sent[slot] = np.concatenate([self.sent[slot][:, 1:], command[:, None]], axis=1)
             actions.append(command / arm.max_joint_speed)
         self.fresh[:] = False
         return np.clip(np.concatenate(actions, axis=-1), -1.0, 1.0).astype(np.float32)
@@ -240,6 +265,7 @@ class DoubleCatcherOracle:
                     grip_pose(plan, side * GRIP),
                     grip_pose(target[envs], side * GRIP),
                     self.limit_margin,
+                    free=self.models[slot].free,
                 )
                 best = (travel + self.limit_weight * penalty + 100.0 * ~reached).argmin(axis=0)
                 both &= reached[best, rows]
@@ -311,13 +337,17 @@ def grip_pose(beam: np.ndarray, grip: float | np.ndarray) -> np.ndarray:
     return np.concatenate([point, beam[:, 2:]], axis=-1)
 
 
-def solve_pose(arm: ArmSpec, q: np.ndarray, pose: np.ndarray, iterations: int, step: float = 0.5) -> np.ndarray:
-    """Configurations near ``q`` ``(W, n)`` that put the bar at ``pose`` ``(W, 3)``, by damped Newton steps."""
+def solve_pose(
+    arm: ArmSpec, q: np.ndarray, pose: np.ndarray, iterations: int, step: float = 0.5, free: np.ndarray | None = None
+) -> np.ndarray:
+    """Configurations near ``q`` ``(W, n)`` that put the bar at ``pose`` ``(W, 3)``, by damped Newton steps;
+    only the joints ``free`` ``(n,)`` move (all by default)."""
     lower, upper = np.asarray(arm.joint_lower), np.asarray(arm.joint_upper)
+    locked = free is not None and not free.all()
     for _ in range(iterations):
         error = pose - bar_pose(arm, q)
         error[:, 2] = wrap_angle(error[:, 2])
-        dq = inverse_kinematics(arm, q, error)
+        dq = inverse_kinematics(arm, q, error, jac=bar_jacobian(arm, q) * free if locked else None)
         dq *= np.minimum(1.0, step / np.maximum(np.abs(dq).max(axis=-1, keepdims=True), 1e-12))
         q = np.clip(q + dq, lower, upper)
     return q
@@ -342,6 +372,7 @@ def catch_candidates(
     carry_pose: np.ndarray,
     margin: float = 0.3,
     iterations: int = 30,
+    free: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Configurations that put the bar at ``pose`` ``(W, 3)``, from several IK seeds.
 
@@ -351,7 +382,8 @@ def catch_candidates(
     at the target. Returns, for ``S`` seeds: the candidates ``(S, W, n)``, their largest joint
     moves from ``q`` ``(S, W)`` (rad), whether they reach ``pose`` ``(S, W)``, and a penalty
     ``(S, W)`` for missing ``carry_pose`` and for coming within ``margin`` (rad) of a joint limit
-    (or, for three joints, of a straight and singular elbow) at either pose.
+    (or, for three joints, of a straight and singular elbow) at either pose. Only the joints ``free``
+    ``(n,)`` move (all by default): a locked one keeps its angle in every seed.
     """
     n, k = arm.n_joints, q.shape[0]
     mirrored = q.copy()
@@ -361,9 +393,11 @@ def catch_candidates(
         rest = (np.pi / 2 - first) / max(n - 1, 1)
         upright = np.array([first] + [rest] * (n - 1)) if slot == 0 else np.array([np.pi - first] + [-rest] * (n - 1))
         starts.append(np.broadcast_to(upright, (k, n)))
+    if free is not None and not free.all():
+        starts = [np.where(free, start, q) for start in starts]
     s = len(starts)
-    candidates = solve_pose(arm, np.concatenate(starts), np.tile(pose, (s, 1)), iterations)
-    carried = solve_pose(arm, candidates, np.tile(carry_pose, (s, 1)), iterations, step=0.1)
+    candidates = solve_pose(arm, np.concatenate(starts), np.tile(pose, (s, 1)), iterations, free=free)
+    carried = solve_pose(arm, candidates, np.tile(carry_pose, (s, 1)), iterations, step=0.1, free=free)
     travel = np.abs(candidates - np.tile(q, (s, 1))).max(axis=-1)
     reached = pose_miss(arm, candidates, np.tile(pose, (s, 1))) < 0.01
     penalty = 10.0 * np.maximum(pose_miss(arm, carried, np.tile(carry_pose, (s, 1))) - 0.01, 0.0)

@@ -45,7 +45,7 @@ reference, the last command), so call `reset(worlds)` at the start of episodes, 
 offset, without the locked joints and, under an actuation delay, from the state (joints and free
 ball) at which its command will arrive. An arm left with fewer than three free joints (arm3 with a
 joint locked) reaches a level bar only along a curve: it catches where the ball's path meets it (a
-finer grid of heights and some room along the bar) and holds the ball where it caught it. Weak
+finer grid of heights) and holds the ball where it caught it. Weak
 motors, friction and a payload are outside its kinematic model. Without a change the commands are
 bit for bit the untold oracle's.
 """
@@ -78,8 +78,6 @@ CONTACT_GAP = BALL_RADIUS + BAR_RADIUS
 """Distance from the bar's axis to the centre of a ball resting on it (m)."""
 UNDERACTUATED_GRID = 4
 """How many times more candidate heights an arm with fewer than three free joints plans over."""
-UNDERACTUATED_ROOM = 0.05
-"""How far (m) along the bar from its centre such an arm may catch the ball (the bar is 0.3 m long)."""
 
 
 class CatcherOracle:
@@ -425,8 +423,6 @@ class CatcherOracle:
             delta = self.model.hold_locked(delta)
             sol = np.clip(sol + np.clip(delta, -0.5, 0.5), self.lower, self.upper)
         err = goal - bar_pose(self.arm, sol)
-        if self.model.underactuated:  # the ball may land off the bar's centre, within UNDERACTUATED_ROOM
-            err[..., 0] = np.maximum(np.abs(err[..., 0]) - UNDERACTUATED_ROOM, 0.0)
         return sol, np.linalg.norm(err[..., :2], axis=-1) + 0.1 * np.abs(err[..., 2])
 
     # ------------------------------------------------------------------ holding
