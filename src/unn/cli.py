@@ -27,7 +27,7 @@ from unn.envs.tasks import CATCHER, TaskSpec, get_task, task_names
 from unn.evaluation import EvalResult, RandomPolicy, ZeroPolicy, compare, evaluate, record_episode
 from unn.experiments.train import MAX_SEED, MAX_TOTAL_STEPS, TrainConfig
 from unn.files import FolderBusy, check_writable_file, read_toml
-from unn.robots.spec import PRESET_NAMES, resolve_arm
+from unn.robots.spec import PRESET_NAMES
 from unn.ui import progress_bar
 
 POLICIES = ("oracle", "zero", "random")
@@ -285,23 +285,25 @@ def cmd_oracle(args: argparse.Namespace, console: Console) -> int:
     from unn.control.oracle import oracle_table
 
     for robot in args.robots:
-        resolve_arm(robot)  # fail early, with the arm's own message
+        CATCHER.env_kwargs([robot], [args.change] if args.change else ())  # fail early: the arm, the change
     if args.gif:
         check_writable_file(args.gif, "GIF file")  # before the evaluation, not after it
     console.print(f"Evaluating the oracle, zero and random policies on {args.presets} catcher presets ...")
-    rows = oracle_table(tuple(args.robots), presets=args.presets, num_envs=args.num_envs)
-    table = Table(title=f"catcher: successes on {args.presets} presets (ball held > 450 of 500 steps)")
-    for column in ("robot", "oracle", "zero action", "uniform random", "oracle mean return"):
+    rows = oracle_table(tuple(args.robots), presets=args.presets, num_envs=args.num_envs, change=args.change)
+    title = f"catcher: successes on {args.presets} presets (ball held > 450 of 500 steps)"
+    columns = {"oracle": "oracle", "zero": "zero action", "random": "uniform random"}
+    if args.change:
+        title += f"; changed robots: {Path(args.change).name} (zero, random and the last two oracles)"
+        columns = {"oracle": "oracle (unchanged)", "untold": "oracle (not told)", "told": "oracle (told)"} | {
+            k: v for k, v in columns.items() if k != "oracle"
+        }
+    table = Table(title=title)
+    for column in ("robot", *columns.values(), "oracle mean return"):
         table.add_column(column, justify="right")
     for row in rows:
         n = row["episodes"]
-        table.add_row(
-            row["robot"],
-            f"{row['oracle']} ({row['oracle'] / n:.1%})",
-            f"{row['zero']} ({row['zero'] / n:.1%})",
-            f"{row['random']} ({row['random'] / n:.1%})",
-            f"{row['oracle_mean_return']:.1f}",
-        )
+        cells = [f"{row[key]} ({row[key] / n:.1%})" for key in columns]
+        table.add_row(row["robot"], *cells, f"{row['oracle_mean_return']:.1f}")
     console.print(table)
     if args.gif:
         oracle = make_policy("oracle", CATCHER, args.robots[:1])
@@ -481,6 +483,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--presets", type=_presets(CATCHER), default=CATCHER.n_presets, help="evaluate presets 0 .. N-1")
     p.add_argument("--num-envs", type=_positive, default=64, help="episodes simulated together")
     p.add_argument("--gif", default="runs/oracle/catcher_oracle.gif", help="write one oracle episode here ('' to skip)")
+    p.add_argument(
+        "--change",
+        metavar="FILE",
+        help="a [change] TOML file applied to every robot: also the oracle on the changed robot, not told of the "
+        "change and told of it (see unn.robots.changes)",
+    )
     p.set_defaults(func=cmd_oracle)
 
     p = sub.add_parser("render", help="write one episode of an agent or a reference controller as a GIF")

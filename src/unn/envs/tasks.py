@@ -15,7 +15,8 @@ takes its arm as ``robot=`` when it has one robot and as ``robots=`` (a tuple) w
 several; its oracle is built the same way, from the arm or the tuple of arms. A task whose env also takes
 robot changes (`unn.robots.changes`) as ``change=`` (the `RobotChange` of its arm, or a tuple of
 one `RobotChange` or None per arm) says so with ``takes_changes=True``; `TaskSpec.env_kwargs` then
-accepts ``changes`` (``--change``, ``unn adapt``).
+accepts ``changes`` (``--change``, ``unn adapt``), and `TaskSpec.make_oracle` tells its oracle of them
+with the same ``change=`` argument (an oracle told of the change: the feasibility reference of issue 13).
 
 The oracle is named, not imported: a scripted controller lives in `unn.control`, a layer above
 the envs (it reads the envs' geometry), so the registry holds its ``"module:attribute"`` path, as
@@ -147,12 +148,16 @@ class TaskSpec:
             return (None,) * self.n_robots
         return tuple(change) if isinstance(change, tuple) else (change,)
 
-    def make_oracle(self, robots: Sequence[Robot] | None = None) -> Any:
-        """The task's scripted oracle for ``robots``; a task without one is a ValueError."""
+    def make_oracle(self, robots: Sequence[Robot] | None = None, changes: Sequence[Change] = ()) -> Any:
+        """The task's scripted oracle for ``robots``, told of ``changes`` (as `env_kwargs` takes them: the
+        oracle gets ``change=`` the way the env does, only when some robot changes); a task without an
+        oracle is a ValueError."""
         if self.oracle is None:
             raise ValueError(f"the {self.name} has no scripted oracle")
         factory = _load(self.oracle) if isinstance(self.oracle, str) else self.oracle
-        return factory(self._robot_argument(self.arms(robots)))
+        change = self.env_kwargs(robots, changes).get("change")
+        arms = self._robot_argument(self.arms(robots))
+        return factory(arms) if change is None else factory(arms, change=change)
 
     def potential_function(self) -> Callable[[dict[str, Any]], Any]:
         """The task's shaping potential (`potential`); a task without one is a ValueError."""
