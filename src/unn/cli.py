@@ -238,7 +238,7 @@ def cmd_transfer(args: argparse.Namespace, console: Console) -> int:
 def cmd_adapt(args: argparse.Namespace, console: Console) -> int:
     from unn.algorithm.ppo import PPOConfig
     from unn.bases.files import BasesConfig
-    from unn.experiments.adapt import TARGET, AdaptConfig, adapt
+    from unn.experiments.adapt import FEASIBLE, TARGET, AdaptConfig, adapt
 
     out = args.out or f"runs/adapt_{Path(args.run).stem}_{'-'.join(Path(c).stem for c in args.change)}"
     config = AdaptConfig(
@@ -275,6 +275,13 @@ def cmd_adapt(args: argparse.Namespace, console: Console) -> int:
             f"{row['wall_seconds_to_target']:.1f} s" if reached else "-",
         )
     console.print(table)
+    if result.oracle:
+        told, n = result.oracle["told"], result.oracle["episodes"]
+        feasible = "feasible" if told >= FEASIBLE * n else "infeasible"
+        console.print(
+            f"oracle on the changed robot: {result.oracle['untold']}/{n} not told of the change, {told}/{n} told "
+            f"({feasible}: the goals apply where the told oracle succeeds on >= {FEASIBLE:.0%})"
+        )
     console.print(f"rows and curves: {result.path}; figure: {result.figure}")
     if args.json:
         print(json.dumps([{k: v for k, v in row.items() if k != "curve"} for row in result.rows]))

@@ -27,6 +27,10 @@ target gives the steps, and "not reached within budget" is a result like any oth
 a trained row is its PPO loop's up to that evaluation, the evaluations' own time left out (and the
 bases' construction before the loop, seconds for C). Row (a) has one point: its babbling budget.
 
+Beside the rows, the task's scripted oracle on the changed robot (`oracle_references`), not told of the
+change and told of it: the told one is issue 13's feasibility reference (the goals apply where it still
+succeeds on >= 80 % of the presets, `FEASIBLE`).
+
 The configs of the trained rows come from one place, `recovery_configs`, which ``unn reproduce
 adapt`` also runs as separate jobs; `recovery_row` reads a finished run back, from its folder alone.
 """
@@ -77,6 +81,8 @@ SCRATCH_ROLES = {"scratch": "notice", "baseline": "baseline"}
 """The rows trained from scratch, and the role whose hyperparameters they may take (`recovery_configs`)."""
 NOTICE_ROWS = ("C", "finetune")
 """The trained rows that start from the deployed notice (and so depend on it)."""
+FEASIBLE = 0.8
+"""Issue 13: a change is feasible when the oracle told of it still succeeds on this share of the presets."""
 
 
 @dataclass
@@ -152,6 +158,22 @@ class AdaptResult:
     """95 % of the successes before the change."""
     path: Path
     figure: Path
+    oracle: dict[str, int] = field(default_factory=dict)
+    """`oracle_references`: the oracle's successes on the changed robot, ``untold`` and ``told`` (empty when the
+    task has no oracle)."""
+
+
+def oracle_references(env: EnvConfig, presets: int) -> dict[str, int]:
+    """The task's oracle on ``env``'s changed robot over presets 0 .. N-1: successes ``untold`` (not told of the
+    change) and ``told`` (`TaskSpec.make_oracle` with the changes), and ``episodes``; empty without an oracle."""
+    spec = env.spec
+    if not spec.has_oracle:
+        return {}
+    changed = env.env_kwargs()
+    out = {"episodes": presets}
+    for key, oracle in (("untold", spec.make_oracle(env.robots)), ("told", spec.make_oracle(env.robots, env.change))):
+        out[key] = int(evaluate(env.env_id, oracle, presets, num_envs=env.num_envs, **changed).success.sum())
+    return out
 
 
 # ---------------------------------------------------------------------- the deployed policy
@@ -357,6 +379,9 @@ def adapt(config: AdaptConfig, out: str | Path, log: Callable[[str], None] = pri
 
     rows = deployed_rows(config, deployment, policy, out, log)
     target = target_of(rows[0]["successes"])
+    oracle = oracle_references(env, config.presets)
+    if oracle:
+        log(f"oracle on the changed robot: {oracle['untold']}/{oracle['episodes']} not told, {oracle['told']} told")
     for key in TRAINED:
         log(f"{METHODS[key]}: training {configs[key].total_steps} steps")
         train(configs[key], out / key)
@@ -371,6 +396,7 @@ def adapt(config: AdaptConfig, out: str | Path, log: Callable[[str], None] = pri
         "target": target,
         "config": config.to_dict(),
         "rows": rows,
+        "oracle": oracle,
     }
     path = out / RESULT
     atomic_write(path, json.dumps(payload, indent=2))
@@ -381,7 +407,7 @@ def adapt(config: AdaptConfig, out: str | Path, log: Callable[[str], None] = pri
         {METHODS[r["key"]]: [[(p["step"], p["successes"]) for p in r["curve"]]] for r in rows[2:]},
     )
     _, files = figures.write_recovery_figure(FIGURE, f"Recovery on {config.presets} presets", [panel], out)
-    return AdaptResult(rows, target or 0.0, path, files[0])
+    return AdaptResult(rows, target or 0.0, path, files[0], oracle)
 
 
 def reached_text(row: Mapping[str, Any]) -> str:

@@ -99,7 +99,9 @@ def _target_entry(plan: Plan, jobs: dict[str, Job], files: list[Path], out: Path
         "definition": str(plan.target.path),
         "definition_sha256": hashlib.sha256(plan.target.path.read_bytes()).hexdigest(),
         "budget": _budget_dict(plan.budget),
-        "jobs": sorted(with_dependencies([*plan.cells.values(), *plan.oracle.values()], jobs)),
+        "jobs": sorted(
+            with_dependencies([*plan.cells.values(), *plan.oracle.values(), *plan.told_oracle.values()], jobs)
+        ),
         "files": [str(f.relative_to(out)) for f in files],
     }
 

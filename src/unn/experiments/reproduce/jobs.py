@@ -11,7 +11,8 @@ Five kinds of job:
   frozen notice of another train job; for adapt targets, a recovery run on a changed robot);
 * ``evaluate``: a finished run's policy on presets 0 .. N-1, per-preset outcomes saved;
 * ``transfer``: a notice zero-shot through new A or B bases on other robot(s), evaluated;
-* ``oracle``: the task's scripted oracle on the same presets (on changed robots, for adapt targets);
+* ``oracle``: the task's scripted oracle on the same presets (on changed robots, for adapt targets, once
+  not told of the change and once told of it);
 * ``adapt``: a deployed notice before and after a robot change, and through S bases fitted on the
   changed robot (`unn.experiments.adapt.deployed_rows`).
 
@@ -26,7 +27,7 @@ from __future__ import annotations
 import hashlib
 import json
 from collections.abc import Iterable, Sequence
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -135,8 +136,11 @@ class Planner:
         run = self.train_job(target, budget, spec, seed)
         return self.add(Job("evaluate", {"train_job": run, **presets}, f"evaluate {_name(spec)} s{seed}", (run,)))
 
-    def oracle_job(self, target: Target, budget: Budget, robots: tuple[str, ...], changes: Sequence[str] = ()) -> str:
-        """The task's oracle on ``robots`` (changed by the ``changes`` files: it is not told of them)."""
+    def oracle_job(
+        self, target: Target, budget: Budget, robots: tuple[str, ...], changes: Sequence[str] = (), told: bool = False
+    ) -> str:
+        """The task's oracle on ``robots``, changed by the ``changes`` files: not told of them, or ``told`` (its
+        spec then says so; an untold job's spec, and hash, are what they were before told ones existed)."""
         spec: dict[str, Any] = {
             "task": target.task,
             "robots": list(robots),
@@ -147,6 +151,9 @@ class Planner:
         if changes:
             spec["changes"] = change_tables(changes)
             label += f" changed ({_short(changes)})"
+            if told:
+                spec["told"] = True
+                label += ", told"
         return self.add(Job("oracle", spec, label))
 
     def adapt_jobs(self, target: Target, budget: Budget, row: Row, seed: int) -> dict[str, str]:
@@ -215,6 +222,8 @@ class Plan:
     preset: str
     cells: dict[tuple[str, int, str], str]
     oracle: dict[str, str]
+    told_oracle: dict[str, str] = field(default_factory=dict)
+    """Per row of changed robots: the oracle told of the change (`Planner.oracle_job`)."""
 
 
 def plan_target(planner: Planner, target: Target, preset: str) -> Plan:
@@ -223,7 +232,7 @@ def plan_target(planner: Planner, target: Target, preset: str) -> Plan:
     budget = target.presets[preset]
     if budget.eval_presets > (n := get_task(target.task).n_presets):
         raise ValueError(f"{target.path} [presets.{preset}]: eval_presets {budget.eval_presets} > the task's {n}")
-    cells, oracle = {}, {}
+    cells, oracle, told = {}, {}, {}
     for row in target.rows:
         for seed in budget.seeds:
             if target.kind == "adapt":
@@ -235,7 +244,9 @@ def plan_target(planner: Planner, target: Target, preset: str) -> Plan:
                 cells[(row.name, seed, key)] = make(target, budget, spec, seed)
         if row.oracle:
             oracle[row.name] = planner.oracle_job(target, budget, row.oracle, row.changes)
-    return Plan(target, budget, preset, cells, oracle)
+            if row.changes:
+                told[row.name] = planner.oracle_job(target, budget, row.oracle, row.changes, told=True)
+    return Plan(target, budget, preset, cells, oracle, told)
 
 
 def _short(robots: Iterable[str], bases: Iterable[str] | None = None) -> str:

@@ -147,14 +147,15 @@ def _run_evaluation(kind: str, spec: dict[str, Any], folder: Path, root: Path) -
     else:
         task = get_task(spec["task"])
         arms = task.arms(spec["robots"])
-        env_id, env_kwargs = task.env_id, task.env_kwargs(arms, _change_files(spec.get("changes", []), folder))
+        changes = _change_files(spec.get("changes", []), folder)
+        env_id, env_kwargs = task.env_id, task.env_kwargs(arms, changes)
         if kind == "transfer":
             from unn.experiments.artifacts import transfer_policy
 
             notice = root / f"train-{spec['notice_job']}" / "run" / "notice.pt"
             policy = transfer_policy(notice, task.name, arms, spec["bases"], seed=spec["seed"])
         else:
-            policy = task.make_oracle(arms)
+            policy = task.make_oracle(arms, changes if spec.get("told") else ())
     result = evaluate(env_id, policy, spec["presets"], num_envs=spec["num_envs"], **env_kwargs)
     buffer = io.BytesIO()
     np.savez(

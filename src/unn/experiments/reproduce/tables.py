@@ -206,10 +206,11 @@ def adapt_rows(
                 presets=plan.budget.eval_presets,
             )
             rows.append(entry)
-        oracle = None
-        if row.name in plan.oracle:
-            oracle = int(load_eval(jobs_root, jobs[plan.oracle[row.name]]).success.sum())
-        goals.append({"row": row.name, "oracle_successes": oracle, **_goal(seeds), "per_seed": seeds})
+        oracle = {
+            key: int(load_eval(jobs_root, jobs[found[row.name]]).success.sum()) if row.name in found else None
+            for key, found in (("oracle_successes", plan.oracle), ("told_oracle_successes", plan.told_oracle))
+        }
+        goals.append({"row": row.name, **oracle, **_goal(seeds), "per_seed": seeds})
         panels.append(_panel(row.name, seeds))
     return rows, goals, panels
 
@@ -276,16 +277,18 @@ def write_adapt_table(
     lines += [
         "",
         f"Goal (issue 13 item 4): (a) or (b) reaches {share} within {GOAL_SHARE * 100:g} % of the env steps (d) needs; "
-        "counted over the seeds where (d) reached it. The oracle is not told of the change: where it still "
-        f"succeeds on 80 % of the {budget.eval_presets} presets, the changed task is feasible.",
+        "counted over the seeds where (d) reached it. The oracle on the changed robot, not told of the change and "
+        f"told of it: where the told one succeeds on {adapt.FEASIBLE:.0%} of the {budget.eval_presets} presets, "
+        "the changed task is feasible (the goal applies).",
         "",
-        "| changed robot | oracle successes (changed robot) | goal met / seeds where (d) reached |",
-        "|---|---|---|",
+        "| changed robot | oracle (not told) | oracle (told) | feasible | goal met / seeds where (d) reached |",
+        "|---|---|---|---|---|",
     ]
     for g in goals:
-        oracle = "-" if g["oracle_successes"] is None else str(g["oracle_successes"])
+        untold, told = ("-" if g[k] is None else str(g[k]) for k in ("oracle_successes", "told_oracle_successes"))
+        feasible = "-" if told == "-" else ("yes" if int(told) >= adapt.FEASIBLE * budget.eval_presets else "no")
         goal = f"{g['goal_met']}/{g['goal_seeds']}" if g["goal_seeds"] else f"n/a: (d) did not reach {share}"
-        lines.append(f"| {g['row']} | {oracle} | {goal} |")
+        lines.append(f"| {g['row']} | {untold} | {told} | {feasible} | {goal} |")
     lines += _footer(provenance, f"per-seed values and curves in `{json_path.name}`")
     atomic_write(md_path, "\n".join(lines))
     payload = {"target": target.name, "preset": plan.preset, "rows": rows, "goals": goals}
