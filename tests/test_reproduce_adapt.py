@@ -9,8 +9,11 @@ from pathlib import Path
 
 import pytest
 
+from unn.control.oracle import CatcherOracle
+from unn.evaluation import evaluate
 from unn.experiments.adapt import METHODS, TRAINED
 from unn.experiments.reproduce import Planner, load_target, plan_target, reproduce
+from unn.robots.changes import RobotChange
 
 ROOT = Path(__file__).parents[1]
 PRETRAINED = ROOT / "pretrained" / "catcher_arm3_A_s{seed}.pt"
@@ -40,14 +43,15 @@ def target_file(folder: Path, notice: str = str(PRETRAINED), change: str = "torq
 def planned(path: Path) -> tuple[Planner, dict]:
     planner = Planner()
     plan = plan_target(planner, load_target(path), "quick")
-    return planner, {key: planner.jobs[h] for (_, _, key), h in plan.cells.items()} | {"oracle": plan.oracle}
+    cells = {key: planner.jobs[h] for (_, _, key), h in plan.cells.items()}
+    return planner, cells | {"oracle": plan.oracle, "told_oracle": plan.told_oracle}
 
 
 def test_an_adapt_target_end_to_end_on_a_tiny_budget_then_resumed(tmp_path):
     path = target_file(tmp_path / "def")
     out = tmp_path / "out"
     report = reproduce(path, "quick", out, workers=1, log=lambda m: None)
-    assert len(report.ran) == 6 and report.skipped == []  # before/after/S, 4 recovery runs, the oracle
+    assert len(report.ran) == 7 and report.skipped == []  # before/after/S, 4 recovery runs, the oracle untold/told
     assert {p.name for p in report.files} == {
         "tiny-adapt.md", "tiny-adapt.csv", "tiny-adapt.json", "tiny-adapt_recovery.png", "tiny-adapt_recovery.csv",
         "provenance.json",
@@ -68,7 +72,15 @@ def test_an_adapt_target_end_to_end_on_a_tiny_budget_then_resumed(tmp_path):
         assert [p["step"] for p in curve] == [64, 128]
         reached = [p["step"] for p in curve if p["successes"] >= seed["target"]]
         assert seed["rows"][key]["steps_to_target"] == (int(reached[0]) if reached else None)
-    assert table["goals"][0]["oracle_successes"] is not None
+    # The oracle on the changed robot, not told and told of the change: the numbers of a direct evaluation.
+    weak = RobotChange(torque_loss={1: 0.6})
+    for key, oracle in (
+        ("oracle_successes", CatcherOracle("arm3")),
+        ("told_oracle_successes", CatcherOracle("arm3", change=weak)),
+    ):
+        direct = evaluate("unn/Catcher-v1", oracle, 4, num_envs=4, robot="arm3", change=weak)
+        assert table["goals"][0][key] == int(direct.success.sum())
+    assert "| changed robot | oracle (not told) | oracle (told) | feasible |" in (out / "tiny-adapt.md").read_text()
     assert "| arm3 weak | (b) C bases, PPO |" in (out / "tiny-adapt.md").read_text()
     # The change travelled as its table: the job folder holds the file the runs read.
     assert (out / "jobs" / jobs["C"].folder / "change_0.toml").read_text() == '[change]\ntorque_loss = { "1" = 0.6 }\n'
@@ -78,8 +90,8 @@ def test_an_adapt_target_end_to_end_on_a_tiny_budget_then_resumed(tmp_path):
 
 def test_adapt_jobs_are_named_by_content_not_by_where_the_files_are(tmp_path):
     # The checkout's notice is named repo:<path> (with its SHA-256), the change by its table.
-    here = {key: job.hash for key, job in planned(target_file(tmp_path / "a"))[1].items() if key != "oracle"}
-    there = {key: job.hash for key, job in planned(target_file(tmp_path / "b"))[1].items() if key != "oracle"}
+    here = {key: job.hash for key, job in planned(target_file(tmp_path / "a"))[1].items() if "oracle" not in key}
+    there = {key: job.hash for key, job in planned(target_file(tmp_path / "b"))[1].items() if "oracle" not in key}
     assert here == there  # the same change in another folder: the same jobs
     _, jobs = planned(target_file(tmp_path / "c", change="torque_loss = { 1 = 0.5 }"))
     assert all(jobs[key].hash != here[key] for key in here)  # every job runs on the changed robot

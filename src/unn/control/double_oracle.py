@@ -227,7 +227,7 @@ class DoubleCatcherOracle:
                 middle_q = 0.5 * (np.asarray(arm.joint_lower) + np.asarray(arm.joint_upper))
                 hold += model.hold_locked(null_space_project(jac, self.posture_gain * (middle_q - q[slot])))
 
-            command = np.where(caught, hold, reach)
+            command = model.hold_locked(np.where(caught, hold, reach))  # a locked joint is commanded 0
             step = np.where(caught, self.hold_accel, accel) * self.dt
             command = self.cmd[slot] + np.clip(command - self.cmd[slot], -step, step)
             self.cmd[slot] = command = np.clip(command, -arm.max_joint_speed, arm.max_joint_speed)

@@ -255,6 +255,8 @@ class CatcherOracle:
         # chain whose joints all jump to full speed at once overpowers its base motor (measured:
         # arm6's joint 1 overshooting its goal by 0.4 rad). Limited joint accelerations keep the
         # torques, and the tracking errors, small.
+        # A locked joint is commanded 0: it is out of every plan, but its measured angle jitters.
+        command = self.model.hold_locked(command)
         accel = np.where(state["caught"], self.hold_accel, self.joint_accel)[:, None] * self.dt
         command = state["cmd"] + np.clip(command - state["cmd"], -accel, accel)
         command = np.clip(command, -self.arm.max_joint_speed, self.arm.max_joint_speed)
