@@ -54,6 +54,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -505,12 +506,12 @@ def oracle_table(
     """
     from unn.envs import CATCHER_ID
     from unn.envs.tasks import CATCHER
-    from unn.evaluation import RandomPolicy, ZeroPolicy, evaluate
+    from unn.evaluation import Policy, RandomPolicy, ZeroPolicy, evaluate
 
     rows = []
     for robot in robots:
         changed = CATCHER.env_kwargs([robot], [change] if change is not None else ())
-        runs = [("oracle", CatcherOracle(robot), {"robot": robot})]
+        runs: list[tuple[str, Policy, dict[str, Any]]] = [("oracle", CatcherOracle(robot), {"robot": robot})]
         if "change" in changed:
             runs += [
                 ("untold", CatcherOracle(robot), changed),
