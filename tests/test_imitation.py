@@ -111,3 +111,19 @@ def test_train_starts_by_imitation_and_resumes_without_it(tmp_path, capsys):
     (run / "imitation.json").unlink()
     assert main([*args, "--checkpoint-every", "1", "--resume"]) == 0
     assert not (run / "imitation.json").exists()
+
+
+def test_a_changed_robot_is_demonstrated_by_the_oracle_told_of_it(tmp_path):
+    """Joint 1 of arm3 locked: the oracle not told of it holds no ball (0 of 200 presets), the told one 70
+    of 200 (README); the demonstrations of a training run are the told oracle's."""
+    from unn.experiments.train import start_by_imitation
+
+    locked = ["experiments/changes/locked_joint.toml"]
+    table = {"agent": "baseline", "env": {"num_envs": 16, "change": locked}, "imitation": {"episodes": 16, "epochs": 1}}
+    config = TrainConfig.from_dict(table)
+    env = make_train_env(config)
+    agent = build_agent(config, env, tmp_path, None)
+    env.close()
+    start_by_imitation(config, agent, tmp_path)
+    done = json.loads((tmp_path / "imitation.json").read_text())
+    assert done["success_rates"][0] > 0

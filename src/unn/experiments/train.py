@@ -426,7 +426,8 @@ def start_by_imitation(config: TrainConfig, agent: ModularPolicy, run_dir: Path)
     their own seed, and write what it did to ``imitation.json``."""
     arms = [resolve_arm(r) for r in config.env.robots]
     seed = int(np.random.SeedSequence((config.seed, IMITATION_STREAM)).generate_state(1)[0])
-    oracle = config.env.spec.make_oracle(config.env.robots)
+    # Told of the robot's change, if any: it demonstrates the robot as it is.
+    oracle = config.env.spec.make_oracle(config.env.robots, config.env.change)
     done = imitate(
         config.env_id, agent, oracle, arms, config.imitation, config.env.num_envs, seed, **config.env_kwargs()
     )
