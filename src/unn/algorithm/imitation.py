@@ -95,10 +95,10 @@ def demonstrations(
         live = np.arange(num_envs) < episodes - start  # the last batch's extra worlds are not kept
         success = np.zeros(num_envs, dtype=bool)
         while live.any():
-            _, instructions = router.commands_and_instructions(obs)  # the oracle watches every step
+            own, instructions = router.commands_and_instructions(obs)  # the oracle watches every step, once
             inputs.append(agent.trained_inputs(obs)[live])
             labels.append(torch.as_tensor(np.concatenate(instructions, axis=-1)[live], dtype=torch.float32))
-            action = router.act(obs) if driver == "oracle" else agent.act(obs)
+            action = router.route(obs, own, instructions) if driver == "oracle" else agent.act(obs)
             obs, _, terminated, truncated, info = vec.step(action)
             success = np.where(live, info["success"], success)
             live &= ~(terminated | truncated)

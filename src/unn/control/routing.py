@@ -50,7 +50,11 @@ class ThroughOutputBases:
         return own, instructions
 
     def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
-        own, instructions = self.commands_and_instructions(obs)
+        return self.route(obs, *self.commands_and_instructions(obs))
+
+    def route(self, obs: dict[str, np.ndarray], own: list[np.ndarray], instructions: list[np.ndarray]) -> np.ndarray:
+        """The env actions for `commands_and_instructions`' output at ``obs`` (the oracle, which keeps
+        state from step to step, is asked once per step)."""
         actions, keys = [], robot_keys(len(self.arms))
         for base, key, command, instruction in zip(self.bases, keys, own, instructions, strict=True):
             routed = base.joint_actions(instruction, obs[key])
