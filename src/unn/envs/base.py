@@ -48,6 +48,22 @@ class BatchedTask(ABC):
     def reset_worlds(self, worlds: np.ndarray, presets: list[int | None], rng: np.random.Generator) -> None:
         """Start new episodes in ``worlds``: preset ``presets[k]``, or drawn from ``rng`` where None."""
 
+    curriculum_level: float = 1.0
+    """How much of the real task the drawn episodes are, 0 (the task's easiest) to 1 (the task itself), for
+    tasks that have a curriculum (`set_curriculum`). Presets are never changed by it."""
+
+    def set_curriculum(self, level: float) -> None:
+        """Draw the next training episodes at ``level`` of the task's curriculum (0 .. 1): a task with a
+        curriculum overrides `has_curriculum`; the others refuse any level but 1."""
+        if not 0.0 <= level <= 1.0:
+            raise ValueError(f"curriculum level must be in [0, 1], got {level}")
+        if level != 1.0 and not self.has_curriculum:
+            raise ValueError(f"{type(self).__name__} has no curriculum")
+        self.curriculum_level = float(level)
+
+    has_curriculum: bool = False
+    """Whether `set_curriculum` changes the drawn episodes."""
+
     @abstractmethod
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, np.ndarray]]:
         """Advance all worlds: ``(reward, terminated, truncated, info)``, each with a batch dimension."""
@@ -232,6 +248,10 @@ class NativeVectorEnv(VectorEnv):
         """The episodes in flight and the env's random generators, for `set_state`."""
         raise NotImplementedError
 
+    def set_curriculum(self, level: float) -> None:
+        """`BatchedTask.set_curriculum` on every sub-env: the episodes drawn from now on."""
+        raise NotImplementedError
+
     def set_state(self, state: dict[str, Any]) -> None:
         """Continue from a `get_state` of an env of the same config."""
         raise NotImplementedError
@@ -331,6 +351,9 @@ class TaskVectorEnv(NativeVectorEnv):
     def observe(self) -> dict[str, np.ndarray]:
         """The current observation of every sub-env (what the last `step` or `reset` returned)."""
         return self.task.observe()
+
+    def set_curriculum(self, level: float) -> None:
+        self.task.set_curriculum(level)
 
     def get_state(self) -> dict[str, Any]:
         """The episodes in flight and the env's random generator: with `set_state`, a vector env

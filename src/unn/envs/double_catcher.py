@@ -47,6 +47,10 @@ D_MIN = 0.05
 MASK_POSITION = 0.5
 MASK_ANGLE = 0.6
 """The distance mask d_m is 1 while d_pos < MASK_POSITION (m) and d_ori < MASK_ANGLE (rad)."""
+CURRICULUM_LIFT = 0.35
+"""At curriculum level 0 the drawn targets are this much higher (m): about where the bars catch the beam
+(0.3-0.4 m above the target on average, `benchmarks/double_catcher_failures.py`), so that holding it
+still already pays and carrying it down is learned a few centimetres at a time as the level rises."""
 SUCCESS_STEPS = 450
 SUCCESS_POSITION = 0.1
 SUCCESS_ANGLE = 0.15
@@ -155,6 +159,8 @@ class DoubleCatcherTask(BatchedTask):
     """Names of the task observation's entries, in order."""
     episode_arrays: tuple[str, ...] = ("target",)
     """The target pose drawn at the start of each episode is part of the episode's state."""
+    has_curriculum = True
+    """Below level 1 the drawn targets are lifted by (1 - level) x CURRICULUM_LIFT."""
 
     def __init__(
         self,
@@ -213,6 +219,7 @@ class DoubleCatcherTask(BatchedTask):
         q = [P.draw_arm_start(arm, rng, len(worlds)) for arm in self.arms]
         beam = P.draw_beam(rng, len(worlds))
         target = P.draw_target(rng, len(worlds))
+        target[:, 1] += (1.0 - self.curriculum_level) * CURRICULUM_LIFT
         for k, preset in enumerate(presets):
             if preset is not None:
                 beam[k], target[k] = P.double_catcher_start(preset)
@@ -351,6 +358,8 @@ class DoubleCatcherEnv(TaskEnv):
     in [-0.3, 0.3] m/s and omega in [-0.3, 0.3] rad/s. The target at x in [-0.2, 0.2],
     y in [0.6, 1.0], theta in [-0.35, 0.35]. `reset(options={"preset": i})`, `0 <= i < 1500`,
     starts evaluation preset `i`: its beam and target are the same for every pair of robots.
+    A training curriculum (`env.unwrapped.set_curriculum(level)`, `TrainConfig.curriculum_steps`)
+    lifts the drawn targets by (1 - level) x 0.35 m; presets are never lifted.
 
     ## Episode end
 

@@ -82,6 +82,8 @@ class TaskSpec:
     potential: str | Callable[..., Any] | None = None
     """A potential for reward shaping (`PPOConfig.shaping`): ``"module:attribute"`` or a callable from a
     batch of observations to one number per env, higher nearer the goal; None if the task has none."""
+    curriculum: bool = False
+    """Whether its env has a training curriculum (`BatchedTask.set_curriculum`, `TrainConfig.curriculum_steps`)."""
 
     def __post_init__(self) -> None:
         if not re.fullmatch(r"[a-z][a-z0-9-]*", self.name):
@@ -253,6 +255,7 @@ DOUBLE_CATCHER = register_task(
         takes_changes=True,
         frame=("beam", "target"),  # off by default: it did not make the catch reliable (README, issue 10)
         potential="unn.envs.double_catcher:beam_potential",
+        curriculum=True,  # targets lifted towards the catch height early in training: off by default
     )
 )
 """The paper's double-catcher (section IV-D): two arms catch a falling beam and carry it to a target."""

@@ -290,6 +290,10 @@ class SplitVectorEnv(NativeVectorEnv):
         for k in range(len(self.parts)):
             self._on_part(k, "set_state", state[f"part{k}"])
 
+    def set_curriculum(self, level: float) -> None:
+        for k in range(len(self.parts)):
+            self._on_part(k, "set_curriculum", level)
+
     def close_extras(self, **kwargs: Any) -> None:
         for env in self._local:
             env.close()

@@ -146,6 +146,9 @@ class TrainConfig:
     go to metrics.csv and to the train() callback."""
     checkpoint_every: int = 10
     """PPO iterations between checkpoints."""
+    curriculum_steps: int = 0
+    """Ramp the task's training curriculum (if it has one: the double-catcher's lifted targets) linearly from its
+    easiest to the real task over the first this many env steps (0: no curriculum). Evaluation is never changed."""
     env: EnvConfig = field(default_factory=EnvConfig)
     bases: BasesConfig = field(default_factory=BasesConfig)
     network: NetworkConfig = field(default_factory=NetworkConfig)
@@ -202,6 +205,9 @@ class TrainConfig:
         self.eval_every = _whole("TrainConfig.eval_every", self.eval_every, 0, None)
         if self.eval_every and not self.eval_presets:
             raise ValueError("TrainConfig.eval_every needs eval_presets >= 1: the presets to evaluate on")
+        self.curriculum_steps = _whole("TrainConfig.curriculum_steps", self.curriculum_steps, 0, self.total_steps)
+        if self.curriculum_steps and not self.env.spec.curriculum:
+            raise ValueError(f"TrainConfig.curriculum_steps: the {self.env.task} has no curriculum")
         num_envs, rollout = self.env.num_envs, self.ppo.num_steps
         batch = num_envs * rollout
         if batch > MAX_BATCH:
@@ -458,6 +464,9 @@ def _train_loop(
 
     stop = False
     while ppo.iteration < ppo.iterations and not stop:
+        level = curriculum_level(config, ppo.global_step)
+        if config.curriculum_steps:  # a function of the step alone, so a resumed run draws what it would have
+            native_env(ppo.env).set_curriculum(level)
         stats, log = ppo.iterate()
         row = {
             "step": ppo.global_step,
@@ -467,6 +476,8 @@ def _train_loop(
             "success_rate": float(np.mean(log.successes)) if log.successes else float("nan"),
             **stats,
         }
+        if config.curriculum_steps:
+            row["curriculum"] = level
         if config.eval_every:
             row.update(_evaluation_during_training(config, agent, ppo))
             row["seconds"] = seconds_before + time.perf_counter() - start
@@ -494,6 +505,14 @@ def _train_loop(
     done = {"steps": ppo.global_step, "seconds": seconds, "stopped_early": stop}
     atomic_write(run_dir / "train.json", json.dumps(done, indent=2))
     return TrainResult(run_dir, ppo.global_step, seconds, summary, metrics.rows, stop)
+
+
+def curriculum_level(config: TrainConfig, step: int) -> float:
+    """The curriculum level of the iteration that starts at env step ``step``: 0 .. 1, linear over
+    ``config.curriculum_steps``; 1 (the real task) without a curriculum."""
+    if not config.curriculum_steps:
+        return 1.0
+    return min(1.0, step / config.curriculum_steps)
 
 
 def _evaluation_during_training(config: TrainConfig, agent: ModularPolicy, ppo: PPO) -> dict[str, float]:
