@@ -8,9 +8,13 @@ part that no twist carries: see benchmarks/base_ceiling.py and the README).
 
 from __future__ import annotations
 
+import gymnasium as gym
+import numpy as np
 import pytest
+import torch
 
 from unn.bases.analytical import AnalyticalOutputBase
+from unn.bases.self_supervised import SelfSupervisedOutputBase
 from unn.control import CatcherOracle
 from unn.control.routing import ThroughOutputBases
 from unn.envs import CATCHER_ID
@@ -36,3 +40,21 @@ def test_routing_checks_its_arguments():
         ThroughOutputBases(object(), [arm], [AnalyticalOutputBase(arm)], "hold")
     with pytest.raises(ValueError, match="one output base per arm"):
         ThroughOutputBases(CatcherOracle(arm), [arm, arm], [AnalyticalOutputBase(arm)])
+
+
+def test_routing_restarts_the_commands_in_flight_of_a_delayed_s_base():
+    arm = preset_arm("arm3")
+    base = SelfSupervisedOutputBase(arm)
+    base.latency.fill_(2)  # as a fit on a log with a 2-step delay sets it
+    routed = ThroughOutputBases(CatcherOracle(arm), [arm], [base])
+    env = gym.make_vec(CATCHER_ID, num_envs=3, vectorization_mode="vector_entry_point", robot=arm)
+    obs, _ = env.reset(seed=0)
+    routed.reset(np.arange(3))
+    for _ in range(3):
+        obs, *_ = env.step(routed.act(obs))
+    assert np.abs(base.memory.commands).sum(axis=(1, 2)).min() > 0  # every world has commands in flight
+    kept = base.memory.commands[[0, 2]].copy()
+    routed.reset(np.array([1]))  # world 1's episode starts again: nothing of its old one is in flight
+    np.testing.assert_array_equal(base.memory.commands[1], np.zeros((2, 3)))
+    np.testing.assert_array_equal(base.memory.commands[[0, 2]], kept)
+    assert torch.equal(base.latency, torch.tensor(2))

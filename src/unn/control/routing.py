@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from unn.bases.interface import INSTRUCTION_SCALE, OutputBase
+from unn.bases.interface import INSTRUCTION_SCALE, OutputBase, episode_memory
 from unn.robots.kinematics import bar_jacobian
 from unn.robots.spec import ArmSpec
 
@@ -35,7 +35,11 @@ class ThroughOutputBases:
         self.scale = np.asarray(INSTRUCTION_SCALE)
 
     def reset(self, worlds: np.ndarray) -> None:
+        """New episodes in ``worlds``: the oracle's plans and any base's memory (an S base's commands in flight)."""
         self.oracle.reset(worlds)
+        for base in self.bases:
+            if (memory := episode_memory(base)) is not None:
+                memory.reset(worlds)
 
     def commands_and_instructions(self, obs: dict[str, np.ndarray]) -> tuple[list[np.ndarray], list[np.ndarray]]:
         """The oracle's joint commands and, per arm, the instruction its base needs to send them
