@@ -49,6 +49,12 @@ class ImitationConfig:
     """Set the Gaussian's log-std to the fit's residuals (per dimension, the maximum-likelihood spread of
     the clone) instead of the configured initial log-std. Off by default: on the double-catcher it made
     the notice's PPO slower (pilots in the README)."""
+    keep_weight: float = 0.0
+    """Keep the cloning loss in PPO's (DAPG, Rajeswaran et al. 2018): each minibatch step adds this weight
+    times the mean's squared error on a minibatch of the demonstrations, in units of the labels' variance;
+    0: the fit only at the start."""
+    keep_steps: int = 0
+    """Env steps over which that weight falls linearly to 0 (needed with keep_weight)."""
 
     def __post_init__(self) -> None:
         for name, low in (("episodes", 0), ("rounds", 1), ("epochs", 1), ("minibatch_size", 1)):
@@ -58,6 +64,38 @@ class ImitationConfig:
             setattr(self, name, int(value))
         if not self.learning_rate > 0:
             raise ValueError(f"ImitationConfig.learning_rate must be positive, got {self.learning_rate}")
+        if not self.keep_weight >= 0:
+            raise ValueError(f"ImitationConfig.keep_weight must be >= 0, got {self.keep_weight}")
+        if isinstance(self.keep_steps, bool) or not float(self.keep_steps).is_integer() or self.keep_steps < 0:
+            raise ValueError(f"ImitationConfig.keep_steps must be a whole number >= 0, got {self.keep_steps!r}")
+        self.keep_steps = int(self.keep_steps)
+        if self.keep_weight and not self.keep_steps:
+            raise ValueError("ImitationConfig.keep_weight needs keep_steps >= 1: the env steps it lasts")
+        if self.keep_weight and not self.episodes:
+            raise ValueError("ImitationConfig.keep_weight needs episodes >= 1: the demonstrations it keeps")
+
+
+class KeptCloning:
+    """The cloning loss kept during PPO: the demonstrations' raw inputs and labels, and a weight that
+    falls linearly from ``weight`` at step 0 to 0 at ``steps`` (`ImitationConfig.keep_weight`)."""
+
+    def __init__(self, raw: torch.Tensor, target: torch.Tensor, weight: float, steps: int) -> None:
+        self.raw, self.target = raw, target
+        self.scale = target.var(0).clamp_min(1e-8)  # per dimension: the loss is in units of the labels' spread
+        self.weight, self.steps = float(weight), int(steps)
+
+    def weight_at(self, step: int) -> float:
+        return self.weight * max(0.0, 1.0 - step / self.steps)
+
+    def loss(self, agent: ModularPolicy, size: int, generator: torch.Generator) -> torch.Tensor:
+        """The mean's squared error on ``size`` demonstrations drawn from ``generator``, normalized by
+        the agent's current input statistics, in units of the labels' variance (with gradients)."""
+        pick = torch.randint(self.raw.shape[0], (size,), generator=generator)
+        mean = agent.distribution(agent.normalize(self.raw[pick])).mean
+        return ((mean - self.target[pick]).pow(2) / self.scale).mean()
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        return {"raw": self.raw, "target": self.target}
 
 
 @dataclass
@@ -137,9 +175,10 @@ def imitate(
     num_envs: int,
     seed: int,
     **env_kwargs,
-) -> Imitation:
+) -> tuple[Imitation, KeptCloning]:
     """``config.rounds`` rounds of demonstrations and fits (episodes drawn from ``seed``): the agent starts
-    from them. Each round's inputs join the trained parts' statistics before its fit."""
+    from them. Each round's inputs join the trained parts' statistics before its fit. Also returns every
+    round's demonstrations, as the loss PPO keeps (`KeptCloning`, weight 0 unless ``config.keep_weight``)."""
     if agent.trained:
         raise ValueError("imitation fits a notice or a baseline; C/D bases under a frozen notice are not supported")
     if agent.stateful:
@@ -167,7 +206,7 @@ def imitate(
     if config.fit_spread:
         fit_spread(agent, torch.cat(raws), torch.cat(targets))
     done.log_std = torch.cat([part.log_std for part in agent.gaussian_on]).tolist()
-    return done
+    return done, KeptCloning(torch.cat(raws), torch.cat(targets), config.keep_weight, max(1, config.keep_steps))
 
 
 @torch.no_grad()

@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -24,6 +24,9 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from unn.envs.workers import SplitVectorEnv, rollout
 from unn.nets import RunningReturnScale
 from unn.policy.agents import Critic, Decision, ModularPolicy
+
+if TYPE_CHECKING:
+    from unn.algorithm.imitation import KeptCloning
 
 
 @dataclass
@@ -165,9 +168,15 @@ class Batch:
 
 
 def ppo_update(
-    agent: ModularPolicy, optimizer: torch.optim.Optimizer, b: Batch, config: PPOConfig, generator: torch.Generator
+    agent: ModularPolicy,
+    optimizer: torch.optim.Optimizer,
+    b: Batch,
+    config: PPOConfig,
+    generator: torch.Generator,
+    cloning: tuple[KeptCloning, float] | None = None,
 ) -> dict[str, float]:
-    """Several epochs of clipped-surrogate minibatch updates on one batch; returns diagnostics."""
+    """Several epochs of clipped-surrogate minibatch updates on one batch; returns diagnostics.
+    ``cloning``: a kept cloning loss and its weight, added to every minibatch's loss (`KeptCloning`)."""
     critic = _critic(agent)
     size = b.actions.shape[0]
     minibatch = max(1, size // config.num_minibatches)
@@ -202,6 +211,11 @@ def ppo_update(
             value_loss = 0.5 * ((critic(critic_x[mb]) - returns[mb]) ** 2).mean()
 
             loss = policy_loss - config.ent_coef * entropy + config.vf_coef * value_loss
+            if cloning is not None:
+                kept, weight = cloning
+                cloning_loss = kept.loss(agent, minibatch, generator)
+                loss = loss + weight * cloning_loss
+                stats.setdefault("cloning_loss", []).append(cloning_loss.item())
             optimizer.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(params, config.max_grad_norm)
@@ -277,6 +291,8 @@ class PPO:
         self._episode_return = np.zeros(self.num_envs)
         self._episode_length = np.zeros(self.num_envs, dtype=np.int64)
         self.noise = CorrelatedNoise(self.num_envs, config.noise_correlation) if config.noise_correlation else None
+        self.cloning: KeptCloning | None = None
+        """A cloning loss kept in every update while its weight is above 0 (`unn.algorithm.imitation`)."""
 
     def _critic_x(self, obs: dict[str, np.ndarray]) -> torch.Tensor:
         return self.critic.norm(self.critic.inputs(obs))
@@ -379,7 +395,12 @@ class PPO:
             frac = 1.0 - self.iteration / self.iterations
             self.optimizer.param_groups[0]["lr"] = frac * self.config.learning_rate
         batch, log = self.collect()
-        stats = ppo_update(self.agent, self.optimizer, batch, self.config, self.generator)
+        weight = self.cloning.weight_at(self.global_step - self.batch_size) if self.cloning is not None else 0.0
+        cloning = (self.cloning, weight) if self.cloning is not None and weight > 0 else None
+        stats = ppo_update(self.agent, self.optimizer, batch, self.config, self.generator, cloning)
+        if self.cloning is not None:  # the same columns in every row of the metrics, after the weight is 0 too
+            stats["cloning_weight"] = weight
+            stats.setdefault("cloning_loss", math.nan)
         self.iteration += 1
         stats["learning_rate"] = self.optimizer.param_groups[0]["lr"]
         return stats, log

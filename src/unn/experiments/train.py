@@ -33,7 +33,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from unn.algorithm.imitation import ImitationConfig, imitate
+from unn.algorithm.imitation import ImitationConfig, KeptCloning, imitate
 from unn.algorithm.ppo import PPO, PPOConfig
 from unn.bases.files import FIXED_TYPES, BasesConfig, load_bases, make_bases, save_bases
 from unn.config import from_table, to_toml
@@ -51,7 +51,7 @@ from unn.experiments.run_folder import (
     run_lock,
     save_checkpoint,
 )
-from unn.files import atomic_torch_save, atomic_write, remove_stale_temp_files
+from unn.files import atomic_torch_save, atomic_write, read_torch_file, remove_stale_temp_files
 from unn.nets import NetworkConfig
 from unn.policy.agents import Critic, ModularPolicy, baseline
 from unn.policy.notice import Notice, NoticeSignature
@@ -411,8 +411,10 @@ def train(
             if previous is not None and previous.checkpoint is not None:
                 seconds_before = load_checkpoint(previous.checkpoint, ppo, config.seed, run_dir / CHECKPOINT)
                 checkpoint["step"] = ppo.global_step
+                if config.imitation.keep_weight:
+                    ppo.cloning = load_demonstrations(run_dir, config.imitation)
             elif config.imitation.episodes:  # a fresh start (or one killed before its first checkpoint)
-                start_by_imitation(config, agent, run_dir)
+                ppo.cloning = start_by_imitation(config, agent, run_dir)
             metrics = MetricsLog(run_dir, previous)
             try:
                 result = _train_loop(
@@ -427,17 +429,31 @@ def train(
     return result
 
 
-def start_by_imitation(config: TrainConfig, agent: ModularPolicy, run_dir: Path) -> None:
+def start_by_imitation(config: TrainConfig, agent: ModularPolicy, run_dir: Path) -> KeptCloning | None:
     """Clone the task's oracle into ``agent`` before PPO (`unn.algorithm.imitation`), from episodes of
-    their own seed, and write what it did to ``imitation.json``."""
+    their own seed, and write what it did to ``imitation.json``. With ``keep_weight``, the cloning loss
+    PPO keeps, its demonstrations saved in the run folder for a resumed run."""
     arms = [resolve_arm(r) for r in config.env.robots]
     seed = int(np.random.SeedSequence((config.seed, IMITATION_STREAM)).generate_state(1)[0])
     # Told of the robot's change, if any: it demonstrates the robot as it is.
     oracle = config.env.spec.make_oracle(config.env.robots, config.env.change)
-    done = imitate(
+    done, kept = imitate(
         config.env_id, agent, oracle, arms, config.imitation, config.env.num_envs, seed, **config.env_kwargs()
     )
+    if config.imitation.keep_weight:
+        atomic_torch_save({"format": DEMONSTRATIONS_FORMAT, **kept.state_dict()}, run_dir / DEMONSTRATIONS)
     atomic_write(run_dir / "imitation.json", json.dumps(done.to_dict(), indent=2))
+    return kept if config.imitation.keep_weight else None
+
+
+def load_demonstrations(run_dir: Path, config: ImitationConfig) -> KeptCloning:
+    """The kept cloning loss of a run resumed after its imitation (its demonstrations file)."""
+    data = read_torch_file(run_dir / DEMONSTRATIONS, "demonstrations", DEMONSTRATIONS_FORMAT)
+    return KeptCloning(data["raw"], data["target"], config.keep_weight, config.keep_steps)
+
+
+DEMONSTRATIONS = "demonstrations.pt"
+DEMONSTRATIONS_FORMAT = "unn-demonstrations/1"
 
 
 IMITATION_STREAM = 1
