@@ -23,7 +23,7 @@ from torch import nn
 
 from unn.bases.analytical import AnalyticalInputBase, AnalyticalOutputBase, saturate, smooth
 from unn.bases.interface import FEATURES, INSTRUCTION, INSTRUCTION_SCALE, split_robot_obs
-from unn.nets import RunningNorm, mlp
+from unn.nets import GaussianNet, mlp
 from unn.robots.spec import ArmSpec
 
 JACOBIAN_TRANSPOSE_GAIN = 0.25
@@ -229,8 +229,8 @@ def rmse(model: Callable, split: Callable, x: np.ndarray, y: np.ndarray, names: 
     return {name: float(e) for name, e in zip(names, error, strict=True)}
 
 
-class RLOutputBase(nn.Module):
-    """Types C and D: the inverse model retrieved by RL, a Gaussian over joint actions.
+class RLOutputBase(GaussianNet):
+    """Types C and D: the inverse model retrieved by RL, a Gaussian over joint actions (`unn.nets.GaussianNet`).
 
     Input: the (clipped) instruction and the robot observation, normalized by running statistics
     that belong to this base. One hidden layer of 64 tanh units; log-std a free vector of size n.
@@ -241,22 +241,15 @@ class RLOutputBase(nn.Module):
     def __init__(
         self, arm: ArmSpec, kind: str = "D", log_std: float = -0.5, generator: torch.Generator | None = None
     ) -> None:
-        super().__init__()
         if kind not in ("C", "D"):
             raise ValueError(f"an RL output base is of type C or D, got {kind!r}")
+        super().__init__(len(INSTRUCTION) + 2 * arm.n_joints, (64,), arm.n_joints, log_std, generator)
         self.arm = arm
         self.kind = kind
-        n_in = len(INSTRUCTION) + 2 * arm.n_joints
-        self.norm = RunningNorm(n_in)
-        self.net = mlp(n_in, (64,), arm.n_joints, out_gain=0.01, generator=generator)
-        self.log_std = nn.Parameter(torch.full((arm.n_joints,), log_std))
 
     def inputs(self, instruction: np.ndarray, robot_obs: np.ndarray) -> torch.Tensor:
         split_robot_obs(robot_obs, self.arm.n_joints)
         return torch.as_tensor(np.concatenate([np.clip(instruction, -1, 1), robot_obs], -1), dtype=torch.float32)
-
-    def mean(self, x_normalized: torch.Tensor) -> torch.Tensor:
-        return self.net(x_normalized)
 
     @torch.no_grad()
     def joint_actions(self, instruction: np.ndarray, robot_obs: np.ndarray) -> np.ndarray:

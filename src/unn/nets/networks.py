@@ -1,4 +1,5 @@
-"""Small building blocks: MLPs with the orthogonal initialization PPO relies on, and their sizes."""
+"""Small building blocks: MLPs with the orthogonal initialization PPO relies on, their sizes, and the
+network that carries a Gaussian policy."""
 
 from __future__ import annotations
 
@@ -7,6 +8,8 @@ from dataclasses import dataclass
 
 import torch
 from torch import nn
+
+from unn.nets.normalization import RunningNorm
 
 
 @dataclass
@@ -63,3 +66,27 @@ def mlp(
         size = width
     parts.append(layer(size, n_out, out_gain, generator))
     return nn.Sequential(*parts)
+
+
+class GaussianNet(nn.Module):
+    """What carries a Gaussian policy: running statistics of its input (``norm``), an MLP from the
+    normalized input to the Gaussian's mean (``net``, last layer at gain 0.01 so the first actions are
+    near 0) and a state-independent log-std (``log_std``). The notice, the baseline's network and the
+    C/D output bases are each one."""
+
+    def __init__(
+        self,
+        n_inputs: int,
+        hidden: tuple[int, ...],
+        n_outputs: int,
+        log_std: float = -0.5,
+        generator: torch.Generator | None = None,
+    ) -> None:
+        super().__init__()
+        self.norm = RunningNorm(n_inputs)
+        self.net = mlp(n_inputs, tuple(hidden), n_outputs, out_gain=0.01, generator=generator)
+        self.log_std = nn.Parameter(torch.full((n_outputs,), log_std))
+
+    def mean(self, x_normalized: torch.Tensor) -> torch.Tensor:
+        """The Gaussian's mean at a normalized input."""
+        return self.net(x_normalized)

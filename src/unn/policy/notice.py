@@ -14,11 +14,10 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from torch import nn
 
 from unn.bases.interface import FEATURES, INSTRUCTION, INSTRUCTION_SCALE
 from unn.files import atomic_torch_save, read_torch_file
-from unn.nets import RunningNorm, mlp
+from unn.nets import GaussianNet
 from unn.policy.frames import frame_features, frame_names
 
 NOTICE_FORMAT = "unn-notice/3"
@@ -63,10 +62,9 @@ class NoticeSignature:
         return cls(**values)
 
 
-class PolicyNetwork(nn.Module):
-    """A network that carries a policy's Gaussian: running statistics of its input, an MLP to the
-    Gaussian's mean and a state-independent log-std. The notice is one; the baseline's network on
-    the raw observations is another (`unn.policy.agents.baseline`).
+class PolicyNetwork(GaussianNet):
+    """The network that carries a policy's Gaussian (`unn.nets.GaussianNet`) on the policy's whole input.
+    The notice is one; the baseline's network on the raw observations is another (`unn.policy.agents.baseline`).
 
     ``output_widths`` says how the output divides among the robots, in order: one instruction each
     for a notice, each robot's joint actions for the baseline.
@@ -80,20 +78,13 @@ class PolicyNetwork(nn.Module):
         log_std: float = -0.5,
         generator: torch.Generator | None = None,
     ) -> None:
-        super().__init__()
+        super().__init__(n_inputs, tuple(hidden), sum(output_widths), log_std, generator)
         self.hidden = tuple(hidden)
         self.output_widths = tuple(output_widths)
-        n_outputs = sum(self.output_widths)
-        self.norm = RunningNorm(n_inputs)
-        self.net = mlp(n_inputs, self.hidden, n_outputs, out_gain=0.01, generator=generator)
-        self.log_std = nn.Parameter(torch.full((n_outputs,), log_std))
 
     def inputs(self, x: torch.Tensor) -> torch.Tensor:
         """What the network reads of an input ``x``: ``x`` itself (a notice may add task-frame features)."""
         return x
-
-    def mean(self, x_normalized: torch.Tensor) -> torch.Tensor:
-        return self.net(x_normalized)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """The deterministic output (the Gaussian's mean) for a raw (unnormalized) input."""
