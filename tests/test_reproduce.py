@@ -5,10 +5,12 @@ from __future__ import annotations
 import csv
 import json
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
 
+from unn.algorithm.imitation import ImitationConfig
 from unn.cli import main
 from unn.experiments.reproduce import (
     TARGETS,
@@ -23,6 +25,8 @@ from unn.experiments.reproduce import (
     runner,
     tables,
 )
+from unn.experiments.reproduce.jobs import train_spec
+from unn.experiments.train import TrainConfig
 
 TINY_BUDGET = """
 [presets.quick]
@@ -78,6 +82,26 @@ def test_config_hash_is_stable_and_sensitive_to_every_value():
     job = Job("train", {"config": config})
     assert job.hash == Job("train", {"config": reordered}).hash
     assert job.hash != Job("evaluate", {"config": config}).hash  # the kind is part of the identity
+
+
+def test_options_added_since_the_first_full_jobs_keep_their_hashes_until_used():
+    """The results/full jobs trained at commit ed33fc7, before imitation, curricula, shaping, correlated noise
+    and task frames existed: their hashes (the job folders' names) are planned again, so they are reused."""
+    planner = Planner()
+    plan = plan_target(planner, load_target("table1"), "full")
+    labels = {job.label: h for h, job in planner.jobs.items()}
+    assert labels["notice arm3 A s0"] == "4d6597898cc1f605" and labels["baseline arm3 s0"] == "0d5cf2974c0e18de"
+    assert labels["evaluate notice arm3 A s0"] == "95601a0d200512a2"
+    # Set, an option is part of the hash as every other field is.
+    config = TrainConfig.from_dict(planner.jobs["4d6597898cc1f605"].spec["config"])
+    assert config == TrainConfig.from_dict(train_spec(config))  # nothing is lost: the omitted are the defaults
+    for changed in (
+        replace(config, curriculum_steps=0, imitation=ImitationConfig(episodes=4)),
+        replace(config, network=replace(config.network, task_frame=True)),
+        replace(config, ppo=replace(config.ppo, noise_correlation=0.5)),
+    ):
+        assert config_hash(train_spec(changed)) != config_hash(train_spec(config))
+    assert plan.cells
 
 
 def test_a_dependent_job_hash_follows_its_dependency(tmp_path):

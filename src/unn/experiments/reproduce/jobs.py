@@ -41,6 +41,23 @@ from unn.robots.changes import resolve_change
 JOB_FORMAT = "unn-job/1"
 """Part of every job hash: bump it when a job's meaning changes, so old results are not reused."""
 JOB_KINDS = ("train", "evaluate", "transfer", "oracle", "adapt")
+LATER_OPTIONS = ("network.task_frame", "ppo.noise_correlation", "ppo.shaping", "imitation", "curriculum_steps")
+"""Train-config fields and sections added after the first results/full jobs (commit ed33fc7): left out of a
+train job's spec while at their defaults, so a job that does not use them keeps the hash it had before they
+existed and its finished folder is reused. A field added later goes here too."""
+
+
+def train_spec(config: TrainConfig) -> dict[str, Any]:
+    """A train config as a job spec (JSON values): every field, but `LATER_OPTIONS` only where they are set."""
+    data, default = config.to_dict(), TrainConfig().to_dict()
+    for path in LATER_OPTIONS:
+        *sections, name = path.split(".")
+        table, reference = data, default
+        for section in sections:
+            table, reference = table[section], reference[section]
+        if table[name] == reference[name]:
+            del table[name]
+    return data
 
 
 @dataclass(frozen=True)
@@ -107,7 +124,7 @@ class Planner:
         return self._train(bases, notice, f"bases {_name(spec)} s{seed}")
 
     def _train(self, config: TrainConfig, notice: str | None, label: str) -> str:
-        return self.add(Job("train", {"config": config.to_dict()}, label, (notice,) if notice else ()))
+        return self.add(Job("train", {"config": train_spec(config)}, label, (notice,) if notice else ()))
 
     def eval_job(self, target: Target, budget: Budget, spec: PolicySpec, seed: int) -> str:
         """The evaluation of ``spec`` on the budget's presets: of a trained run, or a zero-shot transfer."""
@@ -206,7 +223,7 @@ class Planner:
         jobs = {"deployed": self.add(Job("adapt", deployed, f"adapt {name}: before, after, S bases", deps))}
         for key, train_config in trains.items():
             uses_notice = key in NOTICE_ROWS
-            data = train_config.to_dict()
+            data = train_spec(train_config)
             data["env"]["change"] = []  # the runner writes the tables' files into the job folder
             job_spec = {"config": data, "changes": tables, **(reads if uses_notice else {})}
             jobs[key] = self.add(Job("train", job_spec, f"adapt {name}: {key}", deps if uses_notice else ()))
