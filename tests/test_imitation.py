@@ -10,12 +10,11 @@ import pytest
 import torch
 
 from unn.algorithm.imitation import ImitationConfig, KeptCloning, clone, fit_spread, imitate
-from unn.bases.analytical import AnalyticalOutputBase
+from unn.bases.analytical import AnalyticalOutputBase, commanded_instruction
 from unn.bases.identity import DirectOutput
 from unn.bases.interface import INSTRUCTION_SCALE
 from unn.cli import main
 from unn.control import CatcherOracle
-from unn.control.routing import commanded_instruction
 from unn.envs import CATCHER_ID
 from unn.experiments.train import TrainConfig, build_agent, make_train_env
 from unn.robots import preset_arm

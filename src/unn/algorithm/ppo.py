@@ -62,6 +62,11 @@ class PPOConfig:
     (Ornstein-Uhlenbeck) process of unit variance, restarted with each episode, so that exploration
     moves coherently for about 1 / (1 - rho) steps (colored noise in PPO: Hollenstein et al. 2024).
     0: independent draws every step (white noise)."""
+    bound_coef: float = 0.0
+    """Weight of the bound loss: the squared distance of the Gaussian's mean to what the robots carry out of it
+    (`ModularPolicy.executed`: a notice's instructions as its output bases execute them, joint actions clipped to
+    [-1, 1]). Where the mean asks for more than the arm can do (past its reach), changing it changes nothing and
+    PPO's gradient vanishes; this pulls it back (rl_games' bounds loss, with the arm's own bounds). 0: off."""
     shaping: float = 0.0
     """Weight k of potential-based reward shaping (Ng, Harada & Russell 1999): each transition's reward gains
     ``k * (gamma * phi(s') - phi(s))`` with the task's potential phi (`TaskSpec.potential`; phi = 0 after a
@@ -81,6 +86,8 @@ class PPOConfig:
         for name in ("ent_coef", "vf_coef"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"PPOConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if not self.bound_coef >= 0:
+            raise ValueError(f"PPOConfig.bound_coef must be >= 0, got {self.bound_coef}")
         if not self.shaping >= 0:
             raise ValueError(f"PPOConfig.shaping must be >= 0, got {self.shaping}")
         if not 0.0 <= self.noise_correlation < 1.0:
@@ -165,6 +172,8 @@ class Batch:
     """(T, N) scaled rewards, truncation bootstraps included (kept for diagnostics and tests)."""
     dones: torch.Tensor
     """(T, N) 1 where an episode ended."""
+    executed: torch.Tensor | None = None
+    """What the robots carried out of the Gaussian's mean at each state (`PPOConfig.bound_coef`), or None."""
 
 
 def ppo_update(
@@ -194,6 +203,7 @@ def ppo_update(
         actor_x, critic_x, actions, old_logprobs, advantages, returns = (
             t[order] for t in (b.actor_x, b.critic_x, b.actions, b.logprobs, b.advantages, b.returns)
         )
+        executed = b.executed[order] if b.executed is not None else None
         for start in range(0, size, minibatch):
             mb = slice(start, start + minibatch)
             new_logprob, entropy = agent.evaluate(actor_x[mb], actions[mb])
@@ -211,6 +221,11 @@ def ppo_update(
             value_loss = 0.5 * ((critic(critic_x[mb]) - returns[mb]) ** 2).mean()
 
             loss = policy_loss - config.ent_coef * entropy + config.vf_coef * value_loss
+            if executed is not None:
+                gap = agent.distribution(actor_x[mb]).mean - executed[mb]
+                bound_loss = gap.pow(2).sum(-1).mean()
+                loss = loss + config.bound_coef * bound_loss
+                stats.setdefault("bound_loss", []).append(bound_loss.item())
             if cloning is not None:
                 kept, weight = cloning
                 cloning_loss = kept.loss(agent, minibatch, generator)
@@ -275,6 +290,8 @@ class PPO:
                 "a base of this policy remembers each world's commands in flight (an S output base on a delayed "
                 "robot): train it with env.stepping = batch, not an env stepped in halves"
             )
+        if config.bound_coef and agent.stateful:
+            raise ValueError("PPOConfig.bound_coef needs stateless output bases (an S base with a delay remembers)")
         self.agent, self.env, self.config = agent, env, config
         self.num_envs = env.num_envs
         self.batch_size = self.num_envs * config.num_steps
@@ -305,12 +322,15 @@ class PPO:
         raw_critic: list[torch.Tensor] = []
         rewards: list[np.ndarray] = []
         dones: list[np.ndarray] = []
+        executed: list[torch.Tensor] = []
         log = EpisodeLog()
 
         def act(obs: dict[str, np.ndarray]) -> np.ndarray:
             # One decision per call: per half of a split env (`unn.envs.workers`), whose halves are
             # consecutive envs, so the decisions still concatenate in (step, env) order.
             steps.append(agent.sample(obs, self.generator, self.noise))
+            if cfg.bound_coef:
+                executed.append(agent.executed(obs, steps[-1].dist.mean))
             return steps[-1].env_action
 
         # Observation statistics stay fixed during a rollout (so every stored input is normalized
@@ -367,6 +387,7 @@ class PPO:
             values=values,
             rewards=reward_t,
             dones=done_t,
+            executed=torch.cat(executed) if executed else None,
         )
         return batch, log
 

@@ -93,3 +93,15 @@ def saturate(instruction: np.ndarray) -> np.ndarray:
     """Instructions scaled down as a whole (direction kept) until every entry is within [-1, 1]."""
     peak = np.abs(instruction).max(axis=-1, keepdims=True)
     return instruction / np.maximum(peak, 1.0)
+
+
+def commanded_instruction(
+    arm: ArmSpec, base: object, commands: np.ndarray, q: np.ndarray, scale: np.ndarray
+) -> np.ndarray:
+    """The instruction ``base`` needs to send joint ``commands`` (in [-1, 1]) at joint angles ``q``:
+    the bar twist they make, ``J(q) qdot``, in instruction units, or the commands themselves for
+    the baseline's pass-through base, whose "instruction" is the joint action."""
+    if getattr(base, "kind", None) == "direct":
+        return commands
+    twist = np.einsum("bij,bj->bi", bar_jacobian(arm, q), commands * arm.max_joint_speed)
+    return twist / scale

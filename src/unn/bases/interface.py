@@ -30,6 +30,7 @@ if TYPE_CHECKING:
     import torch
 
     from unn.nets import RunningNorm
+    from unn.robots.spec import ArmSpec
 
 FEATURES = ("bar_x", "bar_y", "bar_cos", "bar_sin", "bar_vx", "bar_vy", "bar_omega")
 """s'_i: the bar pose (position, orientation as cos/sin) and the bar twist, task frame, SI units."""
@@ -48,6 +49,8 @@ class InputBase(Protocol):
 
 
 class OutputBase(Protocol):
+    arm: ArmSpec
+    """The robot it drives (as modelled)."""
     kind: str
     trainable: bool
     """True when PPO trains this base (a `TrainableOutputBase`); False when it is a fixed part of the pipeline."""

@@ -12,8 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from unn.bases.analytical import commanded_instruction
 from unn.bases.interface import INSTRUCTION_SCALE, OutputBase, episode_memory
-from unn.robots.kinematics import bar_jacobian
 from unn.robots.spec import ArmSpec
 
 
@@ -71,15 +71,3 @@ class ThroughOutputBases:
 def robot_keys(n_robots: int) -> list[str]:
     """The observation's robot entries of a task with ``n_robots`` arms."""
     return ["robot"] if n_robots == 1 else [f"robot_{k}" for k in range(n_robots)]
-
-
-def commanded_instruction(
-    arm: ArmSpec, base: OutputBase, commands: np.ndarray, q: np.ndarray, scale: np.ndarray
-) -> np.ndarray:
-    """The instruction ``base`` needs to send joint ``commands`` (in [-1, 1]) at joint angles ``q``:
-    the bar twist they make, ``J(q) qdot``, in instruction units, or the commands themselves for
-    the baseline's pass-through base, whose "instruction" is the joint action."""
-    if base.kind == "direct":
-        return commands
-    twist = np.einsum("bij,bj->bi", bar_jacobian(arm, q), commands * arm.max_joint_speed)
-    return twist / scale

@@ -30,8 +30,10 @@ import numpy as np
 import torch
 from torch import nn
 
+from unn.bases.analytical import commanded_instruction
 from unn.bases.identity import DirectOutput, RawObservation
 from unn.bases.interface import (
+    INSTRUCTION_SCALE,
     EpisodeMemory,
     InputBase,
     OutputBase,
@@ -185,6 +187,25 @@ class ModularPolicy(nn.Module):
     def trained_inputs(self, obs: dict[str, np.ndarray]) -> torch.Tensor:
         """The trained parts' raw (unnormalized) input for a batch of observations, as `sample` sees it."""
         return self._trained_inputs(obs)[0]
+
+    @torch.no_grad()
+    def executed(self, obs: dict[str, np.ndarray], mean: torch.Tensor) -> torch.Tensor:
+        """What the robots carry out of the trained parts' output ``mean`` at ``obs``, in its units: for a
+        notice, the instructions that its output bases' joint commands really make (an instruction the arm
+        cannot follow, past its reach or its joint speeds, comes back shorter: `commanded_instruction`);
+        for joint actions (the baseline, C/D bases), ``mean`` clipped to [-1, 1]. Calls the output bases
+        once more, so a base that remembers its commands is refused."""
+        if self.stateful:
+            raise ValueError("executed() would send a second set of commands through bases that remember them")
+        if self.trained:
+            return mean.clamp(-1.0, 1.0)
+        scale = np.asarray(INSTRUCTION_SCALE)
+        executed = []
+        for base, u, key in zip(self.outputs, self._split(mean.numpy()), robot_keys(obs), strict=True):
+            commands = base.joint_actions(u, obs[key])
+            q = obs[key][:, : commands.shape[-1]].astype(np.float64)
+            executed.append(commanded_instruction(base.arm, base, commands, q, scale))
+        return torch.as_tensor(np.concatenate(executed, axis=-1), dtype=torch.float32)
 
     def evaluate(self, x: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Log-probabilities of ``actions`` and the entropies (each summed over the action's dimensions)
