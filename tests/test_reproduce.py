@@ -99,6 +99,7 @@ def test_options_added_since_the_first_full_jobs_keep_their_hashes_until_used():
         replace(config, curriculum_steps=0, imitation=ImitationConfig(episodes=4)),
         replace(config, network=replace(config.network, task_frame=True)),
         replace(config, ppo=replace(config.ppo, noise_correlation=0.5)),
+        replace(config, ppo=replace(config.ppo, bound_coef=1.0)),
     ):
         assert config_hash(train_spec(changed)) != config_hash(train_spec(config))
     assert plan.cells

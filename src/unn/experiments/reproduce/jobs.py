@@ -41,7 +41,14 @@ from unn.robots.changes import resolve_change
 JOB_FORMAT = "unn-job/1"
 """Part of every job hash: bump it when a job's meaning changes, so old results are not reused."""
 JOB_KINDS = ("train", "evaluate", "transfer", "oracle", "adapt")
-LATER_OPTIONS = ("network.task_frame", "ppo.noise_correlation", "ppo.shaping", "imitation", "curriculum_steps")
+LATER_OPTIONS = (
+    "network.task_frame",
+    "ppo.noise_correlation",
+    "ppo.shaping",
+    "ppo.bound_coef",
+    "imitation",
+    "curriculum_steps",
+)
 """Train-config fields and sections added after the first results/full jobs (commit ed33fc7): left out of a
 train job's spec while at their defaults, so a job that does not use them keeps the hash it had before they
 existed and its finished folder is reused. A field added later goes here too."""
