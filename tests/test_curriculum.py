@@ -12,6 +12,7 @@ import torch
 import unn  # noqa: F401  (registers the envs)
 from unn.algorithm.ppo import PPOConfig
 from unn.envs.double_catcher import CURRICULUM_LIFT
+from unn.envs.tasks import get_task, task_names
 from unn.envs.workers import SplitVectorEnv
 from unn.experiments.train import EnvConfig, TrainConfig, curriculum_level, train
 
@@ -105,3 +106,14 @@ def test_train_ramps_the_level_and_a_resumed_run_draws_the_same_episodes(tmp_pat
     whole = torch.load(tmp_path / "whole" / "notice.pt", weights_only=True)["state"]
     cut = torch.load(tmp_path / "cut" / "notice.pt", weights_only=True)["state"]
     assert all(torch.equal(whole[k], cut[k]) for k in whole)
+
+
+@pytest.mark.parametrize("name", task_names())
+def test_every_registered_task_declares_the_curriculum_its_env_has(name):
+    # TaskSpec.curriculum lets a config be refused before any env is built; it must say what the env does.
+    spec = get_task(name)
+    env = gym.make_vec(spec.env_id, num_envs=2, vectorization_mode="vector_entry_point", **spec.env_kwargs())
+    assert env.unwrapped.task.has_curriculum == spec.curriculum
+    if not spec.curriculum:
+        with pytest.raises(ValueError, match="has no curriculum"):
+            env.unwrapped.set_curriculum(0.5)

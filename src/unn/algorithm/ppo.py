@@ -206,7 +206,8 @@ def ppo_update(
         executed = b.executed[order] if b.executed is not None else None
         for start in range(0, size, minibatch):
             mb = slice(start, start + minibatch)
-            new_logprob, entropy = agent.evaluate(actor_x[mb], actions[mb])
+            dist = agent.distribution(actor_x[mb])  # once: the bound loss reads its mean too
+            new_logprob, entropy = dist.log_prob(actions[mb]).sum(-1), dist.entropy().sum(-1)
             with torch.set_grad_enabled(config.ent_coef != 0):  # no gradient for a term weighted 0
                 entropy = entropy.mean()
             log_ratio = new_logprob - old_logprobs[mb]
@@ -222,7 +223,7 @@ def ppo_update(
 
             loss = policy_loss - config.ent_coef * entropy + config.vf_coef * value_loss
             if executed is not None:
-                gap = agent.distribution(actor_x[mb]).mean - executed[mb]
+                gap = dist.mean - executed[mb]
                 bound_loss = gap.pow(2).sum(-1).mean()
                 loss = loss + config.bound_coef * bound_loss
                 stats.setdefault("bound_loss", []).append(bound_loss.item())
