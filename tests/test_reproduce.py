@@ -25,7 +25,7 @@ from unn.experiments.reproduce import (
     runner,
     tables,
 )
-from unn.experiments.reproduce.jobs import train_spec
+from unn.experiments.reproduce.jobs import FIRST_FIELDS, train_spec
 from unn.experiments.train import TrainConfig
 
 TINY_BUDGET = """
@@ -95,6 +95,10 @@ def test_options_added_since_the_first_full_jobs_keep_their_hashes_until_used():
     # Set, an option is part of the hash as every other field is.
     config = TrainConfig.from_dict(planner.jobs["4d6597898cc1f605"].spec["config"])
     assert config == TrainConfig.from_dict(train_spec(config))  # nothing is lost: the omitted are the defaults
+    spec = train_spec(config)  # and at their defaults, only the first jobs' fields are written
+    assert {
+        f"{k}.{f}" if isinstance(v, dict) else k for k, v in spec.items() for f in (v if isinstance(v, dict) else [k])
+    } == FIRST_FIELDS
     for changed in (
         replace(config, curriculum_steps=0, imitation=ImitationConfig(episodes=4)),
         replace(config, network=replace(config.network, task_frame=True)),

@@ -41,30 +41,42 @@ from unn.robots.changes import resolve_change
 JOB_FORMAT = "unn-job/1"
 """Part of every job hash: bump it when a job's meaning changes, so old results are not reused."""
 JOB_KINDS = ("train", "evaluate", "transfer", "oracle", "adapt")
-LATER_OPTIONS = (
-    "network.task_frame",
-    "ppo.noise_correlation",
-    "ppo.shaping",
-    "ppo.bound_coef",
-    "imitation",
-    "curriculum_steps",
-)
-"""Train-config fields and sections added after the first results/full jobs (commit ed33fc7): left out of a
-train job's spec while at their defaults, so a job that does not use them keeps the hash it had before they
-existed and its finished folder is reused. A field added later goes here too."""
+FIRST_FIELDS = frozenset(
+    {
+        "agent", "checkpoint_every", "eval_every", "eval_presets", "notice_path", "seed", "total_steps",
+        "bases.babble_fit_steps", "bases.babble_samples", "bases.fit_samples", "bases.fit_steps",
+        "bases.init_samples", "bases.init_steps", "bases.types",
+        "env.change", "env.num_envs", "env.robots", "env.stepping", "env.task",
+        "network.critic_hidden", "network.hidden", "network.log_std",
+        "ppo.anneal_lr", "ppo.clip_coef", "ppo.ent_coef", "ppo.gae_lambda", "ppo.gamma", "ppo.learning_rate",
+        "ppo.max_grad_norm", "ppo.num_minibatches", "ppo.num_steps", "ppo.scale_rewards", "ppo.update_epochs",
+        "ppo.vf_coef",
+    }
+)  # fmt: skip
+"""The train-config fields of the first results/full jobs (commit ed33fc7), recorded once. A field added since
+is left out of a train job's spec while at its default, so a job that does not use it keeps the hash it had
+before the field existed and its finished folder is reused."""
 
 
 def train_spec(config: TrainConfig) -> dict[str, Any]:
-    """A train config as a job spec (JSON values): every field, but `LATER_OPTIONS` only where they are set."""
-    data, default = config.to_dict(), TrainConfig().to_dict()
-    for path in LATER_OPTIONS:
-        *sections, name = path.split(".")
-        table, reference = data, default
-        for section in sections:
-            table, reference = table[section], reference[section]
-        if table[name] == reference[name]:
-            del table[name]
-    return data
+    """A train config as a job spec (JSON values): every field, but those added after `FIRST_FIELDS` only
+    where they are set (a section left empty goes too)."""
+    return _later_set(config.to_dict(), TrainConfig().to_dict(), "")
+
+
+def _later_set(data: dict[str, Any], default: dict[str, Any], prefix: str) -> dict[str, Any]:
+    kept: dict[str, Any] = {}
+    for name, value in data.items():
+        path = prefix + name
+        if path in FIRST_FIELDS:
+            kept[name] = value
+        elif isinstance(value, dict):  # a section: kept if it has a field of the first jobs or one set
+            table = _later_set(value, default[name], path + ".")
+            if table or any(f.startswith(path + ".") for f in FIRST_FIELDS):
+                kept[name] = table
+        elif value != default[name]:
+            kept[name] = value
+    return kept
 
 
 @dataclass(frozen=True)
