@@ -67,6 +67,11 @@ class PPOConfig:
     (`ModularPolicy.executed`: a notice's instructions as its output bases execute them, joint actions clipped to
     [-1, 1]). Where the mean asks for more than the arm can do (past its reach), changing it changes nothing and
     PPO's gradient vanishes; this pulls it back (rl_games' bounds loss, with the arm's own bounds). 0: off."""
+    smooth_coef: float = 0.0
+    """Weight of the temporal smoothness loss (CAPS: Mysore et al. 2021): the squared distance between the
+    Gaussian's means at consecutive states of an episode. PPO alone may settle on bang-bang outputs that flip
+    each step, which the training robot tolerates and another does not (a notice's instructions through
+    another arm's base); this keeps the means that do the same job the smoothest. 0: off."""
     shaping: float = 0.0
     """Weight k of potential-based reward shaping (Ng, Harada & Russell 1999): each transition's reward gains
     ``k * (gamma * phi(s') - phi(s))`` with the task's potential phi (`TaskSpec.potential`; phi = 0 after a
@@ -83,13 +88,9 @@ class PPOConfig:
         for name in ("learning_rate", "clip_coef", "max_grad_norm"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"PPOConfig.{name} must be positive, got {getattr(self, name)}")
-        for name in ("ent_coef", "vf_coef"):
+        for name in ("ent_coef", "vf_coef", "bound_coef", "smooth_coef", "shaping"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"PPOConfig.{name} must be >= 0, got {getattr(self, name)}")
-        if not self.bound_coef >= 0:
-            raise ValueError(f"PPOConfig.bound_coef must be >= 0, got {self.bound_coef}")
-        if not self.shaping >= 0:
-            raise ValueError(f"PPOConfig.shaping must be >= 0, got {self.shaping}")
         if not 0.0 <= self.noise_correlation < 1.0:
             raise ValueError(f"PPOConfig.noise_correlation must be in [0, 1), got {self.noise_correlation}")
 
@@ -188,6 +189,10 @@ def ppo_update(
     ``cloning``: a kept cloning loss and its weight, added to every minibatch's loss (`KeptCloning`)."""
     critic = _critic(agent)
     size = b.actions.shape[0]
+    # Row i's next state in its episode is row i + num_envs (rows are (step, env) flattened), unless it ended.
+    num_envs = b.dones.shape[1]
+    has_next = torch.arange(size) < size - num_envs
+    has_next &= b.dones.reshape(-1) == 0
     minibatch = max(1, size // config.num_minibatches)
     params = [p for p in agent.parameters() if p.requires_grad]
     stats: dict[str, list[float]] = {
@@ -206,6 +211,7 @@ def ppo_update(
         executed = b.executed[order] if b.executed is not None else None
         for start in range(0, size, minibatch):
             mb = slice(start, start + minibatch)
+            rows = order[mb]
             dist = agent.distribution(actor_x[mb])  # once: the bound loss reads its mean too
             new_logprob, entropy = dist.log_prob(actions[mb]).sum(-1), dist.entropy().sum(-1)
             with torch.set_grad_enabled(config.ent_coef != 0):  # no gradient for a term weighted 0
@@ -227,6 +233,13 @@ def ppo_update(
                 bound_loss = gap.pow(2).sum(-1).mean()
                 loss = loss + config.bound_coef * bound_loss
                 stats.setdefault("bound_loss", []).append(bound_loss.item())
+            if config.smooth_coef and has_next[rows].any():
+                pairs = rows[has_next[rows]]
+                now = dist.mean[has_next[rows]]
+                step_change = now - agent.distribution(b.actor_x[pairs + num_envs]).mean
+                smooth_loss = step_change.pow(2).sum(-1).mean()
+                loss = loss + config.smooth_coef * smooth_loss
+                stats.setdefault("smooth_loss", []).append(smooth_loss.item())
             if cloning is not None:
                 kept, weight = cloning
                 cloning_loss = kept.loss(agent, minibatch, generator)
