@@ -3,10 +3,16 @@ leaves torch's global generator and thread count as it found them."""
 
 from __future__ import annotations
 
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+
 import torch
 
 from unn.algorithm.ppo import PPOConfig
 from unn.bases.files import BasesConfig
+from unn.experiments.processes import single_threaded
+from unn.experiments.reproduce.jobs import train_spec
+from unn.experiments.reproduce.runner import run_job
 from unn.experiments.train import EnvConfig, TrainConfig, build_agent, make_train_env, train
 from unn.nets import mlp
 
@@ -58,3 +64,13 @@ def test_training_leaves_torch_s_global_generator_and_threads_alone(tmp_path):
     assert result.global_step == 128
     assert torch.get_num_threads() == 2
     assert torch.equal(torch.get_rng_state(), before)
+
+
+def test_a_job_leaves_its_caller_s_threads_alone_and_a_pool_worker_runs_on_one(tmp_path):
+    # Thread counts belong to process entry points (the CLI, pool initializers, Ray tasks), not to library calls.
+    torch.set_num_threads(2)  # (the conftest fixture puts 1 back afterwards)
+    spec = {"config": train_spec(TrainConfig(agent="baseline", **TINY))}
+    run_job("train", spec, "00000000000000aa", str(tmp_path))
+    assert torch.get_num_threads() == 2
+    with ProcessPoolExecutor(1, mp_context=get_context("spawn"), initializer=single_threaded) as pool:
+        assert pool.submit(torch.get_num_threads).result() == 1

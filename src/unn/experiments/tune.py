@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 
 from unn.config import from_table, set_path, to_toml
+from unn.experiments.processes import in_worker, single_threaded
 from unn.experiments.reproduce.runner import JobBusy, connect_ray, job_lock
 from unn.experiments.train import TrainConfig, train
 from unn.files import atomic_write, read_toml
@@ -238,12 +239,12 @@ def tune(
 
     worker_args = (str(run_dir.resolve()), url)
     if ray_address:
-        remote = ray.remote(num_cpus=1, max_retries=0)(run_worker)
-        ray.get([remote.remote(*worker_args) for _ in range(jobs)])
+        remote = ray.remote(num_cpus=1, max_retries=0)(in_worker)
+        ray.get([remote.remote(run_worker, *worker_args) for _ in range(jobs)])
     elif jobs == 1:
         run_worker(*worker_args, log=log)
     else:
-        with ProcessPoolExecutor(jobs, mp_context=get_context("spawn")) as pool:
+        with ProcessPoolExecutor(jobs, mp_context=get_context("spawn"), initializer=single_threaded) as pool:
             for future in [pool.submit(run_worker, *worker_args) for _ in range(jobs)]:
                 future.result()
     return write_tuned_config(spec, run_dir, url)
@@ -289,10 +290,7 @@ def run_worker(run_dir: str, url: str, log: Callable[[str], None] = print) -> in
     Asking for a trial and locking its folder happen under one study-wide lock, so a trial that
     is RUNNING with a free folder lock is one whose process died.
     """
-    import torch
-
     optuna = _optuna()
-    torch.set_num_threads(1)  # one core per trial: parallelism comes from several workers
     root = Path(run_dir)
     spec = from_table(StudySpec, read_toml(root / SPEC_FILE), str(root / SPEC_FILE))
     study = open_study(url, root.name, spec.tune)

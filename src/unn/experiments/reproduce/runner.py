@@ -22,6 +22,7 @@ import numpy as np
 
 from unn.envs.tasks import get_task
 from unn.evaluation import EvalResult
+from unn.experiments.processes import in_worker, single_threaded
 from unn.experiments.reproduce.jobs import JOB_KINDS, Job, resolve_reference
 from unn.experiments.train import TrainConfig
 from unn.files import FolderBusy, atomic_write, folder_lock
@@ -34,9 +35,6 @@ def run_job(kind: str, spec: dict[str, Any], job_hash: str, jobs_root: str) -> d
     A pure function of its arguments and the dependency folders it reads, so it runs the same
     in this process, in a process pool worker or as a Ray task (given a shared file system).
     """
-    import torch
-
-    torch.set_num_threads(1)  # one core per job: parallelism comes from running jobs side by side
     if kind not in JOB_KINDS:
         raise ValueError(f"unknown job kind {kind!r}; kinds are {list(JOB_KINDS)}")
     root = Path(jobs_root)
@@ -240,7 +238,11 @@ class _LocalBackend:
         if workers < 1:
             raise ValueError(f"workers must be at least 1, got {workers}")
         # spawn, not fork: a forked copy of a process that already ran torch can deadlock.
-        self.pool = ProcessPoolExecutor(workers, mp_context=get_context("spawn")) if workers > 1 else None
+        self.pool = (
+            ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=single_threaded)
+            if workers > 1
+            else None
+        )
 
     def submit(self, job: Job, root: Path) -> Future:
         if self.pool is not None:
@@ -274,10 +276,10 @@ class _RayBackend:
 
     def __init__(self, address: str, workers: int) -> None:
         self.ray = connect_ray(address, workers)
-        self.remote = self.ray.remote(num_cpus=1, max_retries=0)(run_job)
+        self.remote = self.ray.remote(num_cpus=1, max_retries=0)(in_worker)
 
     def submit(self, job: Job, root: Path) -> Any:
-        return self.remote.remote(job.kind, job.spec, job.hash, str(root.resolve()))
+        return self.remote.remote(run_job, job.kind, job.spec, job.hash, str(root.resolve()))
 
     def wait(self, refs: list[Any]) -> list[tuple[Any, str | None]]:
         ready, _ = self.ray.wait(refs, num_returns=1)
