@@ -212,7 +212,7 @@ def ppo_update(
         for start in range(0, size, minibatch):
             mb = slice(start, start + minibatch)
             rows = order[mb]
-            dist = agent.distribution(actor_x[mb])  # once: the bound loss reads its mean too
+            dist = agent.distribution(actor_x[mb])  # once: the bound and smoothness losses read its mean
             new_logprob, entropy = dist.log_prob(actions[mb]).sum(-1), dist.entropy().sum(-1)
             with torch.set_grad_enabled(config.ent_coef != 0):  # no gradient for a term weighted 0
                 entropy = entropy.mean()
