@@ -7,7 +7,7 @@ import io
 import json
 import re
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +21,7 @@ from unn.experiments.artifacts import load_policy
 from unn.experiments.reproduce import Planner, load_target, plan_target
 from unn.experiments.run_folder import read_run_config
 from unn.experiments.train import EnvConfig, TrainConfig
+from unn.files import read_toml
 from unn.nets import NetworkConfig
 
 
@@ -338,3 +339,19 @@ def test_an_unset_network_log_std_keeps_each_modules_own_default(tmp_path):
     arm = preset_arm("arm3")
     assert set(make_bases(arm, "D")[1].log_std.tolist()) == {-0.5}
     assert set(make_bases(arm, "D", **NetworkConfig(log_std=-1.25).log_std_kwargs())[1].log_std.tolist()) == {-1.25}
+
+
+@pytest.mark.parametrize("path", sorted((Path(__file__).parents[1] / "experiments" / "tuned").glob("*.toml")))
+def test_every_committed_tuned_config_loads(path):
+    # `unn train --config FILE` and the experiment files read these; a broken one must not wait for a long run.
+    config = from_table(TrainConfig, read_toml(path), str(path))
+    assert config.env.task == "catcher" and config.agent in ("notice", "baseline")
+
+
+def test_the_smooth_notice_config_is_the_study_s_with_two_fields_changed():
+    tuned = Path(__file__).parents[1] / "experiments" / "tuned"
+    study = from_table(TrainConfig, read_toml(tuned / "catcher_arm3_notice.toml"), "study")
+    smooth = from_table(TrainConfig, read_toml(tuned / "catcher_arm3_notice_smooth.toml"), "smooth")
+    baseline = from_table(TrainConfig, read_toml(tuned / "catcher_arm3_baseline.toml"), "baseline")
+    expected = replace(study, ppo=replace(study.ppo, smooth_coef=1.0, ent_coef=baseline.ppo.ent_coef))
+    assert smooth == expected
