@@ -621,9 +621,9 @@ def main(argv: list[str] | None = None) -> int:
     """Run one command; returns its exit code (0, or `USAGE`, `FAULT`, `INTERRUPTED`)."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    import torch
+    from unn.experiments.processes import single_threaded
 
-    torch.set_num_threads(1)  # measured: single-threaded torch is fastest for these small networks
+    single_threaded()  # measured: single-threaded torch is fastest for these small networks
     console = Console()
 
     def show_warning(message, category, filename, lineno, file=None, line=None) -> None:  # noqa: ANN001

@@ -233,9 +233,10 @@ def ppo_update(
                 bound_loss = gap.pow(2).sum(-1).mean()
                 loss = loss + config.bound_coef * bound_loss
                 stats.setdefault("bound_loss", []).append(bound_loss.item())
-            if config.smooth_coef and has_next[rows].any():
-                pairs = rows[has_next[rows]]
-                now = dist.mean[has_next[rows]]
+            paired = has_next[rows] if config.smooth_coef else None
+            if paired is not None and paired.any():
+                pairs = rows[paired]
+                now = dist.mean[paired]
                 step_change = now - agent.distribution(b.actor_x[pairs + num_envs]).mean
                 smooth_loss = step_change.pow(2).sum(-1).mean()
                 loss = loss + config.smooth_coef * smooth_loss
