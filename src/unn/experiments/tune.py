@@ -30,18 +30,23 @@ import math
 import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from unn.bases.files import make_bases
 from unn.config import from_table, set_path, to_toml
+from unn.evaluation import evaluate
 from unn.experiments.processes import in_worker, single_threaded
 from unn.experiments.reproduce.runner import JobBusy, connect_ray, job_lock
 from unn.experiments.train import TrainConfig, train
 from unn.files import atomic_write, read_toml
+from unn.policy.agents import ModularPolicy
+from unn.policy.notice import Notice
+from unn.robots.spec import resolve_arm
 
 TUNED_AGENTS = ("notice", "baseline")
 SPEC_FILE = "tune.toml"
@@ -90,9 +95,11 @@ SEARCH_SPACE: tuple[Param, ...] = (
     Param("ppo.gamma", 0.95, 0.999),
     Param("network.width", choices=(32, 64, 128, 256), sets=("network.hidden", "network.critic_hidden")),
     Param("network.log_std", -2.0, 0.0),
+    Param("ppo.smooth_coef", 0.0, 2.0),
 )
 """What `unn tune` searches, for every agent: PPO's main hyperparameters, the networks' width
-(actor and critic, every hidden layer) and the trained Gaussian's initial log-std."""
+(actor and critic, every hidden layer), the trained Gaussian's initial log-std and the weight of
+the temporal smoothness loss."""
 
 
 def apply_params(config: TrainConfig, params: dict[str, Any], **fields: Any) -> TrainConfig:
@@ -126,6 +133,11 @@ class TuneConfig:
     """MedianPruner: env steps of a trial's first seed before it can be pruned."""
     sampler_seed: int = 0
     """Seed of the sampler (trial k draws its parameters with seed sampler_seed + k)."""
+    transfer_robots: tuple[str, ...] = ()
+    """A notice's study only: also judge each evaluation zero-shot on these robots (presets or .toml
+    arm files, the robot in every slot of the task) through A bases; the value is then the mean of the
+    successes on the training robots and on each of these. A notice is for moving, and a study judged
+    on its training arm alone picked one that did not move (README, issue 10)."""
 
     def __post_init__(self) -> None:
         self.seeds = tuple(self.seeds)
@@ -137,6 +149,9 @@ class TuneConfig:
                 raise ValueError(f"TuneConfig.{name} must be >= 0, got {getattr(self, name)}")
         if not self.seeds or len(set(self.seeds)) != len(self.seeds) or min(self.seeds) < 0:
             raise ValueError(f"TuneConfig.seeds must be distinct integers >= 0, got {list(self.seeds)}")
+        self.transfer_robots = tuple(str(r) for r in self.transfer_robots)
+        for robot in self.transfer_robots:
+            resolve_arm(robot)  # an unknown preset or a bad arm file fails here, before any folder is made
 
 
 @dataclass
@@ -154,12 +169,35 @@ class StudySpec:
             raise ValueError(
                 f"TuneConfig.eval_presets {self.tune.eval_presets} > the {self.train.env.task}'s {presets} presets"
             )
+        if self.tune.transfer_robots and self.train.agent != "notice":
+            raise ValueError(
+                f"TuneConfig.transfer_robots judges a notice's transfer; agent {self.train.agent} has none"
+            )
         self.trial_config(self.tune.seeds[0])  # a trial's config must be valid before any folder is made
+
+    def judge(self, notice: Notice | None, own_successes: float) -> dict[str, float]:
+        """The successes a trial is judged on at one evaluation: ``own`` (on the training robots, as
+        given) and zero-shot of ``notice`` on each transfer robot; the trial's value is their mean."""
+        presets, robots = self.tune.eval_presets, self.tune.transfer_robots
+        if not robots:
+            return {"own": own_successes}
+        assert notice is not None, "only a notice's study has transfer robots"
+        return {"own": own_successes, **{r: zero_shot_successes(notice, self.train, r, presets) for r in robots}}
 
     def trial_config(self, seed: int, params: dict[str, Any] | None = None) -> TrainConfig:
         """The train config of one trial's run on ``seed``."""
         budget = {"total_steps": self.tune.trial_steps, "seed": seed, "eval_presets": self.tune.eval_presets}
         return apply_params(self.train, params or {}, eval_every=self.tune.eval_every, **budget)
+
+
+def zero_shot_successes(notice: Notice, train: TrainConfig, robot: str, presets: int) -> float:
+    """Successes of ``notice`` on presets 0 .. presets-1 with ``robot`` in every robot slot of the task
+    of ``train``, through new A bases (the env otherwise as in ``train``)."""
+    env = replace(train.env, robots=(robot,) * len(train.env.robots))
+    bases = [make_bases(resolve_arm(r), "A", config=train.bases) for r in env.robots]
+    policy = ModularPolicy(notice, [i for i, _ in bases], [o for _, o in bases])
+    result = evaluate(env.env_id, policy, presets, num_envs=env.num_envs, **env.env_kwargs())
+    return float(result.summary()["successes"])
 
 
 @dataclass
@@ -256,6 +294,10 @@ def _identity(spec: StudySpec) -> dict[str, Any]:
     return json.loads(json.dumps({"tune": search, "train": spec.train.to_dict()}))
 
 
+def _mean(judged: dict[str, float]) -> float:
+    return float(np.mean(list(judged.values())))
+
+
 def _short(params: dict[str, Any]) -> str:
     return " ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in params.items())
 
@@ -272,10 +314,11 @@ def write_tuned_config(spec: StudySpec, run_dir: Path, url: str) -> TuneResult:
     best = study.best_trial
     tuned = apply_params(spec.train, best.params)
     t = spec.tune
+    moved = f" (averaged with zero-shot on {list(t.transfer_robots)} through A bases)" if t.transfer_robots else ""
     header = (
         f"unn tune: the best of {finished} finished trials ({pruned} pruned) in {run_dir}: trial {best.number},\n"
-        f"mean successes {best.value:g} on presets 0 .. {t.eval_presets - 1} over seeds {list(t.seeds)} after "
-        f"{t.trial_steps} env steps.\n"
+        f"mean successes {best.value:g} on presets 0 .. {t.eval_presets - 1}{moved} over seeds {list(t.seeds)} "
+        f"after {t.trial_steps} env steps.\n"
         f"Searched: {', '.join(p.name for p in SEARCH_SPACE)}.\n"
         "Train with: unn train --config FILE\n"
     )
@@ -370,7 +413,7 @@ def run_trial(trial: Any, spec: StudySpec, folder: Path, study: Any) -> float:
 
         def callback(step: int, agent: Any, metrics: dict[str, float], offset: int = offset) -> bool:
             if not math.isnan(metrics.get("eval_successes", math.nan)):
-                report(offset + step, metrics["eval_successes"])
+                report(offset + step, _mean(spec.judge(agent.notice, metrics["eval_successes"])))
             return False
 
         if (run / "train.json").is_file():  # finished before an interruption
@@ -378,6 +421,10 @@ def run_trial(trial: Any, spec: StudySpec, folder: Path, study: Any) -> float:
         else:
             resume = run.exists() and any(run.iterdir())
             summary = train(spec.trial_config(seed, params), run, resume=resume, callback=callback).eval
-        successes.append(float(summary["successes"]))
+        notice = Notice.load(run / "notice.pt") if spec.tune.transfer_robots else None
+        judged = spec.judge(notice, float(summary["successes"]))
+        if spec.tune.transfer_robots:
+            trial.set_user_attr(f"seed{seed}", judged)  # what the value is the mean of
+        successes.append(_mean(judged))
         report(offset + spec.tune.trial_steps, successes[-1], prune=k < len(spec.tune.seeds) - 1)
     return float(np.mean(successes))
