@@ -19,8 +19,12 @@ from optuna.trial import TrialState
 
 from unn.algorithm.ppo import PPOConfig
 from unn.cli import main
+from unn.envs.tasks import get_task
+from unn.evaluation import evaluate
+from unn.experiments.artifacts import transfer_policy
 from unn.experiments.train import EnvConfig, TrainConfig
 from unn.experiments.tune import SEARCH_SPACE, StudySpec, TuneConfig, tune
+from unn.policy.notice import Notice
 
 # 2 trials of 1024 steps (4 iterations of 8 envs x 32 steps), evaluated on 2 presets at 512 steps and at the end.
 TINY = ["--trials", 2, "--trial-steps", 1024, "--eval-presets", 2, "--eval-every", 512]
@@ -104,7 +108,8 @@ def test_a_study_killed_mid_trial_resumes_and_writes_a_train_config(tmp_path):
 
 def test_notice_and_baseline_search_the_same_space_and_trials_run_in_parallel(tmp_path):
     notice, baseline = tmp_path / "notice", tmp_path / "baseline"
-    assert run_cli(["tune", "--agent", "notice", *TINY[:1], 1, *TINY[2:], "--run-dir", notice])[0] == 0
+    moved = ["--transfer-robots", "arm4", "arm5"]
+    assert run_cli(["tune", "--agent", "notice", *TINY[:1], 1, *TINY[2:], *moved, "--run-dir", notice])[0] == 0
     code, out = run_cli(["tune", "--agent", "baseline", *TINY[:1], 2, *TINY[2:], "--jobs", 2, "--run-dir", baseline])
     assert code == 0, out
     trials = load_study(notice).trials + load_study(baseline).trials
@@ -114,6 +119,21 @@ def test_notice_and_baseline_search_the_same_space_and_trials_run_in_parallel(tm
     spec = tomllib.loads((baseline / "tune.toml").read_text())
     assert spec["train"]["agent"] == "baseline" and spec["tune"]["trial_steps"] == 1024
     assert tomllib.loads((baseline / "tuned.toml").read_text())["agent"] == "baseline"
+    # The notice's trial is judged on arm3 and zero-shot on arm4 and arm5: its value is their mean.
+    judged = trials[0].user_attrs["seed0"]
+    assert list(judged) == ["own", "arm4", "arm5"] and trials[0].value == pytest.approx(sum(judged.values()) / 3)
+    assert "(averaged with zero-shot on ['arm4', 'arm5'] through A bases)" in (notice / "tuned.toml").read_text()
+
+
+def test_a_trial_is_judged_zero_shot_as_unn_transfer_evaluates():
+    # A trained notice (pretrained/): the study's zero-shot count on arm5 is what `transfer_policy` gets.
+    notice_file = "pretrained/catcher_arm3_A_s0.pt"
+    spec = StudySpec(TuneConfig(eval_presets=40, transfer_robots=("arm5",)), TrainConfig(env=EnvConfig(num_envs=40)))
+    judged = spec.judge(Notice.load(notice_file), 7.0)
+    policy = transfer_policy(notice_file, "catcher", ["arm5"], ["A"])
+    expected = evaluate("unn/Catcher-v1", policy, 40, num_envs=40, **get_task("catcher").env_kwargs(["arm5"]))
+    assert judged == {"own": 7.0, "arm5": float(expected.summary()["successes"])}
+    assert 30 <= judged["arm5"] <= 40  # the notice holds most of these balls on arm5 (97-105 % of arm3's)
 
 
 def test_a_trial_worse_than_the_median_is_pruned_at_its_first_evaluation(tmp_path):
@@ -152,6 +172,8 @@ def test_a_trial_worse_than_the_median_is_pruned_at_its_first_evaluation(tmp_pat
         (["--network.hidden", 0], "NetworkConfig.hidden must be layer widths"),
         (["--config", "missing.toml"], "config file missing.toml does not exist"),
         (["--storage", "nosuchdb://x"], "cannot open the study storage nosuchdb://x"),
+        (["--agent", "baseline", "--transfer-robots", "arm6"], "judges how a notice moves: agent baseline has none"),
+        (["--transfer-robots", "arm99"], "arm99"),
     ],
 )
 def test_bad_tune_arguments_are_refused_and_nothing_is_written(argv, message, tmp_path, monkeypatch, capsys):

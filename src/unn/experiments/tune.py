@@ -170,9 +170,7 @@ class StudySpec:
                 f"TuneConfig.eval_presets {self.tune.eval_presets} > the {self.train.env.task}'s {presets} presets"
             )
         if self.tune.transfer_robots and self.train.agent != "notice":
-            raise ValueError(
-                f"TuneConfig.transfer_robots judges a notice's transfer; agent {self.train.agent} has none"
-            )
+            raise ValueError(f"TuneConfig.transfer_robots judges how a notice moves: agent {self.train.agent} has none")
         self.trial_config(self.tune.seeds[0])  # a trial's config must be valid before any folder is made
 
     def judge(self, notice: Notice | None, own_successes: float) -> dict[str, float]:
