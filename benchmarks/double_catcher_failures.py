@@ -14,12 +14,12 @@ from __future__ import annotations
 import argparse
 import warnings
 
-import gymnasium as gym
 import numpy as np
 import torch
 
 import unn  # noqa: F401  (registers the envs)
 from unn.envs.double_catcher import SUCCESS_ANGLE, SUCCESS_POSITION, SUCCESS_STEPS, target_errors
+from unn.evaluation import Step, evaluate
 from unn.experiments.artifacts import load_policy
 
 CHECKPOINTS = (30, 60, 100, 300, 499)
@@ -28,47 +28,22 @@ CHECKPOINTS = (30, 60, 100, 300, 499)
 
 def diagnose(run: str, n_presets: int, num_envs: int = 64) -> dict[str, float]:
     policy, config = load_policy(run)
-    vec = gym.make_vec(
-        config.env_id, num_envs=num_envs, vectorization_mode="vector_entry_point", autoreset_mode="Disabled",
-        **config.env_kwargs(),
-    )  # fmt: skip
-    task = vec.unwrapped.task
-    length, first_both, held, d_pos, d_ori, success = ([] for _ in range(6))
-    height = {t: [] for t in CHECKPOINTS}
-    for start in range(0, n_presets, num_envs):
-        presets = [min(p, n_presets - 1) for p in range(start, start + num_envs)]
-        k = min(num_envs, n_presets - start)
-        obs, _ = vec.reset(options={"preset": presets})
-        live = np.ones(num_envs, dtype=bool)
-        steps, first = np.zeros(num_envs, dtype=int), np.full(num_envs, -1)
-        last = {k: np.zeros(num_envs) for k in ("held", "d_pos", "d_ori", "success")}
-        for t in range(task.max_episode_steps or 500):
-            obs, _, terminated, truncated, info = vec.step(policy.act(obs))
-            both = info["contact_0"] & info["contact_1"]
-            first = np.where(live & both & (first < 0), t, first)
-            steps += live
-            pos, ori = target_errors(task.beam_pose, task.target)
-            for key, value in (("held", info["held"]), ("d_pos", pos), ("d_ori", ori), ("success", info["success"])):
-                last[key] = np.where(live, value, last[key])
-            if t in height:
-                holding = (live & both)[: n_presets - start]  # the padding's repeated presets left out
-                height[t] += list(
-                    (task.beam_pose[: n_presets - start, 1] - task.target[: n_presets - start, 1])[holding]
-                )
-            live &= ~(terminated | truncated)
-            if not live.any():
-                break
-        length += list(steps[:k])
-        first_both += list(first[:k])
-        held += list(last["held"][:k])
-        d_pos += list(last["d_pos"][:k])
-        d_ori += list(last["d_ori"][:k])
-        success += list(last["success"][:k])
-    vec.close()
-    length, first_both, held = np.array(length), np.array(first_both), np.array(held)
-    d_pos, d_ori, full = np.array(d_pos), np.array(d_ori), np.array(length) >= (task.max_episode_steps or 500)
+    first_both, d_pos, d_ori = np.full(n_presets, -1), np.zeros(n_presets), np.zeros(n_presets)
+    height: dict[int, list[float]] = {t: [] for t in CHECKPOINTS}
+
+    def watch(step: Step) -> None:
+        live, presets = step.live, step.presets[step.live]
+        both = step.info["contact_0"] & step.info["contact_1"]
+        first_both[presets] = np.where(both[live] & (first_both[presets] < 0), step.t, first_both[presets])
+        pos, ori = target_errors(step.task.beam_pose, step.task.target)
+        d_pos[presets], d_ori[presets] = pos[live], ori[live]  # at the episode's last step, in the end
+        if step.t in height:
+            height[step.t] += list((step.task.beam_pose[:, 1] - step.task.target[:, 1])[live & both])
+
+    result = evaluate(config.env_id, policy, n_presets, num_envs=num_envs, watch=watch, **config.env_kwargs())
+    held, full = result.held, result.steps >= config.env.spec.max_episode_steps
     out = {
-        "successes": float(np.sum(success)),
+        "successes": float(result.success.sum()),
         "ended early": float(np.mean(~full)),
         "never both bars": float(np.mean(first_both < 0)),
         "first double contact (median step)": float(np.median(first_both[first_both >= 0])),

@@ -14,40 +14,33 @@ from __future__ import annotations
 
 import argparse
 
-import gymnasium as gym
 import numpy as np
 import torch
 
 import unn  # noqa: F401  (registers the envs)
 from unn.envs.tasks import get_task
+from unn.evaluation import Step, evaluate
 from unn.experiments.artifacts import transfer_policy
 
 
 def instruction_stats(notice: str, task: str, robots: list[str], presets: int, hold_after: int) -> dict:
     spec = get_task(task)
     policy = transfer_policy(notice, task, robots, ["A"] * len(robots))
-    env = gym.make_vec(spec.env_id, num_envs=presets, vectorization_mode="vector_entry_point",
-                       autoreset_mode="Disabled", **spec.env_kwargs(robots))  # fmt: skip
-    obs, _ = env.reset(options={"preset": list(range(presets))})
-    live, success = np.ones(presets, bool), np.zeros(presets, bool)
     phases: dict[str, list[np.ndarray]] = {"approach": [], "hold": []}
-    previous = None
-    for t in range(spec.max_episode_steps):
+    previous: list[np.ndarray] = []  # the instruction of the step before, in this batch
+
+    def watch(step: Step) -> None:
         with torch.no_grad():
-            u = policy.distribution(policy.normalize(policy.trained_inputs(obs))).mean.numpy()
-        if previous is not None:
+            u = policy.distribution(policy.normalize(policy.trained_inputs(step.obs))).mean.numpy()
+        if step.t > 0:
             saturated = np.abs(u).max(-1, keepdims=True) > 1.0
-            phases["approach" if t < hold_after else "hold"].append(
-                np.c_[np.abs(u), np.abs(u - previous), saturated][live]
-            )
-        previous = u
-        obs, _, terminated, truncated, info = env.step(policy.act(obs))
-        success = np.where(live, info["success"], success)
-        live &= ~(terminated | truncated)
-        if not live.any():
-            break
-    width = previous.shape[-1]
-    out: dict = {"successes": int(success.sum())}
+            rows = np.c_[np.abs(u), np.abs(u - previous[0]), saturated][step.live]
+            phases["approach" if step.t < hold_after else "hold"].append(rows)
+        previous[:] = [u]
+
+    result = evaluate(spec.env_id, policy, presets, num_envs=presets, watch=watch, **spec.env_kwargs(robots))
+    width = previous[0].shape[-1]
+    out: dict = {"successes": int(result.success.sum())}
     for phase, rows in phases.items():
         r = np.concatenate(rows)
         out[phase] = {"u": r[:, :width].mean(0), "du": r[:, width : 2 * width].mean(0), "saturated": r[:, -1].mean()}

@@ -6,7 +6,7 @@ import pytest
 import unn  # noqa: F401  (registers the envs)
 from unn.control import CatcherOracle, oracle_table
 from unn.envs import CATCHER_ID
-from unn.evaluation import RandomPolicy, ZeroPolicy, evaluate
+from unn.evaluation import RandomPolicy, Step, ZeroPolicy, evaluate
 
 
 def test_actions_in_range_and_finite() -> None:
@@ -89,3 +89,20 @@ def test_feasibility_figures(robot: str) -> None:
     assert oracle.success_rate >= 0.80, oracle.summary()
     assert zero.success_rate < 0.05, zero.summary()
     assert random.success_rate < 0.05, random.summary()
+
+
+def test_evaluate_shows_its_watch_every_step_of_every_preset_and_no_padding() -> None:
+    # 6 presets in batches of 4: the second batch is padded with 2 copies, which the watch must not see.
+    steps: dict[int, list[int]] = {}
+    last_success: dict[int, bool] = {}
+
+    def watch(step: Step) -> None:
+        assert step.actions.shape == (4, 3) and step.obs["robot"].shape[0] == 4
+        for preset, success in zip(step.presets[step.live], step.info["success"][step.live], strict=True):
+            steps.setdefault(int(preset), []).append(step.t)
+            last_success[int(preset)] = bool(success)
+
+    result = evaluate(CATCHER_ID, CatcherOracle("arm3"), 6, num_envs=4, watch=watch, robot="arm3")
+    assert sorted(steps) == list(range(6))
+    assert all(steps[p] == list(range(n)) for p, n in zip(range(6), result.steps, strict=True))
+    assert [last_success[p] for p in range(6)] == result.success.tolist()

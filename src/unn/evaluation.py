@@ -9,7 +9,7 @@ and whatever ran before it.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
@@ -53,17 +53,38 @@ class EvalResult:
         }
 
 
+@dataclass(frozen=True)
+class Step:
+    """One step of a batch of preset episodes, as `evaluate` shows it to its ``watch``."""
+
+    t: int
+    """The step's index in the episodes (0 for the first action)."""
+    presets: np.ndarray
+    """The preset of each env of the batch; the last batch is padded with copies, which ``live`` leaves out."""
+    obs: dict[str, np.ndarray]
+    """The observations the actions were chosen from."""
+    actions: np.ndarray
+    info: dict[str, Any]
+    """The step's info, of every env."""
+    live: np.ndarray
+    """The envs whose episode was running at this step (padding excluded)."""
+    task: Any
+    """The vector env's task (`unn.envs.base.BatchedTask`), as the step left it."""
+
+
 def evaluate(
     env_id: str,
     policy: Policy,
     presets: Sequence[int] | int | None = None,
     num_envs: int = 64,
     progress: Any = None,
+    watch: Callable[[Step], None] | None = None,
     **env_kwargs: Any,
 ) -> EvalResult:
     """Run ``policy`` once on each preset (all of them by default) and collect the outcomes.
 
-    ``progress`` is an optional callable receiving the number of episodes finished so far.
+    ``progress`` is an optional callable receiving the number of episodes finished so far; ``watch``
+    one called with every `Step`, for diagnostics that read more than the outcomes.
     """
     vec = gym.make_vec(
         env_id, num_envs=num_envs, vectorization_mode="vector_entry_point", autoreset_mode="Disabled", **env_kwargs
@@ -94,13 +115,18 @@ def evaluate(
         obs, _ = vec.reset(options={"preset": batch.tolist()})
         if hasattr(policy, "reset"):
             policy.reset(np.arange(num_envs))
-        live = np.ones(num_envs, dtype=bool)
+        live = np.arange(num_envs) < chunk.size
         total = np.zeros(num_envs)
         length = np.zeros(num_envs, dtype=np.int64)
         last_held = np.zeros(num_envs, dtype=np.int64)
         last_success = np.zeros(num_envs, dtype=bool)
+        t = 0
         while live.any():
-            obs, reward, terminated, truncated, info = vec.step(policy.act(obs))
+            actions = policy.act(obs)
+            next_obs, reward, terminated, truncated, info = vec.step(actions)
+            if watch is not None:
+                watch(Step(t, batch, obs, actions, info, live.copy(), task))
+            obs, t = next_obs, t + 1
             total += np.where(live, reward, 0.0)
             length += live
             last_held = np.where(live, info["held"], last_held)
