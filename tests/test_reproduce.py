@@ -85,25 +85,30 @@ def test_config_hash_is_stable_and_sensitive_to_every_value():
 
 
 def test_options_added_since_the_first_full_jobs_keep_their_hashes_until_used():
-    """The results/full jobs trained at commit ed33fc7, before imitation, curricula, shaping, correlated noise
-    and task frames existed: their hashes (the job folders' names) are planned again, so they are reused."""
+    """The results/full jobs trained at commit ed33fc7, before imitation, curricula, shaping, correlated noise,
+    task frames and the smoothness loss existed: their hashes (the job folders' names) are planned again, so
+    they are reused. The notice's config has changed since (the second study's file, smooth_coef set), so its
+    jobs are new ones."""
     planner = Planner()
     plan = plan_target(planner, load_target("table1"), "full")
     labels = {job.label: h for h, job in planner.jobs.items()}
-    assert labels["notice arm3 A s0"] == "4d6597898cc1f605" and labels["baseline arm3 s0"] == "0d5cf2974c0e18de"
-    assert labels["evaluate notice arm3 A s0"] == "95601a0d200512a2"
-    # Set, an option is part of the hash as every other field is.
-    config = TrainConfig.from_dict(planner.jobs["4d6597898cc1f605"].spec["config"])
+    assert labels["baseline arm3 s0"] == "0d5cf2974c0e18de" and labels["baseline arm6 s4"] == "337767257a2219b0"
+    notice = planner.jobs[labels["notice arm3 A s0"]].spec["config"]
+    assert notice["ppo"]["smooth_coef"] > 0 and labels["notice arm3 A s0"] != "4d6597898cc1f605"
+    config = TrainConfig.from_dict(planner.jobs["0d5cf2974c0e18de"].spec["config"])
     assert config == TrainConfig.from_dict(train_spec(config))  # nothing is lost: the omitted are the defaults
     spec = train_spec(config)  # and at their defaults, only the first jobs' fields are written
     assert {
         f"{k}.{f}" if isinstance(v, dict) else k for k, v in spec.items() for f in (v if isinstance(v, dict) else [k])
     } == FIRST_FIELDS
+    # Set, an option is part of the hash as every other field is.
+    config = TrainConfig.from_dict(notice)
     for changed in (
         replace(config, curriculum_steps=0, imitation=ImitationConfig(episodes=4)),
         replace(config, network=replace(config.network, task_frame=True)),
         replace(config, ppo=replace(config.ppo, noise_correlation=0.5)),
         replace(config, ppo=replace(config.ppo, bound_coef=1.0)),
+        replace(config, ppo=replace(config.ppo, smooth_coef=0.0)),
     ):
         assert config_hash(train_spec(changed)) != config_hash(train_spec(config))
     assert plan.cells
