@@ -64,9 +64,25 @@ def transfer_policy(
     bases files). S bases babble on each robot as ``changes`` (`TaskSpec.robot_changes`) make it."""
     spec = get_task(task)
     arms = spec.arms(robots)
-    robot_changes = spec.robot_changes(changes, arms)  # bad change files fail before the notice is read
+    spec.robot_changes(changes, arms)  # bad change files fail before the notice is read
     expected = signature_for(_env(spec.env_id, spec.env_kwargs(arms)), spec.env_id)
     notice = Notice.load(notice_path, expected=expected)
+    return plug_notice(notice, task, robots, bases, seed, changes, config)
+
+
+def plug_notice(
+    notice: Notice,
+    task: str,
+    robots: Sequence[Robot],
+    bases: Sequence[str],
+    seed: int = 0,
+    changes: Sequence[Change] = (),
+    config: BasesConfig | None = None,
+) -> ModularPolicy:
+    """`transfer_policy` for a notice in memory (one that fits the task: not checked here)."""
+    spec = get_task(task)
+    arms = spec.arms(robots)
+    robot_changes = spec.robot_changes(changes, arms)
     inputs, outputs = [], []
     for k, (arm, kind, change) in enumerate(zip(arms, bases, robot_changes, strict=True)):
         if kind.endswith(".pt"):

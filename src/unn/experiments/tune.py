@@ -37,14 +37,13 @@ from typing import Any
 
 import numpy as np
 
-from unn.bases.files import make_bases
 from unn.config import from_table, set_path, to_toml
 from unn.evaluation import evaluate
+from unn.experiments.artifacts import plug_notice
 from unn.experiments.processes import in_worker, single_threaded
 from unn.experiments.reproduce.runner import JobBusy, connect_ray, job_lock
 from unn.experiments.train import TrainConfig, train
 from unn.files import atomic_write, read_toml
-from unn.policy.agents import ModularPolicy
 from unn.policy.notice import Notice
 from unn.robots.spec import resolve_arm
 
@@ -192,8 +191,7 @@ def zero_shot_successes(notice: Notice, train: TrainConfig, robot: str, presets:
     """Successes of ``notice`` on presets 0 .. presets-1 with ``robot`` in every robot slot of the task
     of ``train``, through new A bases (the env otherwise as in ``train``)."""
     env = replace(train.env, robots=(robot,) * len(train.env.robots))
-    bases = [make_bases(resolve_arm(r), "A", config=train.bases) for r in env.robots]
-    policy = ModularPolicy(notice, [i for i, _ in bases], [o for _, o in bases])
+    policy = plug_notice(notice, env.task, env.robots, ["A"] * len(env.robots), config=train.bases)
     result = evaluate(env.env_id, policy, presets, num_envs=env.num_envs, **env.env_kwargs())
     return float(result.summary()["successes"])
 
