@@ -52,7 +52,7 @@ def load_policy(run_dir: str | Path) -> tuple[ModularPolicy, TrainConfig]:
 
 
 def transfer_policy(
-    notice_path: str | Path,
+    notice: str | Path | Notice,
     task: str,
     robots: Sequence[Robot],
     bases: Sequence[str],
@@ -60,29 +60,16 @@ def transfer_policy(
     changes: Sequence[Change] = (),
     config: BasesConfig | None = None,
 ) -> ModularPolicy:
-    """A notice plugged zero-shot into other robots through new bases of type A, B or S (or saved
-    bases files). S bases babble on each robot as ``changes`` (`TaskSpec.robot_changes`) make it."""
+    """A notice (a file, or one in memory) plugged zero-shot into other robots through new bases of
+    type A, B or S (or saved bases files). S bases babble on each robot as ``changes``
+    (`TaskSpec.robot_changes`) make it. A file is checked against the task's signature; a notice in
+    memory is taken as fitting it."""
     spec = get_task(task)
     arms = spec.arms(robots)
-    spec.robot_changes(changes, arms)  # bad change files fail before the notice is read
-    expected = signature_for(_env(spec.env_id, spec.env_kwargs(arms)), spec.env_id)
-    notice = Notice.load(notice_path, expected=expected)
-    return plug_notice(notice, task, robots, bases, seed, changes, config)
-
-
-def plug_notice(
-    notice: Notice,
-    task: str,
-    robots: Sequence[Robot],
-    bases: Sequence[str],
-    seed: int = 0,
-    changes: Sequence[Change] = (),
-    config: BasesConfig | None = None,
-) -> ModularPolicy:
-    """`transfer_policy` for a notice in memory (one that fits the task: not checked here)."""
-    spec = get_task(task)
-    arms = spec.arms(robots)
-    robot_changes = spec.robot_changes(changes, arms)
+    robot_changes = spec.robot_changes(changes, arms)  # bad change files fail before the notice is read
+    if not isinstance(notice, Notice):
+        expected = signature_for(_env(spec.env_id, spec.env_kwargs(arms)), spec.env_id)
+        notice = Notice.load(notice, expected=expected)
     inputs, outputs = [], []
     for k, (arm, kind, change) in enumerate(zip(arms, bases, robot_changes, strict=True)):
         if kind.endswith(".pt"):

@@ -39,7 +39,7 @@ import numpy as np
 
 from unn.config import from_table, set_path, to_toml
 from unn.evaluation import evaluate
-from unn.experiments.artifacts import plug_notice
+from unn.experiments.artifacts import transfer_policy
 from unn.experiments.processes import in_worker, single_threaded
 from unn.experiments.reproduce.runner import JobBusy, connect_ray, job_lock
 from unn.experiments.train import TrainConfig, train
@@ -191,7 +191,7 @@ def zero_shot_successes(notice: Notice, train: TrainConfig, robot: str, presets:
     """Successes of ``notice`` on presets 0 .. presets-1 with ``robot`` in every robot slot of the task
     of ``train``, through new A bases (the env otherwise as in ``train``)."""
     env = replace(train.env, robots=(robot,) * len(train.env.robots))
-    policy = plug_notice(notice, env.task, env.robots, ["A"] * len(env.robots), config=train.bases)
+    policy = transfer_policy(notice, env.task, env.robots, ["A"] * len(env.robots), config=train.bases)
     result = evaluate(env.env_id, policy, presets, num_envs=env.num_envs, **env.env_kwargs())
     return float(result.summary()["successes"])
 
