@@ -14,7 +14,7 @@ PRETRAINED = sorted((Path(__file__).parent.parent / "pretrained").glob("*.pt"))
 
 
 def test_there_are_pretrained_notices():
-    assert len(PRETRAINED) == 5
+    assert len(PRETRAINED) == 10  # five untuned, five of the second study (pretrained/README.md)
 
 
 @pytest.mark.parametrize("path", PRETRAINED, ids=lambda p: p.stem)
