@@ -27,19 +27,20 @@ def instruction_stats(notice: str, task: str, robots: list[str], presets: int, h
     spec = get_task(task)
     policy = transfer_policy(notice, task, robots, ["A"] * len(robots))
     phases: dict[str, list[np.ndarray]] = {"approach": [], "hold": []}
-    previous: list[np.ndarray] = []  # the instruction of the step before, in this batch
+    previous = np.zeros(0)  # the instruction of the step before, in this batch
 
     def watch(step: Step) -> None:
+        nonlocal previous
         with torch.no_grad():
             u = policy.distribution(policy.normalize(policy.trained_inputs(step.obs))).mean.numpy()
         if step.t > 0:
             saturated = np.abs(u).max(-1, keepdims=True) > 1.0
-            rows = np.c_[np.abs(u), np.abs(u - previous[0]), saturated][step.live]
+            rows = np.c_[np.abs(u), np.abs(u - previous), saturated][step.live]
             phases["approach" if step.t < hold_after else "hold"].append(rows)
-        previous[:] = [u]
+        previous = u
 
     result = evaluate(spec.env_id, policy, presets, num_envs=presets, watch=watch, **spec.env_kwargs(robots))
-    width = previous[0].shape[-1]
+    width = previous.shape[-1]
     out: dict = {"successes": int(result.success.sum())}
     for phase, rows in phases.items():
         r = np.concatenate(rows)

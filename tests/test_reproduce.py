@@ -94,7 +94,8 @@ def test_options_added_since_the_first_full_jobs_keep_their_hashes_until_used():
     labels = {job.label: h for h, job in planner.jobs.items()}
     assert labels["baseline arm3 s0"] == "0d5cf2974c0e18de" and labels["baseline arm6 s4"] == "337767257a2219b0"
     notice = planner.jobs[labels["notice arm3 A s0"]].spec["config"]
-    assert notice["ppo"]["smooth_coef"] > 0 and labels["notice arm3 A s0"] != "4d6597898cc1f605"
+    assert notice["ppo"]["smooth_coef"] > 0 and labels["notice arm3 A s0"] == "2bb58c157ecca25b"
+    assert labels["evaluate notice arm3 A s0"] == "efbdc7e1cf761504"  # the first jobs': 4d65…, 9560…
     config = TrainConfig.from_dict(planner.jobs["0d5cf2974c0e18de"].spec["config"])
     assert config == TrainConfig.from_dict(train_spec(config))  # nothing is lost: the omitted are the defaults
     spec = train_spec(config)  # and at their defaults, only the first jobs' fields are written

@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import io
+import json
 import signal
 import subprocess
 import sys
@@ -21,8 +22,9 @@ from unn.algorithm.ppo import PPOConfig
 from unn.cli import main
 from unn.envs.tasks import get_task
 from unn.evaluation import evaluate
+from unn.experiments import tune as tune_module
 from unn.experiments.artifacts import transfer_policy
-from unn.experiments.train import EnvConfig, TrainConfig
+from unn.experiments.train import EnvConfig, TrainConfig, train
 from unn.experiments.tune import SEARCH_SPACE, StudySpec, TuneConfig, tune
 from unn.policy.notice import Notice
 
@@ -91,7 +93,8 @@ def test_a_study_killed_mid_trial_resumes_and_writes_a_train_config(tmp_path):
     width = best.params["network.width"]
     assert config["network"]["hidden"] == config["network"]["critic_hidden"] == [width, width]
     assert config["network"]["log_std"] == best.params["network.log_std"]
-    for name in ("learning_rate", "update_epochs", "num_minibatches", "clip_coef", "ent_coef", "gae_lambda", "gamma"):
+    names = ("learning_rate", "update_epochs", "num_minibatches", "clip_coef", "ent_coef", "gae_lambda", "gamma")
+    for name in (*names, "smooth_coef"):
         assert config["ppo"][name] == best.params[f"ppo.{name}"]
     assert config["ppo"]["num_steps"] == 32 and config["env"]["num_envs"] == 8  # the options the study was given
     assert config["total_steps"] == 3_000_000 and config["eval_every"] == 0  # the train budget, not a trial's
@@ -123,6 +126,45 @@ def test_notice_and_baseline_search_the_same_space_and_trials_run_in_parallel(tm
     judged = trials[0].user_attrs["seed0"]
     assert list(judged) == ["own", "arm4", "arm5"] and trials[0].value == pytest.approx(sum(judged.values()) / 3)
     assert "(averaged with zero-shot on ['arm4', 'arm5'] through A bases)" in (notice / "tuned.toml").read_text()
+    # Judging inside training's callback leaves training alone: the same run without it trains the same notice.
+    assert tomllib.loads((notice / "tune.toml").read_text())["tune"]["transfer_robots"] == ["arm4", "arm5"]
+    config = TrainConfig.from_dict(tomllib.loads((notice / "trials" / "0" / "seed0" / "config.toml").read_text()))
+    train(config, tmp_path / "plain")
+    judged_state = Notice.load(notice / "trials" / "0" / "seed0" / "notice.pt").state_dict()
+    plain_state = Notice.load(tmp_path / "plain" / "notice.pt").state_dict()
+    assert all(torch.equal(judged_state[k], plain_state[k]) for k in plain_state)
+
+
+def test_a_notice_trial_is_judged_on_its_own_and_the_transfer_robots_successes(tmp_path, monkeypatch):
+    # Zero-shot counts made distinct, so that a wrong mean shows, at the evaluation mid-trial and at the end.
+    monkeypatch.setattr(
+        tune_module, "zero_shot_successes", lambda notice, train, robot, presets: {"arm4": 1.0, "arm5": 2.0}[robot]
+    )
+    run = tmp_path / "study"
+    code, out = run_cli(
+        ["tune", "--agent", "notice", *TINY[:1], 1, *TINY[2:], "--transfer-robots", "arm4", "arm5", "--run-dir", run]
+    )
+    assert code == 0, out
+    trial = load_study(run).trials[0]
+    with (run / "trials" / "0" / "seed0" / "metrics.csv").open() as f:
+        own_mid = next(float(r["eval_successes"]) for r in csv.DictReader(f) if r["eval_successes"] != "nan")
+    own_end = json.loads((run / "trials" / "0" / "seed0" / "eval.json").read_text())["successes"]
+    assert trial.intermediate_values == {512: (own_mid + 3) / 3, 1024: (own_end + 3) / 3}
+    assert trial.value == (own_end + 3) / 3 and trial.user_attrs["seed0"] == {"own": own_end, "arm4": 1.0, "arm5": 2.0}
+
+
+def test_a_study_of_another_search_space_is_not_continued(tmp_path):
+    run, url = tmp_path / "study", f"sqlite:///{tmp_path / 'elsewhere.db'}"
+    study = optuna.create_study(storage=url, study_name=run.name, direction="maximize")
+    rate = optuna.distributions.FloatDistribution(1e-4, 3e-3, log=True)
+    study.add_trial(
+        optuna.trial.create_trial(
+            params={"ppo.learning_rate": 1e-3}, distributions={"ppo.learning_rate": rate}, value=1.0
+        )
+    )
+    with pytest.raises(ValueError, match=r"searched \['ppo.learning_rate'\], this version searches"):
+        tune(StudySpec(TuneConfig(trials=2)), run, storage=url)
+    assert not run.exists()
 
 
 def test_a_trial_is_judged_zero_shot_as_unn_transfer_evaluates():
@@ -131,7 +173,7 @@ def test_a_trial_is_judged_zero_shot_as_unn_transfer_evaluates():
     spec = StudySpec(TuneConfig(eval_presets=40, transfer_robots=("arm5",)), TrainConfig(env=EnvConfig(num_envs=40)))
     judged = spec.judge(Notice.load(notice_file), 7.0)
     policy = transfer_policy(notice_file, "catcher", ["arm5"], ["A"])
-    expected = evaluate("unn/Catcher-v1", policy, 40, num_envs=40, **get_task("catcher").env_kwargs(["arm5"]))
+    expected = evaluate("unn/Catcher-v1", policy, 40, num_envs=16, **get_task("catcher").env_kwargs(["arm5"]))
     assert judged == {"own": 7.0, "arm5": float(expected.summary()["successes"])}
     assert 30 <= judged["arm5"] <= 40  # the notice holds most of these balls on arm5 (97-105 % of arm3's)
 
@@ -173,7 +215,9 @@ def test_a_trial_worse_than_the_median_is_pruned_at_its_first_evaluation(tmp_pat
         (["--config", "missing.toml"], "config file missing.toml does not exist"),
         (["--storage", "nosuchdb://x"], "cannot open the study storage nosuchdb://x"),
         (["--agent", "baseline", "--transfer-robots", "arm6"], "judges how a notice moves: agent baseline has none"),
-        (["--transfer-robots", "arm99"], "arm99"),
+        (["--transfer-robots", "arm99"], "unknown robot preset 'arm99'"),
+        (["--transfer-robots", "arm4", "arm4"], "TuneConfig.transfer_robots must be distinct, got ['arm4', 'arm4']"),
+        (["--transfer-robots", "arm3"], "TuneConfig.transfer_robots: arm3 is a training robot"),
     ],
 )
 def test_bad_tune_arguments_are_refused_and_nothing_is_written(argv, message, tmp_path, monkeypatch, capsys):

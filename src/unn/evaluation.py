@@ -17,7 +17,7 @@ from typing import Any, Protocol
 import gymnasium as gym
 import numpy as np
 
-from unn.envs.base import TaskEnv, native_env
+from unn.envs.base import BatchedTask, TaskEnv, native_env
 
 
 class Policy(Protocol):
@@ -55,7 +55,9 @@ class EvalResult:
 
 @dataclass(frozen=True)
 class Step:
-    """One step of a batch of preset episodes, as `evaluate` shows it to its ``watch``."""
+    """One step of a batch of preset episodes, as `evaluate` shows it to its ``watch``: after the
+    policy acted and the env stepped (a policy with memory, such as bases that compensate a delay,
+    has already taken this step's ``obs`` in)."""
 
     t: int
     """The step's index in the episodes (0 for the first action)."""
@@ -68,8 +70,8 @@ class Step:
     """The step's info, of every env."""
     live: np.ndarray
     """The envs whose episode was running at this step (padding excluded)."""
-    task: Any
-    """The vector env's task (`unn.envs.base.BatchedTask`), as the step left it."""
+    task: BatchedTask
+    """The vector env's task, as the step left it."""
 
 
 def evaluate(

@@ -4,8 +4,9 @@ A fair comparison tunes both sides alike: the search space is defined once (`SEA
 the trial count, each trial's env-step budget, its training seeds and its evaluation presets are
 one `TuneConfig`, whatever the agent. A trial trains the base config (a ``unn train --config``
 file) with the trial's hyperparameters on every seed; its value is the mean number of successes
-on presets 0 .. N-1, as ``unn train`` evaluates. Every ``eval_every`` env steps the trial is
-evaluated on those presets and Optuna's `MedianPruner` may stop it (through `train`'s callback).
+on presets 0 .. N-1, as ``unn train`` evaluates (for a notice with ``transfer_robots``, averaged
+with its zero-shot successes on those arms). Every ``eval_every`` env steps the trial is judged
+so on those presets and Optuna's `MedianPruner` may stop it (through `train`'s callback).
 
 The study lives in the run folder (``study.db``, an SQLite file; any Optuna storage URL with
 ``storage``), beside ``tune.toml`` (what the study is: checked when the command is rerun) and
@@ -42,7 +43,7 @@ from unn.evaluation import evaluate
 from unn.experiments.artifacts import transfer_policy
 from unn.experiments.processes import in_worker, single_threaded
 from unn.experiments.reproduce.runner import JobBusy, connect_ray, job_lock
-from unn.experiments.train import TrainConfig, train
+from unn.experiments.train import EnvConfig, TrainConfig, train
 from unn.files import atomic_write, read_toml
 from unn.policy.notice import Notice
 from unn.robots.spec import resolve_arm
@@ -134,9 +135,9 @@ class TuneConfig:
     """Seed of the sampler (trial k draws its parameters with seed sampler_seed + k)."""
     transfer_robots: tuple[str, ...] = ()
     """A notice's study only: also judge each evaluation zero-shot on these robots (presets or .toml
-    arm files, the robot in every slot of the task) through A bases; the value is then the mean of the
-    successes on the training robots and on each of these. A notice is for moving, and a study judged
-    on its training arm alone picked one that did not move (README, issue 10)."""
+    arm files, the robot in every slot of the task, unchanged) through A bases; the value is then the
+    mean of the successes on the training robots and on each of these. A notice is for moving, so it
+    is judged by how it moves, not by its training arm alone."""
 
     def __post_init__(self) -> None:
         self.seeds = tuple(self.seeds)
@@ -148,7 +149,11 @@ class TuneConfig:
                 raise ValueError(f"TuneConfig.{name} must be >= 0, got {getattr(self, name)}")
         if not self.seeds or len(set(self.seeds)) != len(self.seeds) or min(self.seeds) < 0:
             raise ValueError(f"TuneConfig.seeds must be distinct integers >= 0, got {list(self.seeds)}")
+        if isinstance(self.transfer_robots, str):
+            raise ValueError(f"TuneConfig.transfer_robots must be a list of robots, got {self.transfer_robots!r}")
         self.transfer_robots = tuple(str(r) for r in self.transfer_robots)
+        if len(set(self.transfer_robots)) != len(self.transfer_robots):
+            raise ValueError(f"TuneConfig.transfer_robots must be distinct, got {list(self.transfer_robots)}")
         for robot in self.transfer_robots:
             resolve_arm(robot)  # an unknown preset or a bad arm file fails here, before any folder is made
 
@@ -170,6 +175,10 @@ class StudySpec:
             )
         if self.tune.transfer_robots and self.train.agent != "notice":
             raise ValueError(f"TuneConfig.transfer_robots judges how a notice moves: agent {self.train.agent} has none")
+        for robot in self.tune.transfer_robots:
+            if robot in self.train.env.robots:
+                raise ValueError(f"TuneConfig.transfer_robots: {robot} is a training robot; give other arms")
+            transfer_env(self.train, robot)  # the task takes it in every slot: fails here, before any folder
         self.trial_config(self.tune.seeds[0])  # a trial's config must be valid before any folder is made
 
     def judge(self, notice: Notice | None, own_successes: float) -> dict[str, float]:
@@ -178,7 +187,8 @@ class StudySpec:
         presets, robots = self.tune.eval_presets, self.tune.transfer_robots
         if not robots:
             return {"own": own_successes}
-        assert notice is not None, "only a notice's study has transfer robots"
+        if not isinstance(notice, Notice):
+            raise TypeError(f"a study with transfer robots judges a Notice, got {type(notice).__name__}")
         return {"own": own_successes, **{r: zero_shot_successes(notice, self.train, r, presets) for r in robots}}
 
     def trial_config(self, seed: int, params: dict[str, Any] | None = None) -> TrainConfig:
@@ -187,10 +197,15 @@ class StudySpec:
         return apply_params(self.train, params or {}, eval_every=self.tune.eval_every, **budget)
 
 
+def transfer_env(train: TrainConfig, robot: str) -> EnvConfig:
+    """The env of ``train`` with ``robot``, unchanged, in every robot slot (a training robot's change
+    file names that robot's joints)."""
+    return replace(train.env, robots=(robot,) * len(train.env.robots), change=())
+
+
 def zero_shot_successes(notice: Notice, train: TrainConfig, robot: str, presets: int) -> float:
-    """Successes of ``notice`` on presets 0 .. presets-1 with ``robot`` in every robot slot of the task
-    of ``train``, through new A bases (the env otherwise as in ``train``)."""
-    env = replace(train.env, robots=(robot,) * len(train.env.robots))
+    """Successes of ``notice`` on presets 0 .. presets-1 of `transfer_env` through new A bases."""
+    env = transfer_env(train, robot)
     policy = transfer_policy(notice, env.task, env.robots, ["A"] * len(env.robots), config=train.bases)
     result = evaluate(env.env_id, policy, presets, num_envs=env.num_envs, **env.env_kwargs())
     return float(result.summary()["successes"])
@@ -201,7 +216,8 @@ class TuneResult:
     run_dir: Path
     best_params: dict[str, Any]
     best_value: float
-    """Mean successes of the best trial on the presets, over its seeds."""
+    """The best trial's value: its mean successes on the presets over its seeds (with the transfer
+    robots', for a notice study that has them)."""
     best_trial: int
     finished: int
     pruned: int
@@ -263,8 +279,8 @@ def tune(
     elif run_dir.exists() and any(run_dir.iterdir()):
         raise ValueError(f"{run_dir} is not empty and holds no study ({SPEC_FILE}): pick another folder")
     url, name = storage_url(run_dir, storage), run_dir.resolve().name
-    if storage:
-        open_study(url, name, spec.tune)  # a storage given must open before anything is written
+    if storage or saved_path.is_file():  # a storage given must open before anything is written
+        check_space(open_study(url, name, spec.tune), run_dir)
     if ray_address:
         ray = connect_ray(ray_address, jobs)
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -282,6 +298,16 @@ def tune(
             for future in [pool.submit(run_worker, *worker_args) for _ in range(jobs)]:
                 future.result()
     return write_tuned_config(spec, run_dir, url)
+
+
+def check_space(study: Any, run_dir: Path) -> None:
+    """Refuse to continue a study whose trials searched another space (one of an older version)."""
+    searched = {name for trial in study.get_trials(deepcopy=False) for name in trial.params}
+    space = {param.name for param in SEARCH_SPACE}
+    if searched and searched != space:
+        raise ValueError(
+            f"{run_dir}'s study searched {sorted(searched)}, this version searches {sorted(space)}: start a new folder"
+        )
 
 
 def _identity(spec: StudySpec) -> dict[str, Any]:
@@ -315,7 +341,7 @@ def write_tuned_config(spec: StudySpec, run_dir: Path, url: str) -> TuneResult:
         f"unn tune: the best of {finished} finished trials ({pruned} pruned) in {run_dir}: trial {best.number},\n"
         f"mean successes {best.value:g} on presets 0 .. {t.eval_presets - 1}{moved} over seeds {list(t.seeds)} "
         f"after {t.trial_steps} env steps.\n"
-        f"Searched: {', '.join(p.name for p in SEARCH_SPACE)}.\n"
+        f"Searched: {', '.join(best.params)}.\n"
         "Train with: unn train --config FILE\n"
     )
     path = atomic_write(run_dir / TUNED_FILE, to_toml(tuned, header))
@@ -385,7 +411,8 @@ def recover_interrupted(study: Any, trials_dir: Path) -> list[int]:
 
 
 def run_trial(trial: Any, spec: StudySpec, folder: Path, study: Any) -> float:
-    """Train the trial's config on every seed; its value is the mean of the final successes."""
+    """Train the trial's config on every seed; its value is the mean over them of what `StudySpec.judge`
+    gives for the final notice."""
     import optuna
 
     params = {param.name: param.suggest(trial) for param in SEARCH_SPACE}
