@@ -46,7 +46,6 @@ from unn.experiments.reproduce.runner import JobBusy, connect_ray, job_lock
 from unn.experiments.train import EnvConfig, TrainConfig, train
 from unn.files import atomic_write, read_toml
 from unn.policy.notice import Notice
-from unn.robots.spec import resolve_arm
 
 TUNED_AGENTS = ("notice", "baseline")
 SPEC_FILE = "tune.toml"
@@ -154,8 +153,6 @@ class TuneConfig:
         self.transfer_robots = tuple(str(r) for r in self.transfer_robots)
         if len(set(self.transfer_robots)) != len(self.transfer_robots):
             raise ValueError(f"TuneConfig.transfer_robots must be distinct, got {list(self.transfer_robots)}")
-        for robot in self.transfer_robots:
-            resolve_arm(robot)  # an unknown preset or a bad arm file fails here, before any folder is made
 
 
 @dataclass
@@ -178,7 +175,7 @@ class StudySpec:
         for robot in self.tune.transfer_robots:
             if robot in self.train.env.robots:
                 raise ValueError(f"TuneConfig.transfer_robots: {robot} is a training robot; give other arms")
-            transfer_env(self.train, robot)  # the task takes it in every slot: fails here, before any folder
+            transfer_env(self.train, robot)  # an unknown arm, or one the task cannot take: fails before any folder
         self.trial_config(self.tune.seeds[0])  # a trial's config must be valid before any folder is made
 
     def judge(self, notice: Notice | None, own_successes: float) -> dict[str, float]:
