@@ -16,7 +16,7 @@ import pytest
 from unn.algorithm.ppo import PPOConfig
 from unn.bases.files import BasesConfig
 from unn.cli import main
-from unn.config import field_docs, from_table, to_toml
+from unn.config import field_docs, from_table, leaf_paths, set_path, to_toml
 from unn.experiments.artifacts import load_policy
 from unn.experiments.reproduce import Planner, load_target, plan_target
 from unn.experiments.run_folder import read_run_config
@@ -43,6 +43,15 @@ def test_field_docstrings_are_read_from_the_source():
     assert docs["gamma"] == "Discount factor."
     assert docs["num_minibatches"].startswith("Minibatches per epoch: the minibatch size is num_envs * num_steps")
     assert field_docs(NetworkConfig)["critic_hidden"] == "Hidden layer widths of the critic (used in training only)."
+
+
+def test_leaf_paths_are_what_set_path_takes():
+    table = {"seed": 0, "ppo": {"gamma": 0.99, "inner": {"x": 1}}, "empty": {}}
+    assert leaf_paths(table) == {"seed", "ppo.gamma", "ppo.inner.x"}
+    rebuilt: dict[str, Any] = {}
+    for path, value in (("seed", 0), ("ppo.gamma", 0.99), ("ppo.inner.x", 1)):
+        set_path(rebuilt, path, value)
+    assert rebuilt == {k: v for k, v in table.items() if v != {}}
 
 
 def test_a_config_survives_toml_and_back():

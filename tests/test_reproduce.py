@@ -12,6 +12,7 @@ import pytest
 
 from unn.algorithm.imitation import ImitationConfig
 from unn.cli import main
+from unn.config import leaf_paths
 from unn.experiments.reproduce import (
     TARGETS,
     Job,
@@ -99,9 +100,7 @@ def test_options_added_since_the_first_full_jobs_keep_their_hashes_until_used():
     config = TrainConfig.from_dict(planner.jobs["0d5cf2974c0e18de"].spec["config"])
     assert config == TrainConfig.from_dict(train_spec(config))  # nothing is lost: the omitted are the defaults
     spec = train_spec(config)  # and at their defaults, only the first jobs' fields are written
-    assert {
-        f"{k}.{f}" if isinstance(v, dict) else k for k, v in spec.items() for f in (v if isinstance(v, dict) else [k])
-    } == FIRST_FIELDS
+    assert leaf_paths(spec) == FIRST_FIELDS
     # Set, an option is part of the hash as every other field is.
     config = TrainConfig.from_dict(notice)
     for changed in (

@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import time
 
 import pytest
 import torch
@@ -91,6 +92,22 @@ def test_a_callback_stops_training_early_and_the_run_is_finished_there(tmp_path)
     assert (run / "notice.pt").is_file() and (run / "bases_0.pt").is_file()
     checkpoint = torch.load(run / "checkpoint.pt", weights_only=True)
     assert checkpoint["ppo"]["global_step"] == 768  # saved where it stopped
+
+
+def test_the_callbacks_own_time_is_not_the_trainings(tmp_path):
+    """A study's judging runs in the callback: the run's seconds, its rows' and its checkpoint's leave it out."""
+
+    def slow(step: int, agent, metrics: dict[str, float]) -> bool:
+        time.sleep(2.0)  # 2 calls: 4 s, far more than the 2 iterations' own training
+        return step >= 512
+
+    run = tmp_path / "run"
+    result = train(TrainConfig(eval_every=256, **TINY), run, callback=slow)
+    assert result.global_step == 512
+    assert result.seconds < 2.0, result.seconds
+    assert json.loads((run / "train.json").read_text())["seconds"] == result.seconds == result.eval["train_seconds"]
+    assert metrics_rows(run)[1]["seconds"] < 2.0
+    assert torch.load(run / "checkpoint.pt", weights_only=True)["seconds"] < 2.0
 
 
 def test_a_callback_that_raises_leaves_a_resumable_run(tmp_path):

@@ -218,6 +218,14 @@ def set_path(table: dict[str, Any], path: str, value: Any) -> None:
     table[name] = value
 
 
+def leaf_paths(table: dict[str, Any], prefix: str = "") -> set[str]:
+    """The dotted paths (``ppo.gamma``) of a nested table's values, as `set_path` takes them."""
+    paths = set()
+    for key, value in table.items():
+        paths |= leaf_paths(value, f"{prefix}{key}.") if isinstance(value, dict) else {prefix + key}
+    return paths
+
+
 # ---------------------------------------------------------------------- TOML out
 def to_toml(config: Any, header: str = "") -> str:
     """``config`` as a TOML file: top-level fields, then one table per section; docstrings as comments.

@@ -246,7 +246,8 @@ TrainCallback = Callable[[int, "ModularPolicy", dict[str, float]], bool | None]
 """``callback(step, agent, metrics)`` after every PPO iteration: the env steps so far, the agent and the
 iteration's metrics row (with ``eval_successes``, ``eval_success_rate`` and ``eval_mean_return`` when
 ``eval_every`` is set: NaN where no evaluation ran). Return True to stop early (the run is then finished
-as at the end of its budget); an exception it raises propagates and leaves the run folder resumable."""
+as at the end of its budget); an exception it raises propagates and leaves the run folder resumable. Its own
+time is not counted in the run's ``seconds``."""
 
 
 def _whole(name: str, value: Any, low: int, high: int | None, what: str = "") -> int:
@@ -472,10 +473,13 @@ def _train_loop(
     checkpoint: dict[str, int | None],
 ) -> TrainResult:
     """The iterations left, checkpointed; then the artifacts and the final evaluation."""
-    start = time.perf_counter()
+    start, in_callback = time.perf_counter(), 0.0
+
+    def seconds() -> float:  # the training's wall time: the callback's own work (a study's judging) is not in it
+        return seconds_before + time.perf_counter() - start - in_callback
 
     def save() -> None:
-        save_checkpoint(run_dir / CHECKPOINT, ppo, seconds_before + time.perf_counter() - start)
+        save_checkpoint(run_dir / CHECKPOINT, ppo, seconds())
         checkpoint["step"] = ppo.global_step
 
     stop = False
@@ -496,31 +500,34 @@ def _train_loop(
             row["curriculum"] = level
         if config.eval_every:
             row.update(_evaluation_during_training(config, agent, ppo))
-            row["seconds"] = seconds_before + time.perf_counter() - start
+            row["seconds"] = seconds()
         metrics.write(row)
         if ppo.iteration % config.checkpoint_every == 0 or ppo.iteration == ppo.iterations:
             save()
         if progress is not None:
             progress(ppo.global_step, ppo.iterations * ppo.batch_size)
-        if callback is not None and callback(ppo.global_step, agent, row):
-            stop = True
-            save()  # the run ends here; its checkpoint says where
-    seconds = seconds_before + time.perf_counter() - start
+        if callback is not None:
+            called = time.perf_counter()
+            stop = bool(callback(ppo.global_step, agent, row))
+            in_callback += time.perf_counter() - called
+            if stop:
+                save()  # the run ends here; its checkpoint says where
+    train_seconds = seconds()
 
     save_artifacts(agent, config, run_dir)
     summary = None
     if config.eval_presets:
         kwargs = config.env_kwargs()
         result = evaluate(config.env_id, agent, config.eval_presets, num_envs=config.env.num_envs, **kwargs)
-        summary = {**result.summary(), "train_seconds": seconds, "train_steps": ppo.global_step}
+        summary = {**result.summary(), "train_seconds": train_seconds, "train_steps": ppo.global_step}
         buffer = io.BytesIO()
         np.savez(buffer, presets=result.presets, returns=result.returns, success=result.success)
         atomic_write(run_dir / "eval_presets.npz", buffer.getvalue())
         atomic_write(run_dir / "eval.json", json.dumps(summary, indent=2))
     # Written last: its presence says the run is complete.
-    done = {"steps": ppo.global_step, "seconds": seconds, "stopped_early": stop}
+    done = {"steps": ppo.global_step, "seconds": train_seconds, "stopped_early": stop}
     atomic_write(run_dir / "train.json", json.dumps(done, indent=2))
-    return TrainResult(run_dir, ppo.global_step, seconds, summary, metrics.rows, stop)
+    return TrainResult(run_dir, ppo.global_step, train_seconds, summary, metrics.rows, stop)
 
 
 def curriculum_level(config: TrainConfig, step: int) -> float:

@@ -178,12 +178,15 @@ class StudySpec:
             transfer_env(self.train, robot)  # an unknown arm, or one the task cannot take: fails before any folder
         self.trial_config(self.tune.seeds[0])  # a trial's config must be valid before any folder is made
 
-    def judge(self, notice: Notice | None, own_successes: float) -> dict[str, float]:
+    def judge(self, notice: Notice | Path | None, own_successes: float) -> dict[str, float]:
         """The successes a trial is judged on at one evaluation: ``own`` (on the training robots, as
-        given) and zero-shot of ``notice`` on each transfer robot; the trial's value is their mean."""
+        given) and zero-shot of ``notice`` (or its file, read only then) on each transfer robot; the
+        trial's value is their mean."""
         presets, robots = self.tune.eval_presets, self.tune.transfer_robots
         if not robots:
             return {"own": own_successes}
+        if isinstance(notice, Path):
+            notice = Notice.load(notice)
         if not isinstance(notice, Notice):
             raise TypeError(f"a study with transfer robots judges a Notice, got {type(notice).__name__}")
         return {"own": own_successes, **{r: zero_shot_successes(notice, self.train, r, presets) for r in robots}}
@@ -441,9 +444,8 @@ def run_trial(trial: Any, spec: StudySpec, folder: Path, study: Any) -> float:
         else:
             resume = run.exists() and any(run.iterdir())
             summary = train(spec.trial_config(seed, params), run, resume=resume, callback=callback).eval
-        notice = Notice.load(run / "notice.pt") if spec.tune.transfer_robots else None
-        judged = spec.judge(notice, float(summary["successes"]))
-        if spec.tune.transfer_robots:
+        judged = spec.judge(run / "notice.pt", float(summary["successes"]))
+        if len(judged) > 1:
             trial.set_user_attr(f"seed{seed}", judged)  # what the value is the mean of
         successes.append(_mean(judged))
         report(offset + spec.tune.trial_steps, successes[-1], prune=k < len(spec.tune.seeds) - 1)
