@@ -134,7 +134,7 @@ def demonstrations(
         success = np.zeros(num_envs, dtype=bool)
         while live.any():
             own, instructions = router.commands_and_instructions(obs)  # the oracle watches every step, once
-            inputs.append(agent.trained_inputs(obs)[live])
+            inputs.append(agent.trained_inputs(obs)[torch.from_numpy(live)])
             labels.append(torch.as_tensor(np.concatenate(instructions, axis=-1)[live], dtype=torch.float32))
             action = router.route(obs, own, instructions) if driver == "oracle" else agent.act(obs)
             obs, _, terminated, truncated, info = vec.step(action)
