@@ -9,6 +9,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import pytest
+import torch
 
 from unn.algorithm.imitation import ImitationConfig
 from unn.cli import main
@@ -430,6 +431,9 @@ def test_a_job_another_process_is_running_is_refused_until_that_process_exits(tm
     # The holder is gone, and with it its lock: the job runs.
     result = runner.run_job("oracle", spec, "abc", str(tmp_path / "jobs"))
     assert result["hash"] == "abc" and (folder / "result.json").is_file()
+    # What it ran on: across kinds of CPU, long trainings are not bit-identical.
+    assert result["ran_on"]["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
+    assert result["ran_on"]["cpu"] and result["ran_on"]["git_commit"] == provenance.git_commit()
 
 
 def test_a_job_finished_meanwhile_is_not_run_again(tmp_path, monkeypatch):

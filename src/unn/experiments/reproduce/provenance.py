@@ -49,6 +49,30 @@ def package_version(package: str) -> str:
         return "unknown"
 
 
+def machine() -> dict[str, str]:
+    """What a job ran on. Long trainings are bit-identical on one kind of CPU but not across kinds: torch
+    picks its kernels by the CPU's instruction sets (``cpu_capability``), and the rounding differences
+    grow over millions of steps."""
+    import torch
+
+    return {
+        "cpu": _cpu_model(),
+        "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+        "torch": package_version("torch"),
+        "git_commit": git_commit(),
+    }
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine() or "unknown"
+
+
 def run_entry(command: str, preset: str, commit: str, dirty: bool | None) -> dict[str, Any]:
     """What one reproduction ran: the command, the code it started with (``commit``, ``dirty``), and
     whether the checkout moved or changed while its jobs ran."""

@@ -24,6 +24,7 @@ from unn.envs.tasks import get_task
 from unn.evaluation import EvalResult
 from unn.experiments.processes import in_worker, single_threaded
 from unn.experiments.reproduce.jobs import JOB_KINDS, Job, resolve_reference
+from unn.experiments.reproduce.provenance import machine
 from unn.experiments.train import TrainConfig
 from unn.files import FolderBusy, atomic_write, folder_lock
 
@@ -47,7 +48,7 @@ def run_job(kind: str, spec: dict[str, Any], job_hash: str, jobs_root: str) -> d
         start = time.perf_counter()
         run = {"train": _run_train, "adapt": _run_adapt}.get(kind)
         output = run(spec, folder, root) if run else _run_evaluation(kind, spec, folder, root)
-        result = {"hash": job_hash, "kind": kind, "seconds": time.perf_counter() - start, **output}
+        result = {"hash": job_hash, "kind": kind, "seconds": time.perf_counter() - start, "ran_on": machine(), **output}
         atomic_write(folder / "result.json", json.dumps(result, indent=2))
     return result
 
