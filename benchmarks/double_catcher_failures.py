@@ -3,7 +3,8 @@
     python benchmarks/double_catcher_failures.py RUN [RUN ...] [--presets 128]
 
 For each trained run folder (a notice or a baseline), rolls its deterministic policy out on presets
-0 .. N-1 and prints: how many episodes end early (the beam fell), how many never get both bars on
+0 .. N-1 and prints: how many episodes end early (the beam fell), when, and whether both bars had
+held it first, how many never get both bars on
 the beam and when the first double contact comes, how many full-length episodes hold the beam
 more than the success's 450 steps, their final distance and angle to the target, and the beam's
 height above the target over time, where both bars hold it (the median over those episodes).
@@ -41,10 +42,12 @@ def diagnose(run: str, n_presets: int, num_envs: int = 64) -> dict[str, float]:
             height[step.t] += list((step.task.beam_pose[:, 1] - step.task.target[:, 1])[live & both])
 
     result = evaluate(config.env_id, policy, n_presets, num_envs=num_envs, watch=watch, **config.env_kwargs())
-    held, full = result.held, result.steps >= config.env.spec.max_episode_steps
+    held, full, nan = result.held, result.steps >= config.env.spec.max_episode_steps, float("nan")
     out = {
         "successes": float(result.success.sum()),
         "ended early": float(np.mean(~full)),
+        "ended early: after both bars held it": float(np.mean(first_both[~full] >= 0)) if (~full).any() else nan,
+        "ended early: median step of the fall": float(np.median(result.steps[~full])) if (~full).any() else nan,
         "never both bars": float(np.mean(first_both < 0)),
         "first double contact (median step)": float(np.median(first_both[first_both >= 0])),
         "full-length: held > 450": float(np.mean(held[full] > SUCCESS_STEPS)),
