@@ -4,7 +4,8 @@
 
 For each trained run folder (a notice or a baseline), rolls its deterministic policy out on presets
 0 .. N-1 and prints: how many episodes end early (the beam fell), when, and whether both bars had
-held it first, how many never get both bars on
+held it first, how far apart the bars hold it (full-length against early-ended episodes), how
+many never get both bars on
 the beam and when the first double contact comes, how many full-length episodes hold the beam
 more than the success's 450 steps, their final distance and angle to the target, and the beam's
 height above the target over time, where both bars hold it (the median over those episodes).
@@ -25,12 +26,20 @@ from unn.experiments.artifacts import load_policy
 
 CHECKPOINTS = (30, 60, 100, 300, 499)
 """Steps at which the beam's height above the target is reported."""
+APART_STEP = 50
+"""Step at which the distance between the two bars holding the beam is reported (before most falls)."""
+
+
+def _median(values: np.ndarray) -> float:
+    values = values[~np.isnan(values)]
+    return float(np.median(values)) if values.size else float("nan")
 
 
 def diagnose(run: str, n_presets: int, num_envs: int = 64) -> dict[str, float]:
     policy, config = load_policy(run)
     first_both, d_pos, d_ori = np.full(n_presets, -1), np.zeros(n_presets), np.zeros(n_presets)
     height: dict[int, list[float]] = {t: [] for t in CHECKPOINTS}
+    apart = np.full(n_presets, np.nan)  # the bar centres' distance at step APART_STEP, where both hold the beam
 
     def watch(step: Step) -> None:
         live, presets = step.live, step.presets[step.live]
@@ -38,6 +47,9 @@ def diagnose(run: str, n_presets: int, num_envs: int = 64) -> dict[str, float]:
         first_both[presets] = np.where(both[live] & (first_both[presets] < 0), step.t, first_both[presets])
         pos, ori = target_errors(step.task.beam_pose, step.task.target)
         d_pos[presets], d_ori[presets] = pos[live], ori[live]  # at the episode's last step, in the end
+        if step.t == APART_STEP:
+            gap = np.linalg.norm(step.task.bars[0][:, :2] - step.task.bars[1][:, :2], axis=-1)
+            apart[presets] = np.where(both[live], gap[live], np.nan)
         if step.t in height:
             height[step.t] += list((step.task.beam_pose[:, 1] - step.task.target[:, 1])[live & both])
 
@@ -48,6 +60,8 @@ def diagnose(run: str, n_presets: int, num_envs: int = 64) -> dict[str, float]:
         "ended early": float(np.mean(~full)),
         "ended early: after both bars held it": float(np.mean(first_both[~full] >= 0)) if (~full).any() else nan,
         "ended early: median step of the fall": float(np.median(result.steps[~full])) if (~full).any() else nan,
+        f"bars apart at step {APART_STEP}, full-length (median, m)": _median(apart[full]),
+        f"bars apart at step {APART_STEP}, ended early (median, m)": _median(apart[~full]),
         "never both bars": float(np.mean(first_both < 0)),
         "first double contact (median step)": float(np.median(first_both[first_both >= 0])),
         "full-length: held > 450": float(np.mean(held[full] > SUCCESS_STEPS)),
