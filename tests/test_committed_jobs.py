@@ -1,0 +1,46 @@
+"""The results/full jobs committed in git (so that its rerun goes on from any clone) are what their
+names say, hold no checkpoints, and are still planned by a target: a job no target plans any more is
+stale and must go."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from unn.experiments.reproduce import TARGETS, Job, Planner, load_target, plan_target
+
+JOBS = Path(__file__).parents[1] / "results" / "full" / "jobs"
+FOLDERS = sorted(JOBS.iterdir()) if JOBS.is_dir() else []
+
+
+def test_every_committed_job_is_named_by_its_spec_and_finished():
+    if not FOLDERS:
+        pytest.skip("no committed jobs")
+    for folder in FOLDERS:
+        job = json.loads((folder / "job.json").read_text())
+        result = json.loads((folder / "result.json").read_text())
+        assert folder.name == f"{job['kind']}-{job['hash']}"
+        assert Job(job["kind"], job["spec"]).hash == job["hash"] == result["hash"], folder.name
+        assert not any(p.name in ("checkpoint.pt", ".lock") or p.suffix == ".tmp" for p in folder.rglob("*"))
+        assert not list(folder.rglob("tensorboard")), folder.name
+        if job["kind"] == "train":
+            config, done = job["spec"]["config"], json.loads((folder / "run" / "train.json").read_text())
+            batch = config["env"]["num_envs"] * config["ppo"]["num_steps"]
+            assert done["steps"] == result["global_step"] == config["total_steps"] // batch * batch, folder.name
+        elif (folder / "eval.npz").is_file():
+            with np.load(folder / "eval.npz") as data:
+                assert int(data["success"].sum()) == result["eval"]["successes"]
+                assert len(data["presets"]) == result["eval"]["episodes"] == job["spec"]["presets"]
+
+
+def test_every_committed_job_is_planned_by_a_target_at_the_full_preset():
+    if not FOLDERS:
+        pytest.skip("no committed jobs")
+    planner = Planner()
+    for name in TARGETS:
+        plan_target(planner, load_target(name), "full")
+    stale = [f.name for f in FOLDERS if f.name.split("-", 1)[1] not in planner.jobs]
+    assert not stale, f"committed jobs that no target plans (delete them): {stale}"
