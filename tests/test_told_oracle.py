@@ -58,10 +58,17 @@ def test_an_unchanged_oracle_commands_bit_for_bit_what_it_did_before_it_could_be
             recorder = Recorder(CatcherOracle(robot, change=change))
             evaluate("unn/Catcher-v1", recorder, 12, num_envs=6, robot=robot)
             assert recorder.digest.hexdigest()[:16] == digest
-    robots = ("arm3", "arm4")
-    recorder = Recorder(DoubleCatcherOracle(robots, change=(None, None)))
-    evaluate("unn/DoubleCatcher-v1", recorder, 6, num_envs=3, robots=robots)
-    assert recorder.digest.hexdigest()[:16] == "2e68a53f29eacd2f"
+    # The double-catcher oracle's commands differ between kinds of CPU in their last bits (numpy's LAPACK
+    # kernels; the hash was 2e68a53f29eacd2f on an earlier session's machine, 5f1938bbd2c36fc9 on an AMD
+    # EPYC, where the code from before the change (5fe4e08~1) gives the same). So they are compared bit
+    # for bit across the ways of giving no change, and by the held steps per preset that code achieved.
+    robots, digests = ("arm3", "arm4"), set()
+    for change in (None, (None, None), (RobotChange(), RobotChange())):
+        recorder = Recorder(DoubleCatcherOracle(robots, change=change))
+        result = evaluate("unn/DoubleCatcher-v1", recorder, 6, num_envs=3, robots=robots)
+        digests.add(recorder.digest.hexdigest())
+        assert result.held.tolist() == [471, 472, 472, 473, 472, 472]
+    assert len(digests) == 1
 
 
 def test_a_change_that_does_not_fit_the_arm_is_refused_naming_the_field():
