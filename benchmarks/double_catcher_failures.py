@@ -59,7 +59,7 @@ def diagnose(run: str, n_presets: int, num_envs: int = 64) -> dict[str, float]:
         "successes": float(result.success.sum()),
         "ended early": float(np.mean(~full)),
         "ended early: after both bars held it": float(np.mean(first_both[~full] >= 0)) if (~full).any() else nan,
-        "ended early: median step of the fall": float(np.median(result.steps[~full])) if (~full).any() else nan,
+        "ended early: median step of the fall": _median(result.steps[~full].astype(float)),
         f"bars apart at step {APART_STEP}, full-length (median, m)": _median(apart[full]),
         f"bars apart at step {APART_STEP}, ended early (median, m)": _median(apart[~full]),
         "never both bars": float(np.mean(first_both < 0)),
