@@ -2,13 +2,14 @@
 
     python benchmarks/double_catcher_failures.py RUN [RUN ...] [--presets 128]
 
-For each trained run folder (a notice or a baseline), rolls its deterministic policy out on presets
-0 .. N-1 and prints: how many episodes end early (the beam fell), when, and whether both bars had
-held it first, how far apart the bars hold it (full-length against early-ended episodes), how
-many never get both bars on
-the beam and when the first double contact comes, how many full-length episodes hold the beam
-more than the success's 450 steps, their final distance and angle to the target, and the beam's
-height above the target over time, where both bars hold it (the median over those episodes).
+For each trained run folder (a notice or a baseline; ``oracle``: the scripted oracle on arm3, arm3),
+rolls its deterministic policy out on presets 0 .. N-1 and prints: how many episodes end early (the
+beam fell), when, and whether both bars had held it first, how far apart the bars hold it and at
+what angle to the beam each bar is held (full-length against early-ended episodes), how many never
+get both bars on the beam and when the first double contact comes, how many full-length episodes
+hold the beam more than the success's 450 steps, their final distance and angle to the target, and
+the beam's height above the target over time, where both bars hold it (the median over those
+episodes).
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import torch
 
 import unn  # noqa: F401  (registers the envs)
 from unn.envs.double_catcher import SUCCESS_ANGLE, SUCCESS_POSITION, SUCCESS_STEPS, target_errors
+from unn.envs.tasks import get_task
 from unn.evaluation import Step, evaluate
 from unn.experiments.artifacts import load_policy
 
@@ -36,10 +38,17 @@ def _median(values: np.ndarray) -> float:
 
 
 def diagnose(run: str, n_presets: int, num_envs: int = 64) -> dict[str, float]:
-    policy, config = load_policy(run)
+    if run == "oracle":
+        task = get_task("double-catcher")
+        policy, env_id, env_kwargs = task.make_oracle(), task.env_id, task.env_kwargs()
+        max_steps = task.max_episode_steps
+    else:
+        policy, config = load_policy(run)
+        env_id, env_kwargs, max_steps = config.env_id, config.env_kwargs(), config.env.spec.max_episode_steps
     first_both, d_pos, d_ori = np.full(n_presets, -1), np.zeros(n_presets), np.zeros(n_presets)
     height: dict[int, list[float]] = {t: [] for t in CHECKPOINTS}
     apart = np.full(n_presets, np.nan)  # the bar centres' distance at step APART_STEP, where both hold the beam
+    tilt = np.full((2, n_presets), np.nan)  # each bar's angle to the beam at step APART_STEP (rad, 0: parallel)
 
     def watch(step: Step) -> None:
         live, presets = step.live, step.presets[step.live]
@@ -50,18 +59,28 @@ def diagnose(run: str, n_presets: int, num_envs: int = 64) -> dict[str, float]:
         if step.t == APART_STEP:
             gap = np.linalg.norm(step.task.bars[0][:, :2] - step.task.bars[1][:, :2], axis=-1)
             apart[presets] = np.where(both[live], gap[live], np.nan)
+            beam = step.task.beam_pose[:, 2]
+            for k, bar in enumerate(step.task.bars):  # the angle between two lines: 0 .. pi/2
+                cos = np.abs(bar[:, 2] * np.cos(beam) + bar[:, 3] * np.sin(beam))
+                tilt[k, presets] = np.where(both[live], np.arccos(np.minimum(cos, 1.0))[live], np.nan)
         if step.t in height:
             height[step.t] += list((step.task.beam_pose[:, 1] - step.task.target[:, 1])[live & both])
 
-    result = evaluate(config.env_id, policy, n_presets, num_envs=num_envs, watch=watch, **config.env_kwargs())
-    held, full, nan = result.held, result.steps >= config.env.spec.max_episode_steps, float("nan")
+    result = evaluate(env_id, policy, n_presets, num_envs=num_envs, watch=watch, **env_kwargs)
+    held, full, nan = result.held, result.steps >= max_steps, float("nan")
     out = {
         "successes": float(result.success.sum()),
         "ended early": float(np.mean(~full)),
         "ended early: after both bars held it": float(np.mean(first_both[~full] >= 0)) if (~full).any() else nan,
+        "dropped after both bars held it (of all episodes)": float(np.mean(~full & (first_both >= 0))),
         "ended early: median step of the fall": _median(result.steps[~full].astype(float)),
         f"bars apart at step {APART_STEP}, full-length (median, m)": _median(apart[full]),
         f"bars apart at step {APART_STEP}, ended early (median, m)": _median(apart[~full]),
+        **{
+            f"bar {k} to beam at step {APART_STEP}, {which} (median, rad)": _median(tilt[k][rows])
+            for k in (0, 1)
+            for which, rows in (("full-length", full), ("ended early", ~full))
+        },
         "never both bars": float(np.mean(first_both < 0)),
         "first double contact (median step)": float(np.median(first_both[first_both >= 0])),
         "full-length: held > 450": float(np.mean(held[full] > SUCCESS_STEPS)),
@@ -76,7 +95,7 @@ def diagnose(run: str, n_presets: int, num_envs: int = 64) -> dict[str, float]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("runs", nargs="+", help="trained double-catcher run folders")
+    parser.add_argument("runs", nargs="+", help="trained double-catcher run folders, or oracle")
     parser.add_argument("--presets", type=int, default=128)
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -84,7 +103,7 @@ def main() -> None:
     for run in args.runs:
         print(f"{run} ({args.presets} presets):")
         for key, value in diagnose(run, args.presets).items():
-            print(f"  {key:45s} {value:8.3f}")
+            print(f"  {key:55s} {value:8.3f}")
 
 
 if __name__ == "__main__":
