@@ -144,7 +144,9 @@ def load_arm(path: str | Path) -> ArmSpec:
 def preset_arm(name: str) -> ArmSpec:
     """One of the shipped presets ``arm3`` ... ``arm6`` (files in ``unn/robots/presets``)."""
     if name not in PRESET_NAMES:
-        raise ValueError(f"unknown robot preset {name!r}; presets are {list(PRESET_NAMES)}")
+        raise ValueError(
+            f"unknown robot preset {name!r}; presets are {list(PRESET_NAMES)}, or give an arm file's path (my_arm.toml)"
+        )
     text = resources.files("unn.robots.presets").joinpath(f"{name}.toml").read_text()
     return arm_from_dict(tomllib.loads(text), name=name)
 
