@@ -30,6 +30,8 @@ CHECKPOINTS = (30, 60, 100, 300, 499)
 """Steps at which the beam's height above the target is reported."""
 APART_STEP = 50
 """Step at which the distance between the two bars holding the beam is reported (before most falls)."""
+BEFORE_LOSS = 5
+"""Steps before the bars last held the beam together at which a dropped beam's spin is reported."""
 
 
 def _median(values: np.ndarray) -> float:
@@ -49,11 +51,15 @@ def diagnose(run: str, n_presets: int, num_envs: int = 64) -> dict[str, float]:
     height: dict[int, list[float]] = {t: [] for t in CHECKPOINTS}
     apart = np.full(n_presets, np.nan)  # the bar centres' distance at step APART_STEP, where both hold the beam
     tilt = np.full((2, n_presets), np.nan)  # each bar's angle to the beam at step APART_STEP (rad, 0: parallel)
+    spin = np.full((n_presets, max_steps), np.nan)  # the beam's angular speed (rad/s), per step
+    last_both = np.full(n_presets, -1)
 
     def watch(step: Step) -> None:
         live, presets = step.live, step.presets[step.live]
         both = step.info["contact_0"] & step.info["contact_1"]
         first_both[presets] = np.where(both[live] & (first_both[presets] < 0), step.t, first_both[presets])
+        last_both[presets] = np.where(both[live], step.t, last_both[presets])
+        spin[presets, step.t] = np.abs(step.task.observe()["task"][live, 6])  # beam_omega
         pos, ori = target_errors(step.task.beam_pose, step.task.target)
         d_pos[presets], d_ori[presets] = pos[live], ori[live]  # at the episode's last step, in the end
         if step.t == APART_STEP:
@@ -68,11 +74,17 @@ def diagnose(run: str, n_presets: int, num_envs: int = 64) -> dict[str, float]:
 
     result = evaluate(env_id, policy, n_presets, num_envs=num_envs, watch=watch, **env_kwargs)
     held, full, nan = result.held, result.steps >= max_steps, float("nan")
+    dropped = ~full & (first_both >= 0)
+    before = np.maximum(last_both[dropped] - BEFORE_LOSS, 0)  # per dropped episode, and full-length ones then
+    spin_dropped = spin[dropped, before] if dropped.any() else np.full(1, nan)
+    spin_full = spin[full][:, before] if dropped.any() and full.any() else np.full(1, nan)
     out = {
         "successes": float(result.success.sum()),
         "ended early": float(np.mean(~full)),
         "ended early: after both bars held it": float(np.mean(first_both[~full] >= 0)) if (~full).any() else nan,
-        "dropped after both bars held it (of all episodes)": float(np.mean(~full & (first_both >= 0))),
+        "dropped after both bars held it (of all episodes)": float(np.mean(dropped)),
+        f"dropped: beam spin {BEFORE_LOSS} steps before the bars lose it (median, rad/s)": _median(spin_dropped),
+        "full-length: beam spin at those same steps (median, rad/s)": _median(spin_full.ravel()),
         "ended early: median step of the fall": _median(result.steps[~full].astype(float)),
         f"bars apart at step {APART_STEP}, full-length (median, m)": _median(apart[full]),
         f"bars apart at step {APART_STEP}, ended early (median, m)": _median(apart[~full]),
@@ -103,7 +115,7 @@ def main() -> None:
     for run in args.runs:
         print(f"{run} ({args.presets} presets):")
         for key, value in diagnose(run, args.presets).items():
-            print(f"  {key:55s} {value:8.3f}")
+            print(f"  {key:68s} {value:8.3f}")
 
 
 if __name__ == "__main__":
