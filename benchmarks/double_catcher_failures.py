@@ -4,7 +4,8 @@
 
 For each trained run folder (a notice or a baseline; ``oracle``: the scripted oracle on arm3, arm3),
 rolls its deterministic policy out on presets 0 .. N-1 and prints: how many episodes end early (the
-beam fell), when, and whether both bars had held it first, how far apart the bars hold it and at
+beam fell), when, and whether both bars had held it first, how fast the beam turned just before
+the bars lost it (against full-length episodes at the same steps), how far apart the bars hold it and at
 what angle to the beam each bar is held (full-length against early-ended episodes), how many never
 get both bars on the beam and when the first double contact comes, how many full-length episodes
 hold the beam more than the success's 450 steps, their final distance and angle to the target, and
