@@ -22,7 +22,13 @@ import numpy as np
 import torch
 
 import unn  # noqa: F401  (registers the envs)
-from unn.envs.double_catcher import SUCCESS_ANGLE, SUCCESS_POSITION, SUCCESS_STEPS, target_errors
+from unn.envs.double_catcher import (
+    SUCCESS_ANGLE,
+    SUCCESS_POSITION,
+    SUCCESS_STEPS,
+    DoubleCatcherTask,
+    target_errors,
+)
 from unn.envs.tasks import get_task
 from unn.evaluation import Step, evaluate
 from unn.experiments.artifacts import load_policy
@@ -31,6 +37,7 @@ CHECKPOINTS = (30, 60, 100, 300, 499)
 """Steps at which the beam's height above the target is reported."""
 APART_STEP = 50
 """Step at which the distance between the two bars holding the beam is reported (before most falls)."""
+OMEGA = DoubleCatcherTask.task_obs.index("beam_omega")
 BEFORE_LOSS = 5
 """Steps before the bars last held the beam together at which a dropped beam's spin is reported."""
 
@@ -60,7 +67,7 @@ def diagnose(run: str, n_presets: int, num_envs: int = 64) -> dict[str, float]:
         both = step.info["contact_0"] & step.info["contact_1"]
         first_both[presets] = np.where(both[live] & (first_both[presets] < 0), step.t, first_both[presets])
         last_both[presets] = np.where(both[live], step.t, last_both[presets])
-        spin[presets, step.t] = np.abs(step.task.observe()["task"][live, 6])  # beam_omega
+        spin[presets, step.t] = np.abs(step.task.observe()["task"][live, OMEGA])
         pos, ori = target_errors(step.task.beam_pose, step.task.target)
         d_pos[presets], d_ori[presets] = pos[live], ori[live]  # at the episode's last step, in the end
         if step.t == APART_STEP:
