@@ -6,7 +6,8 @@ For each trained run folder (a notice or a baseline; ``oracle``: the scripted or
 rolls its deterministic policy out on presets 0 .. N-1 and prints: how many episodes end early (the
 beam fell), when, and whether both bars had held it first, how fast the beam turned just before
 the bars lost it (against full-length episodes at the same steps), how far apart the bars hold it and at
-what angle to the beam each bar is held (full-length against early-ended episodes), how many never
+what angle to the beam each bar is held (full-length against early-ended episodes), how far each
+bar is from its arm's base (as a share of the arm's reach: near 1, the arm is stretched), how many never
 get both bars on the beam and when the first double contact comes, how many full-length episodes
 hold the beam more than the success's 450 steps, their final distance and angle to the target, and
 the beam's height above the target over time, where both bars hold it (the median over those
@@ -38,6 +39,8 @@ CHECKPOINTS = (30, 60, 100, 300, 499)
 APART_STEP = 50
 """Step at which the distance between the two bars holding the beam is reported (before most falls)."""
 OMEGA = DoubleCatcherTask.task_obs.index("beam_omega")
+REACH_STEP = 100
+"""Step at which each bar's distance from its arm's base is reported, where both bars hold the beam."""
 BEFORE_LOSS = 5
 """Steps before the bars last held the beam together at which a dropped beam's spin is reported."""
 
@@ -59,6 +62,7 @@ def diagnose(run: str, n_presets: int, num_envs: int = 64) -> dict[str, float]:
     height: dict[int, list[float]] = {t: [] for t in CHECKPOINTS}
     apart = np.full(n_presets, np.nan)  # the bar centres' distance at step APART_STEP, where both hold the beam
     tilt = np.full((2, n_presets), np.nan)  # each bar's angle to the beam at step APART_STEP (rad, 0: parallel)
+    stretch = np.full((2, n_presets), np.nan)  # each bar's distance from its base / the arm's reach, at REACH_STEP
     spin = np.full((n_presets, max_steps), np.nan)  # the beam's angular speed (rad/s), per step
     last_both = np.full(n_presets, -1)
 
@@ -77,6 +81,10 @@ def diagnose(run: str, n_presets: int, num_envs: int = 64) -> dict[str, float]:
             for k, bar in enumerate(step.task.bars):  # the angle between two lines: 0 .. pi/2
                 cos = np.abs(bar[:, 2] * np.cos(beam) + bar[:, 3] * np.sin(beam))
                 tilt[k, presets] = np.where(both[live], np.arccos(np.minimum(cos, 1.0))[live], np.nan)
+        if step.t == REACH_STEP:
+            for k, (bar, arm) in enumerate(zip(step.task.bars, step.task.body_arms, strict=True)):
+                share = np.linalg.norm(bar[:, :2] - np.asarray(arm.base), axis=-1) / sum(arm.link_lengths)
+                stretch[k, presets] = np.where(both[live], share[live], np.nan)
         if step.t in height:
             height[step.t] += list((step.task.beam_pose[:, 1] - step.task.target[:, 1])[live & both])
 
@@ -100,6 +108,10 @@ def diagnose(run: str, n_presets: int, num_envs: int = 64) -> dict[str, float]:
             f"bar {k} to beam at step {APART_STEP}, {which} (median, rad)": _median(tilt[k][rows])
             for k in (0, 1)
             for which, rows in (("full-length", full), ("ended early", ~full))
+        },
+        **{
+            f"bar {k} from its base at step {REACH_STEP}, of the arm's reach (median)": _median(stretch[k])
+            for k in (0, 1)
         },
         "never both bars": float(np.mean(first_both < 0)),
         "first double contact (median step)": float(np.median(first_both[first_both >= 0])),
