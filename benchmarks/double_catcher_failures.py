@@ -83,7 +83,7 @@ def diagnose(run: str, n_presets: int, num_envs: int = 64) -> dict[str, float]:
                 tilt[k, presets] = np.where(both[live], np.arccos(np.minimum(cos, 1.0))[live], np.nan)
         if step.t == REACH_STEP:
             for k, (bar, arm) in enumerate(zip(step.task.bars, step.task.body_arms, strict=True)):
-                share = np.linalg.norm(bar[:, :2] - np.asarray(arm.base), axis=-1) / sum(arm.link_lengths)
+                share = np.linalg.norm(bar[:, :2] - np.asarray(arm.base), axis=-1) / arm.reach
                 stretch[k, presets] = np.where(both[live], share[live], np.nan)
         if step.t in height:
             height[step.t] += list((step.task.beam_pose[:, 1] - step.task.target[:, 1])[live & both])
