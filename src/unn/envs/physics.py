@@ -182,17 +182,23 @@ class BatchedWorlds:
         self.n_links = start
         self._lower = np.concatenate([arm.joint_lower for arm in self.arms])
         self._upper = np.concatenate([arm.joint_upper for arm in self.arms])
-        self.changes = tuple(changes) if changes is not None else (None,) * len(self.arms)
-        if len(self.changes) != len(self.arms):
-            raise ValueError(f"give one change (or None) per arm: {len(self.arms)} arms, {len(self.changes)} changes")
+        self.set_changes(changes)
+        self._buffer = pymunk.batch.Buffer()
+        self.build()
+
+    def set_changes(self, changes: Sequence[RobotChange | None] | None) -> None:
+        """The arms' physical changes (one `RobotChange` or None each), used from the next `build` on
+        (`restore` builds: a robot that changes mid-episode, `unn.envs.catcher.CatcherTask.change_robot`)."""
+        changes = tuple(changes) if changes is not None else (None,) * len(self.arms)
+        if len(changes) != len(self.arms):
+            raise ValueError(f"give one change (or None) per arm: {len(self.arms)} arms, {len(changes)} changes")
+        self.changes = changes
         self._locked = np.concatenate(
             [
                 np.zeros(a.n_joints, bool) if c is None else c.locked_mask(a)
-                for a, c in zip(self.arms, self.changes, strict=True)
+                for a, c in zip(self.arms, changes, strict=True)
             ]
         )
-        self._buffer = pymunk.batch.Buffer()
-        self.build()
 
     # ------------------------------------------------------------------ building
     def build(self) -> None:

@@ -1,0 +1,87 @@
+"""A robot that changes in the middle of an episode: does the online output base get the skill back?
+(issue 13 item 5)
+
+    python benchmarks/online_adaptation.py [--notice FILE] [--robots arm3 arm5] [--changes FILE...]
+        [--at 100] [--worlds 64] [--episodes 2]
+
+Each of ``--worlds`` worlds lives ``--episodes`` catcher episodes back to back (world w plays presets
+w, w + worlds, ...). At step ``--at`` of the first episode its robot changes
+(`CatcherTask.change_robot`: a joint seizes where it is, a motor weakens, ...) and stays changed.
+The notice drives it zero-shot through A bases, once with the fixed A output base and once with
+the online one (`unn.bases.online.OnlineOutputBase`, which learns each joint's response from its
+own commands as it runs). Printed per robot, change and output base: the successes of each
+episode of the life (the first is the one the change hit), and the env steps from the change to
+the end of the world's first successful episode after it ("steps until success returns", median
+over the worlds that got it back, and how many did not within the life). The row "none" changes
+to the unchanged robot at the same step: the control.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+
+import unn  # noqa: F401  (registers the envs)
+from unn.bases.online import OnlineOutputBase
+from unn.evaluation import Step, evaluate
+from unn.experiments.artifacts import transfer_policy
+from unn.robots.changes import load_change
+
+CHANGES = ("locked_joint", "weak_motor", "friction", "payload", "encoder_offset")
+
+
+def life(notice: str, robot: str, change_file: str | None, online: bool, at: int, worlds: int, episodes: int):
+    """Successes ``(episodes, worlds)`` and episode lengths of one life per world."""
+    change = None if change_file is None else load_change(change_file)
+    policy = transfer_policy(notice, "catcher", [robot], ["A"])
+    if online:
+        policy.outputs = (OnlineOutputBase(policy.outputs[0]),)  # type: ignore[arg-type]
+
+    def watch(step: Step) -> None:
+        if step.t == at and step.presets[0] == 0:  # the first episode of every world
+            step.task.change_robot(change)  # type: ignore[attr-defined]
+
+    result = evaluate("unn/Catcher-v1", policy, worlds * episodes, num_envs=worlds, watch=watch, robot=robot)
+    return result.success.reshape(episodes, worlds), result.steps.reshape(episodes, worlds)
+
+
+def steps_until_success(success: np.ndarray, steps: np.ndarray, at: int) -> np.ndarray:
+    """Per world: env steps from the change (step ``at`` of episode 0) to the end of its first successful
+    episode, NaN if none succeeded."""
+    elapsed = np.cumsum(steps, axis=0) - at
+    first = np.argmax(success, axis=0)
+    return np.where(success.any(axis=0), elapsed[first, np.arange(success.shape[1])], np.nan)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--notice", default="pretrained/catcher_arm3_A_study2_s0.pt")
+    parser.add_argument("--robots", nargs="+", default=["arm3", "arm5"])
+    parser.add_argument("--changes", nargs="+", default=[f"experiments/changes/{c}.toml" for c in CHANGES])
+    parser.add_argument("--at", type=int, default=100, help="the step of the first episode at which the robot changes")
+    parser.add_argument("--worlds", type=int, default=64)
+    parser.add_argument("--episodes", type=int, default=2)
+    args = parser.parse_args()
+    print(f"notice {args.notice}, change at step {args.at}, {args.worlds} worlds x {args.episodes} episodes")
+    print("robot  change          base    successes per episode  steps until success returns (median)  never")
+    for robot in args.robots:
+        for change_file in [None, *args.changes]:
+            name = "none" if change_file is None else Path(change_file).stem
+            for online in (False, True):
+                start = time.perf_counter()
+                success, steps = life(args.notice, robot, change_file, online, args.at, args.worlds, args.episodes)
+                back = steps_until_success(success, steps, args.at)
+                median = np.nanmedian(back) if np.isfinite(back).any() else float("nan")
+                counts = " ".join(f"{int(s)}/{args.worlds}" for s in success.sum(axis=1))
+                print(
+                    f"{robot:6} {name:15} {'online' if online else 'A':7} {counts:22} {median:12.0f}"
+                    f"{int(np.isnan(back).sum()):29}   ({time.perf_counter() - start:.0f} s)",
+                    flush=True,
+                )
+
+
+if __name__ == "__main__":
+    main()

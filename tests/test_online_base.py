@@ -1,0 +1,144 @@
+"""Online adaptation (issue 13 item 5): a robot that changes mid-episode, and the output base that
+learns each joint's response from its own commands while it runs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from unn.bases.analytical import AnalyticalOutputBase
+from unn.bases.online import JointResponse, OnlineOutputBase
+from unn.envs.catcher import CatcherTask
+from unn.robots.changes import RobotChange
+from unn.robots.kinematics import bar_jacobian
+from unn.robots.spec import preset_arm
+
+ARM5 = preset_arm("arm5")
+
+
+def started_task(robot="arm3", change=None, worlds=2):
+    task = CatcherTask(robot, worlds, None, change=change)
+    task.reset_worlds(np.arange(worlds), [0] * worlds, np.random.default_rng(0))
+    return task
+
+
+# ---------------------------------------------------------------------- the robot changes mid-episode
+def test_a_joint_locked_mid_episode_stops_where_it_is_and_the_others_keep_moving():
+    task = started_task()
+    drive = np.full((2, 3), 0.5)
+    for _ in range(5):
+        task.step(drive)
+    moved = task.q[:, 1].copy()
+    task.change_robot(RobotChange(locked_joints=[1]))
+    assert task.q[:, 1] == pytest.approx(moved, abs=1e-9)  # the bodies keep their states
+    before = task.q.copy()
+    for _ in range(20):
+        task.step(drive)
+    assert np.abs(task.q[:, 1] - before[:, 1]).max() < 0.02
+    assert np.abs(task.q[:, 0] - before[:, 0]).min() > 0.1
+    task.reset_worlds(np.arange(2), [0, 0], np.random.default_rng(0))  # the robot stays changed
+    start = task.q[:, 1].copy()
+    for _ in range(10):
+        task.step(drive)
+    assert np.abs(task.q[:, 1] - start).max() < 0.02
+
+
+def test_changing_to_the_same_robot_mid_episode_keeps_every_body_state():
+    task = started_task()
+    for _ in range(7):
+        task.step(np.full((2, 3), -0.3))
+    state = task.worlds.read()
+    task.change_robot(None)
+    assert np.array_equal(task.worlds.read(), state)
+
+
+@pytest.mark.parametrize(
+    "old, new",
+    [(None, RobotChange(delay=2)), (None, RobotChange(link_drift={0: 0.01})), (RobotChange(delay=1), None)],
+)
+def test_a_delay_or_a_link_drift_cannot_start_or_stop_mid_episode(old, new):
+    task = started_task(change=old)
+    state = task.worlds.read()
+    with pytest.raises(ValueError, match="mid-episode"):
+        task.change_robot(new)
+    assert np.array_equal(task.worlds.read(), state)  # refused before anything changed
+
+
+# ---------------------------------------------------------------------- the estimate, by hand
+def test_joint_response_is_least_squares_with_forgetting_and_a_prior():
+    """prior 0.5, forgetting 0.5; joint 0 sent 1 and it did not move, twice; joint 1 sent 0.5, moved 0.5."""
+    response = JointResponse(2, forgetting=0.5, prior=0.5)
+    assert response.gains(1) == pytest.approx(np.array([[1.0, 1.0]]))  # nothing seen: the datasheet's motor
+    response.send(np.array([[1.0, 0.5]]))
+    response.observe(np.array([[0.0, 0.5]]), np.ones((1, 2), bool))
+    # joint 0: (0 + 0.5) / (1 + 0.5); joint 1: (0.25 + 0.5) / (0.25 + 0.5)
+    assert response.gains(1) == pytest.approx(np.array([[1 / 3, 1.0]]))
+    response.send(np.array([[1.0, 0.5]]))
+    response.observe(np.array([[0.0, 0.5]]), np.array([[True, False]]))
+    # joint 0: S_uu = 0.5 * 1 + 1 = 1.5 -> 0.5 / 2; joint 1 not evidence: unchanged
+    assert response.gains(1) == pytest.approx(np.array([[0.25, 1.0]]))
+
+
+def test_joint_response_outlives_episodes_but_not_the_command_awaiting_its_answer():
+    response = JointResponse(1, forgetting=0.9, prior=0.1)
+    response.send(np.array([[1.0], [1.0]]))
+    response.observe(np.array([[0.0], [0.0]]), np.ones((2, 1), bool))
+    learnt = response.gains(2).copy()
+    response.send(np.array([[1.0], [1.0]]))
+    response.reset(np.array([0]))  # world 0 starts an episode: its last command is not answered
+    response.observe(np.array([[0.0], [0.0]]), np.ones((2, 1), bool))
+    assert response.gains(2)[0] == pytest.approx(learnt[0])
+    assert response.gains(2)[1] < learnt[1]
+    copy = JointResponse(1, forgetting=0.9, prior=0.1)
+    copy.load_state_dict(response.state_dict())
+    assert np.array_equal(copy.gains(2), response.gains(2))
+    assert JointResponse(1).gains(3) == pytest.approx(np.ones((3, 1)))  # another batch: the prior
+
+
+@pytest.mark.parametrize("kwargs", [{"forgetting": 1.0}, {"forgetting": 0.0}, {"prior": 0.0}])
+def test_joint_response_refuses_bad_settings(kwargs):
+    with pytest.raises(ValueError):
+        JointResponse(3, **kwargs)
+
+
+# ---------------------------------------------------------------------- the base
+def test_online_base_acts_as_a_until_it_has_seen_its_robot_move():
+    task = started_task("arm5", worlds=3)
+    obs = task.observe()["robot"]
+    instruction = np.random.default_rng(2).uniform(-0.3, 0.3, (3, 3))
+    online = OnlineOutputBase(AnalyticalOutputBase(ARM5))
+    assert np.array_equal(
+        online.joint_actions(instruction, obs), AnalyticalOutputBase(ARM5).joint_actions(instruction, obs)
+    )
+
+
+def test_online_base_learns_a_seized_joint_and_makes_the_twist_with_the_others():
+    """arm5, joint 1 locked: after a second of asking for a slow twist, the locked joint's response is
+    near 0 and the free joints alone make the asked twist, where A keeps leaning on the locked one."""
+    task = started_task("arm5", RobotChange(locked_joints=[1]), worlds=1)
+    online = OnlineOutputBase(AnalyticalOutputBase(ARM5, smoothing=0.0))
+    plain = AnalyticalOutputBase(ARM5, smoothing=0.0)
+    twist = np.array([[0.05, -0.05, 0.05]])  # instruction units: 0.4 m/s, 0.4 m/s, 0.5 rad/s
+    for _ in range(50):
+        task.step(np.clip(online.joint_actions(twist, task.observe()["robot"]), -1.0, 1.0))
+    gains = online.memory.gains(1)[0]
+    assert gains[1] < 0.1 and gains[[0, 2, 3, 4]].min() > 0.8
+    obs = task.observe()["robot"]
+    q = obs[:, :5].astype(float)
+    free = np.array([1.0, 0.0, 1.0, 1.0, 1.0])  # what a locked joint 1 makes of any command
+    made = lambda u: bar_jacobian(ARM5, q)[0] @ (free * u[0] * ARM5.max_joint_speed)  # noqa: E731
+    asked = twist[0] * np.array([8.0, 8.0, 10.0])
+    assert np.abs(made(online.joint_actions(twist, obs)) - asked).max() < 0.05 * np.abs(asked).max()
+    assert np.abs(made(plain.joint_actions(twist, obs)) - asked).max() > 0.2 * np.abs(asked).max()
+
+
+def test_commands_cut_by_the_soft_stop_at_a_joint_limit_are_not_evidence():
+    task = started_task("arm3", worlds=1)
+    upper = np.asarray(task.arm.joint_upper)
+    task.worlds.set_arms(np.arange(1), 0, (upper - 0.01)[None])
+    task._update(task.worlds.read())
+    online = OnlineOutputBase(AnalyticalOutputBase(task.arm, smoothing=0.0))
+    online.memory.send(np.ones((1, 3)))  # into the limits: the physics stops every joint
+    task.step(np.ones((1, 3)))
+    online.joint_actions(np.zeros((1, 3)), task.observe()["robot"])
+    assert online.memory.gains(1) == pytest.approx(np.ones((1, 3)))
