@@ -12,8 +12,10 @@ the online one (`unn.bases.online.OnlineOutputBase`, which learns each joint's r
 own commands as it runs). Printed per robot, change and output base: the successes of each
 episode of the life (the first is the one the change hit), and the env steps from the change to
 the end of the world's first successful episode after it ("steps until success returns", median
-over the worlds that got it back, and how many did not within the life). The row "none" changes
-to the unchanged robot at the same step: the control.
+over the worlds that got it back, and how many did not within the life), and for the online base
+how many steps after the change its estimates settled ("learnt in": median over worlds of the
+last step at which a joint's response was more than 0.1 from where the first episode left it).
+The row "none" changes to the unchanged robot at the same step: the control.
 """
 
 from __future__ import annotations
@@ -40,12 +42,29 @@ def life(notice: str, robot: str, change_file: str | None, online: bool, at: int
     if online:
         policy.outputs = (OnlineOutputBase(policy.outputs[0]),)  # type: ignore[arg-type]
 
+    gains: list[np.ndarray] = []  # the online base's joint responses after each step of the first episode
+
     def watch(step: Step) -> None:
-        if step.t == at and step.presets[0] == 0:  # the first episode of every world
+        if step.presets[0] != 0:  # the first episode of every world
+            return
+        if step.t == at:
             step.task.change_robot(change)  # type: ignore[attr-defined]
+        if online and step.t >= at:
+            gains.append(policy.outputs[0].memory.gains(worlds))  # type: ignore[attr-defined]
 
     result = evaluate("unn/Catcher-v1", policy, worlds * episodes, num_envs=worlds, watch=watch, robot=robot)
-    return result.success.reshape(episodes, worlds), result.steps.reshape(episodes, worlds)
+    return result.success.reshape(episodes, worlds), result.steps.reshape(episodes, worlds), gains
+
+
+def steps_to_learn(gains: list[np.ndarray], tolerance: float = 0.1) -> float:
+    """Median over worlds of the steps after the change until every joint's response stays within
+    ``tolerance`` of where it is at the end of the first episode (NaN without an online base)."""
+    if not gains:
+        return float("nan")
+    g = np.stack(gains)  # (steps, worlds, joints)
+    off = (np.abs(g - g[-1]) > tolerance).any(axis=-1)  # (steps, worlds)
+    last_off = np.where(off.any(axis=0), len(g) - np.argmax(off[::-1], axis=0), 0)
+    return float(np.median(last_off))
 
 
 def steps_until_success(success: np.ndarray, steps: np.ndarray, at: int) -> np.ndarray:
@@ -66,19 +85,22 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=2)
     args = parser.parse_args()
     print(f"notice {args.notice}, change at step {args.at}, {args.worlds} worlds x {args.episodes} episodes")
-    print("robot  change          base    successes per episode  steps until success returns (median)  never")
+    print("robot  change          base    successes per episode  success back after (median steps)  never  learnt in")
     for robot in args.robots:
         for change_file in [None, *args.changes]:
             name = "none" if change_file is None else Path(change_file).stem
             for online in (False, True):
                 start = time.perf_counter()
-                success, steps = life(args.notice, robot, change_file, online, args.at, args.worlds, args.episodes)
+                success, steps, gains = life(
+                    args.notice, robot, change_file, online, args.at, args.worlds, args.episodes
+                )
                 back = steps_until_success(success, steps, args.at)
                 median = np.nanmedian(back) if np.isfinite(back).any() else float("nan")
                 counts = " ".join(f"{int(s)}/{args.worlds}" for s in success.sum(axis=1))
+                seconds = time.perf_counter() - start
                 print(
-                    f"{robot:6} {name:15} {'online' if online else 'A':7} {counts:22} {median:12.0f}"
-                    f"{int(np.isnan(back).sum()):29}   ({time.perf_counter() - start:.0f} s)",
+                    f"{robot:6} {name:15} {'online' if online else 'A':7} {counts:22} {median:14.0f}"
+                    f"{int(np.isnan(back).sum()):25} {steps_to_learn(gains):10.0f}   ({seconds:.0f} s)",
                     flush=True,
                 )
 

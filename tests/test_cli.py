@@ -148,6 +148,18 @@ def test_transfer_to_arm5(notice_run, capsys):
     assert expected + f"mean return {s['mean_return']:.1f}" in out
 
 
+def test_transfer_online_on_a_robot_whose_joint_is_locked(capsys):
+    """`--online` wraps the A output bases in the online ones (unn.bases.online), as `transfer_policy(online=True)`."""
+    notice, locked = "pretrained/catcher_arm3_A_study2_s0.pt", "experiments/changes/locked_joint.toml"
+    argv = ["transfer", notice, "--robot", "arm5", "--change", locked, "--presets", "16"]
+    assert main([*argv, "--online"]) == 0
+    out = capsys.readouterr().out
+    policy = transfer_policy(notice, "catcher", [preset_arm("arm5")], ["A"], changes=[locked], online=True)
+    assert [b.kind for b in policy.outputs] == ["online"]
+    s = evaluate("unn/Catcher-v1", policy, 16, robot="arm5", change=locked).summary()
+    assert f"(A online bases, zero-shot): {s['successes']}/16 successes" in out
+
+
 def test_train_c_bases_under_the_frozen_notice(notice_run, runs):
     notice = notice_run[0] / "notice.pt"
     run = runs / "bases_c"
@@ -257,6 +269,7 @@ def test_bad_arguments_give_a_usage_message(argv, message, capsys):
         (["train", "--agent", "notice", "--bases", "C"], "a notice is trained through fixed bases (A, B or S)"),
         (["train", "--task", "double-catcher", "--robot", "arm3"], "takes 2 robot(s)"),
         (["transfer", "missing.pt", "--robot", "arm5"], "notice file missing.pt does not exist"),
+        (["transfer", "n.pt", "--robot", "arm5", "--bases", "B", "--online"], "online adaptation wraps A output bases"),
         (["render", "--agent", "nowhere"], "nowhere is not a run folder"),
     ],
 )

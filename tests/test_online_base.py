@@ -79,6 +79,15 @@ def test_joint_response_is_least_squares_with_forgetting_and_a_prior():
     assert response.gains(1) == pytest.approx(np.array([[0.25, 1.0]]))
 
 
+def test_a_command_too_small_to_be_evidence_forgets_nothing():
+    response = JointResponse(1, forgetting=0.5, prior=0.5)
+    response.send(np.array([[1.0]]))
+    response.observe(np.array([[0.0]]), np.ones((1, 1), bool))  # S_uv 0, S_uu 1
+    response.send(np.array([[0.04]]))
+    response.observe(np.array([[0.0]]), np.ones((1, 1), bool))  # S_uu 1 + 0.0016, nothing forgotten
+    assert response.gains(1)[0, 0] == pytest.approx(0.5 / 1.5016)
+
+
 def test_joint_response_outlives_episodes_but_not_the_command_awaiting_its_answer():
     response = JointResponse(1, forgetting=0.9, prior=0.1)
     response.send(np.array([[1.0], [1.0]]))

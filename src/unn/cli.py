@@ -222,9 +222,10 @@ def cmd_transfer(args: argparse.Namespace, console: Console) -> int:
     if len(bases) != len(arms):
         raise ValueError(f"give one base type (or one for all) per robot: {len(arms)} robot(s), bases {args.bases}")
     kwargs = task.env_kwargs(arms, args.change or ())  # the change files, checked before the notice is read
-    policy = transfer_policy(args.notice, task.name, arms, bases, changes=args.change or ())
+    policy = transfer_policy(args.notice, task.name, arms, bases, changes=args.change or (), online=args.online)
     result = run_evaluation(console, f"{args.notice} on {robots}", task.env_id, policy, presets, **kwargs)
-    label = f"notice {args.notice} -> {robots}{change_label(task, kwargs)} ({'/'.join(bases)} bases, zero-shot)"
+    kinds = "/".join(bases) + (" online" if args.online else "")
+    label = f"notice {args.notice} -> {robots}{change_label(task, kwargs)} ({kinds} bases, zero-shot)"
     console.print(summary_line(label, result))
     if args.against:
         native, config = load_policy(args.against)
@@ -446,6 +447,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--presets", type=_positive, help=ALL_PRESETS)
     p.add_argument("--against", help="a native run folder on the same robot(s) to compare with")
     p.add_argument("--change", nargs="+", metavar="FILE", help=CHANGE_HELP)
+    p.add_argument(
+        "--online",
+        action="store_true",
+        help="A output bases that learn each joint's response while they run (unn.bases.online); what they "
+        "learn carries over from one batch of presets to the next, as in a robot's life",
+    )
     p.set_defaults(func=cmd_transfer)
 
     p = sub.add_parser(

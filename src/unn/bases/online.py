@@ -8,8 +8,8 @@ operation, with no babbling, no task reward and nothing fitted beforehand:
 
 * each joint's *response* ``g`` is the share of its commanded speed that it delivered one control
   step later, estimated per world by least squares with exponential forgetting (``forgetting``, a
-  memory of about ``1 / (1 - forgetting)`` steps of full-speed commands: a joint not asked to move
-  keeps what it showed) and a prior of 1 (the datasheet's motor) worth
+  memory of about ``1 / (1 - forgetting)`` steps in which the joint was asked to move: one that is
+  not asked keeps what it showed) and a prior of 1 (the datasheet's motor) worth
   ``prior`` steps of a full-speed command: a seized joint's response falls to 0, a weak or
   stiff one's below 1. Steps where the physics' soft stop in front of a joint limit would cut the
   command (`unn.envs.physics.BatchedWorlds.step`) are not evidence and are left out;
@@ -38,19 +38,24 @@ from unn.bases.analytical import AnalyticalOutputBase
 from unn.bases.interface import split_robot_obs
 from unn.envs.physics import PhysicsConfig
 
+EXCITED = 0.05
+"""The smallest command (share of the top speed) whose answer replaces older evidence."""
+
 
 class JointResponse:
     """Per world, the running least-squares estimate of each joint's response to its commands.
 
-    Sums with forgetting ``lam`` in proportion to each sample's weight, ``S_uv = lam^(u^2) S_uv + u v``
-    and ``S_uu = lam^(u^2) S_uu + u^2``, over the steps that count, with ``u`` the command sent (in
-    [-1, 1]) and ``v`` the joint speed measured one control step later (in units of the top speed);
+    Sums with forgetting ``lam``, ``S_uv = lam S_uv + u v`` and ``S_uu = lam S_uu + u^2``, over the
+    steps that count (a command of ``|u| <= EXCITED`` adds its little without forgetting anything),
+    with ``u`` the command sent (in [-1, 1]) and ``v`` the joint speed measured one control step
+    later (in units of the top speed);
     the response is ``(S_uv + prior) / (S_uu + prior)``, clipped to [0, 1]. As
     `unn.bases.prediction.CommandsInFlight`, it follows the batch it acts on: an act on another
-    number of worlds starts a new batch from the prior. ``reset(worlds)`` forgets only the command those worlds were waiting on.
+    number of worlds starts a new batch from the prior. ``reset(worlds)`` forgets only the command
+    those worlds were waiting on.
     """
 
-    def __init__(self, n_joints: int, forgetting: float = 0.95, prior: float = 0.1) -> None:
+    def __init__(self, n_joints: int, forgetting: float = 0.9, prior: float = 0.1) -> None:
         if not 0.0 < forgetting < 1.0:
             raise ValueError(f"forgetting must be in (0, 1), got {forgetting}")
         if prior <= 0.0:
@@ -81,9 +86,9 @@ class JointResponse:
         sums, sent = self._batch(len(speed))
         use = counts & ~np.isnan(sent)
         u = np.where(use, sent, 0.0)
-        # Forget in proportion to what the sample brings (u^2): a joint the base has stopped asking for
-        # keeps what it showed, where a fixed factor would let the prior pull it back (estimator drift).
-        sums *= (self.forgetting ** (u * u))[:, None, :]
+        # Forget only on a step that brings evidence: a joint the base has stopped asking to move keeps
+        # what it showed, where forgetting every step would let the prior pull it back (estimator drift).
+        sums *= np.where(np.abs(u) > EXCITED, self.forgetting, 1.0)[:, None, :]
         sums[:, 0] += u * speed
         sums[:, 1] += u * u
 
@@ -124,7 +129,7 @@ class OnlineOutputBase:
     def __init__(
         self,
         inner: AnalyticalOutputBase,
-        forgetting: float = 0.95,
+        forgetting: float = 0.9,
         prior: float = 0.1,
         dt: float | None = None,
     ) -> None:
