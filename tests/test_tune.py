@@ -94,7 +94,7 @@ def test_a_study_killed_mid_trial_resumes_and_writes_a_train_config(tmp_path):
     assert config["network"]["hidden"] == config["network"]["critic_hidden"] == [width, width]
     assert config["network"]["log_std"] == best.params["network.log_std"]
     names = ("learning_rate", "update_epochs", "num_minibatches", "clip_coef", "ent_coef", "gae_lambda", "gamma")
-    for name in (*names, "smooth_coef"):
+    for name in (*names, "smooth_coef", "bound_coef"):
         assert config["ppo"][name] == best.params[f"ppo.{name}"]
     assert config["ppo"]["num_steps"] == 32 and config["env"]["num_envs"] == 8  # the options the study was given
     assert config["total_steps"] == 3_000_000 and config["eval_every"] == 0  # the train budget, not a trial's

@@ -95,10 +95,11 @@ SEARCH_SPACE: tuple[Param, ...] = (
     Param("network.width", choices=(32, 64, 128, 256), sets=("network.hidden", "network.critic_hidden")),
     Param("network.log_std", -2.0, 0.0),
     Param("ppo.smooth_coef", 0.0, 2.0),
+    Param("ppo.bound_coef", 0.0, 2.0),
 )
 """What `unn tune` searches, for every agent: PPO's main hyperparameters, the networks' width
-(actor and critic, every hidden layer), the trained Gaussian's initial log-std and the weight of
-the temporal smoothness loss."""
+(actor and critic, every hidden layer), the trained Gaussian's initial log-std and the weights of
+the temporal smoothness loss and of the bound loss (the double-catcher's dead zone, README)."""
 
 
 def apply_params(config: TrainConfig, params: dict[str, Any], **fields: Any) -> TrainConfig:
