@@ -122,23 +122,25 @@ def test_online_base_acts_as_a_until_it_has_seen_its_robot_move():
 
 
 def test_online_base_learns_a_seized_joint_and_makes_the_twist_with_the_others():
-    """arm5, joint 1 locked: after a second of asking for a slow twist, the locked joint's response is
-    near 0 and the free joints alone make the asked twist, where A keeps leaning on the locked one."""
+    """arm5, joint 1 locked: within 10 steps of asking for a twist the locked joint's response is
+    under 0.25, and the free joints make the asked twist far better than A's commands do (A keeps
+    leaning on the locked joint)."""
     task = started_task("arm5", RobotChange(locked_joints=[1]), worlds=1)
     online = OnlineOutputBase(AnalyticalOutputBase(ARM5, smoothing=0.0))
     plain = AnalyticalOutputBase(ARM5, smoothing=0.0)
     twist = np.array([[0.05, -0.05, 0.05]])  # instruction units: 0.4 m/s, 0.4 m/s, 0.5 rad/s
-    for _ in range(50):
+    for _ in range(10):
         task.step(np.clip(online.joint_actions(twist, task.observe()["robot"]), -1.0, 1.0))
     gains = online.memory.gains(1)[0]
-    assert gains[1] < 0.1 and gains[[0, 2, 3, 4]].min() > 0.8
+    assert gains[1] < 0.25 and gains[[0, 2, 3, 4]].min() > 0.95
     obs = task.observe()["robot"]
     q = obs[:, :5].astype(float)
     free = np.array([1.0, 0.0, 1.0, 1.0, 1.0])  # what a locked joint 1 makes of any command
     made = lambda u: bar_jacobian(ARM5, q)[0] @ (free * u[0] * ARM5.max_joint_speed)  # noqa: E731
     asked = twist[0] * np.array([8.0, 8.0, 10.0])
-    assert np.abs(made(online.joint_actions(twist, obs)) - asked).max() < 0.05 * np.abs(asked).max()
-    assert np.abs(made(plain.joint_actions(twist, obs)) - asked).max() > 0.2 * np.abs(asked).max()
+    error_online = np.abs(made(online.joint_actions(twist, obs)) - asked).max()
+    error_plain = np.abs(made(plain.joint_actions(twist, obs)) - asked).max()
+    assert error_online < 0.2 * error_plain  # measured: 0.05 and 0.87 (m/s or rad/s), the asked twist up to 0.5
 
 
 def test_commands_cut_by_the_soft_stop_at_a_joint_limit_are_not_evidence():

@@ -19,7 +19,7 @@ operation, with no babbling, no task reward and nothing fitted beforehand:
 
 This is adaptive control's oldest idea (a model's parameters estimated online by recursive least
 squares from the plant's own input and output; Astrom & Wittenmark, *Adaptive Control*), kept to
-one number per joint so that it settles within a few dozen steps. RMA (Kumar et al. 2021) learns
+one number per joint. RMA (Kumar et al. 2021) learns
 its adaptation module by RL in simulation; this one needs no training. What it does not see: link
 lengths that drifted or an encoder that reads off (the joint speeds look right; the bar is
 elsewhere) and an actuation delay (a lag, not a gain; the S base measures it from babbling).
@@ -55,7 +55,7 @@ class JointResponse:
     those worlds were waiting on.
     """
 
-    def __init__(self, n_joints: int, forgetting: float = 0.9, prior: float = 0.1) -> None:
+    def __init__(self, n_joints: int, forgetting: float = 0.95, prior: float = 1.0) -> None:
         if not 0.0 < forgetting < 1.0:
             raise ValueError(f"forgetting must be in (0, 1), got {forgetting}")
         if prior <= 0.0:
@@ -129,8 +129,8 @@ class OnlineOutputBase:
     def __init__(
         self,
         inner: AnalyticalOutputBase,
-        forgetting: float = 0.9,
-        prior: float = 0.1,
+        forgetting: float = 0.95,
+        prior: float = 1.0,
         dt: float | None = None,
     ) -> None:
         self.inner = inner
