@@ -143,6 +143,21 @@ def test_online_base_learns_a_seized_joint_and_makes_the_twist_with_the_others()
     assert error_online < 0.2 * error_plain  # measured: 0.05 and 0.87 (m/s or rad/s), the asked twist up to 0.5
 
 
+def test_a_joint_that_still_answers_most_of_its_commands_is_taken_at_its_datasheet():
+    task = started_task("arm3", worlds=1)
+    obs = task.observe()["robot"]
+    instruction = np.array([[0.2, -0.1, 0.3]])
+    online = OnlineOutputBase(AnalyticalOutputBase(task.arm), trust_above=0.3)
+    online.memory.sums = np.array([[[0.5, 0.0, 0.0], [1.0, 0.0, 0.0]]])  # joint 0 answered half of 2 steps
+    online.memory.sent = np.full((1, 3), np.nan)
+    assert online.memory.gains(1)[0, 0] == pytest.approx(0.75)  # (0.5 + 1) / (1 + 1)
+    assert np.array_equal(
+        online.joint_actions(instruction, obs), AnalyticalOutputBase(task.arm).joint_actions(instruction, obs)
+    )
+    with pytest.raises(ValueError, match="trust_above"):
+        OnlineOutputBase(AnalyticalOutputBase(task.arm), trust_above=1.0)
+
+
 def test_commands_cut_by_the_soft_stop_at_a_joint_limit_are_not_evidence():
     task = started_task("arm3", worlds=1)
     upper = np.asarray(task.arm.joint_upper)

@@ -13,6 +13,8 @@ operation, with no babbling, no task reward and nothing fitted beforehand:
   ``prior`` steps of a full-speed command: a seized joint's response falls to 0, a weak or
   stiff one's below 1. Steps where the physics' soft stop in front of a joint limit would cut the
   command (`unn.envs.physics.BatchedWorlds.step`) are not evidence and are left out;
+* a joint whose response stays above ``trust_above`` is taken at 1: what is learnt is a joint that
+  has (nearly) stopped answering, not one that lags under load;
 * the wrapped base's inverse kinematics then inverts the Jacobian the robot shows, ``J(q) diag(g)``:
   the joints that still move take over what a seized or weak one no longer does (on a redundant arm
   through its minimum-norm solution).
@@ -132,7 +134,15 @@ class OnlineOutputBase:
         forgetting: float = 0.95,
         prior: float = 1.0,
         dt: float | None = None,
+        trust_above: float = 0.3,
     ) -> None:
+        if not 0.0 <= trust_above < 1.0:
+            raise ValueError(f"trust_above must be in [0, 1), got {trust_above}")
+        self.trust_above = float(trust_above)
+        """A joint whose response is above this is taken at its datasheet's (1): the base adapts to a joint
+        that has (nearly) stopped answering, not to one that lags under load, where driving it harder
+        did harm (README: arm3 with a payload kept 124 of 200 presets against A's 181 with no threshold,
+        158 with 0.3; a seized joint's response falls below 0.1)."""
         self.inner = inner
         self.arm = inner.arm
         self.model_jacobian = inner.jacobian
@@ -153,7 +163,8 @@ class OnlineOutputBase:
         q, qdot = split_robot_obs(robot_obs, arm.n_joints)
         speed = qdot / arm.max_joint_speed
         self.memory.observe(speed, self._unhindered(q))
-        self._gains = self.memory.gains(len(q))
+        gains = self.memory.gains(len(q))
+        self._gains = np.where(gains > self.trust_above, 1.0, gains)
         try:
             action = self.inner.joint_actions(instruction, robot_obs)
         finally:
