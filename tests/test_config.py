@@ -354,7 +354,20 @@ def test_an_unset_network_log_std_keeps_each_modules_own_default(tmp_path):
 def test_every_committed_tuned_config_loads(path):
     # `unn train --config FILE` and the experiment files read these; a broken one must not wait for a long run.
     config = from_table(TrainConfig, read_toml(path), str(path))
-    assert config.env.task == "catcher" and config.agent in ("notice", "baseline")
+    task = "double-catcher" if path.name.startswith("double_catcher_") else "catcher"
+    assert config.env.task == task and config.agent in ("notice", "baseline")
+
+
+@pytest.mark.parametrize(("side", "bound_coef"), [("notice", 1.0), ("baseline", 0.0)])
+def test_the_double_catcher_files_are_the_second_study_s_with_the_task_and_the_bound_loss(side, bound_coef):
+    tuned = Path(__file__).parents[1] / "experiments" / "tuned"
+    study = from_table(TrainConfig, read_toml(tuned / f"catcher_arm3_{side}_study2.toml"), "study")
+    double = from_table(TrainConfig, read_toml(tuned / f"double_catcher_arm3_{side}.toml"), "double")
+    env = replace(study.env, task="double-catcher", robots=("arm3", "arm3"))
+    bases = replace(study.bases, types=("A", "A") if side == "notice" else study.bases.types)  # none for the baseline
+    ppo = replace(study.ppo, bound_coef=bound_coef)
+    expected = replace(study, env=env, bases=bases, ppo=ppo, total_steps=5_000_000, eval_presets=1500)
+    assert double == expected
 
 
 def test_the_smooth_notice_config_is_the_study_s_with_two_fields_changed():
