@@ -50,8 +50,8 @@ class JointResponse:
     Sums with forgetting ``lam``, ``S_uv = lam S_uv + u v`` and ``S_uu = lam S_uu + u^2``, over the
     steps that count (a command of ``|u| <= EXCITED`` adds its little without forgetting anything),
     with ``u`` the command sent (in [-1, 1]) and ``v`` the joint speed measured one control step
-    later (in units of the top speed);
-    the response is ``(S_uv + prior) / (S_uu + prior)``, clipped to [0, 1]. As
+    later (in units of the top speed); the response is ``(S_uv + prior) / (S_uu + prior)``, clipped
+    to [0, 1]. As
     `unn.bases.prediction.CommandsInFlight`, it follows the batch it acts on: an act on another
     number of worlds starts a new batch from the prior. ``reset(worlds)`` forgets only the command
     those worlds were waiting on.
@@ -123,7 +123,11 @@ class JointResponse:
 
 class OnlineOutputBase:
     """The A output base on the Jacobian the robot shows, ``J(q) diag(g)``, ``g`` learned online
-    (module docstring). On a robot that has not changed ``g`` stays near 1 and it acts as A does."""
+    (module docstring). On a robot that has not changed ``g`` stays near 1 and it acts as A does.
+
+    It owns ``inner``: the wrapped base's Jacobian becomes the shown one (during each call, the
+    responses of the batch it acts on), so ``inner`` is not to be used on its own afterwards.
+    """
 
     kind = "online"
     trainable = False
