@@ -27,7 +27,6 @@ from pathlib import Path
 import numpy as np
 
 import unn  # noqa: F401  (registers the envs)
-from unn.bases.online import OnlineOutputBase
 from unn.evaluation import Step, evaluate
 from unn.experiments.artifacts import transfer_policy
 from unn.robots.changes import load_change
@@ -38,9 +37,7 @@ CHANGES = ("locked_joint", "weak_motor", "friction", "payload", "encoder_offset"
 def life(notice: str, robot: str, change_file: str | None, online: bool, at: int, worlds: int, episodes: int):
     """Successes ``(episodes, worlds)`` and episode lengths of one life per world."""
     change = None if change_file is None else load_change(change_file)
-    policy = transfer_policy(notice, "catcher", [robot], ["A"])
-    if online:
-        policy.outputs = (OnlineOutputBase(policy.outputs[0]),)  # type: ignore[arg-type]
+    policy = transfer_policy(notice, "catcher", [robot], ["A"], online=online)
 
     gains: list[np.ndarray] = []  # the online base's joint responses after each step of the first episode
 
@@ -50,7 +47,7 @@ def life(notice: str, robot: str, change_file: str | None, online: bool, at: int
         if step.t == at:
             step.task.change_robot(change)  # type: ignore[attr-defined]
         if online and step.t >= at:
-            gains.append(policy.outputs[0].memory.gains(worlds))  # type: ignore[attr-defined]
+            gains.append(policy.outputs[0].memory.gains(worlds))  # type: ignore[attr-defined]  (an OnlineOutputBase)
 
     result = evaluate("unn/Catcher-v1", policy, worlds * episodes, num_envs=worlds, watch=watch, robot=robot)
     return result.success.reshape(episodes, worlds), result.steps.reshape(episodes, worlds), gains
