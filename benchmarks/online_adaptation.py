@@ -2,7 +2,7 @@
 (issue 13 item 5)
 
     python benchmarks/online_adaptation.py [--notice FILE] [--robots arm3 arm5] [--changes FILE...]
-        [--at 100] [--worlds 64] [--episodes 2]
+        [--at 100] [--until STEP] [--worlds 64] [--episodes 2]
 
 Each of ``--worlds`` worlds lives ``--episodes`` catcher episodes back to back (world w plays presets
 w, w + worlds, ...). At step ``--at`` of the first episode its robot changes
@@ -15,7 +15,9 @@ the end of the world's first successful episode after it ("steps until success r
 over the worlds that got it back, and how many did not within the life), and for the online base
 how many steps after the change its estimates settled ("learnt in": median over worlds of the
 last step at which a joint's response was more than 0.1 from where the first episode left it).
-The row "none" changes to the unchanged robot at the same step: the control.
+The row "none" changes to the unchanged robot at the same step: the control. With ``--until`` the
+fault is transient: at that step of the first episode the robot is mended (it changes back to the
+unchanged robot) and stays so, which asks whether the online base trusts a joint that answers again.
 """
 
 from __future__ import annotations
@@ -34,7 +36,16 @@ from unn.robots.changes import load_change
 CHANGES = ("locked_joint", "weak_motor", "friction", "payload", "encoder_offset")
 
 
-def life(notice: str, robot: str, change_file: str | None, online: bool, at: int, worlds: int, episodes: int):
+def life(
+    notice: str,
+    robot: str,
+    change_file: str | None,
+    online: bool,
+    at: int,
+    worlds: int,
+    episodes: int,
+    until: int | None = None,
+):
     """Successes ``(episodes, worlds)`` and episode lengths of one life per world."""
     change = None if change_file is None else load_change(change_file)
     policy = transfer_policy(notice, "catcher", [robot], ["A"], online=online)
@@ -46,6 +57,8 @@ def life(notice: str, robot: str, change_file: str | None, online: bool, at: int
             return
         if step.t == at:
             step.task.change_robot(change)  # type: ignore[attr-defined]
+        if step.t == until:
+            step.task.change_robot(None)  # type: ignore[attr-defined]
         if online and step.t >= at:
             gains.append(policy.outputs[0].memory.gains(worlds))  # type: ignore[attr-defined]  (an OnlineOutputBase)
 
@@ -78,10 +91,14 @@ def main() -> None:
     parser.add_argument("--robots", nargs="+", default=["arm3", "arm5"])
     parser.add_argument("--changes", nargs="+", default=[f"experiments/changes/{c}.toml" for c in CHANGES])
     parser.add_argument("--at", type=int, default=100, help="the step of the first episode at which the robot changes")
+    parser.add_argument("--until", type=int, help="the step of the first episode at which the robot is mended")
     parser.add_argument("--worlds", type=int, default=64)
     parser.add_argument("--episodes", type=int, default=2)
     args = parser.parse_args()
-    print(f"notice {args.notice}, change at step {args.at}, {args.worlds} worlds x {args.episodes} episodes")
+    if args.until is not None and not args.at < args.until < 500:
+        parser.error(f"--until must be after --at ({args.at}) and within the first episode (< 500)")
+    mended = "" if args.until is None else f", mended at step {args.until}"
+    print(f"notice {args.notice}, change at step {args.at}{mended}, {args.worlds} worlds x {args.episodes} episodes")
     print("robot  change          base    successes per episode  success back after (median steps)  never  learnt in")
     for robot in args.robots:
         for change_file in [None, *args.changes]:
@@ -89,7 +106,7 @@ def main() -> None:
             for online in (False, True):
                 start = time.perf_counter()
                 success, steps, gains = life(
-                    args.notice, robot, change_file, online, args.at, args.worlds, args.episodes
+                    args.notice, robot, change_file, online, args.at, args.worlds, args.episodes, args.until
                 )
                 back = steps_until_success(success, steps, args.at)
                 median = np.nanmedian(back) if np.isfinite(back).any() else float("nan")

@@ -122,9 +122,10 @@ def test_online_base_acts_as_a_until_it_has_seen_its_robot_move():
 
 
 def test_online_base_learns_a_seized_joint_and_makes_the_twist_with_the_others():
-    """arm5, joint 1 locked: within 10 steps of asking for a twist the locked joint's response is
-    under 0.25, and the free joints make the asked twist far better than A's commands do (A keeps
-    leaning on the locked joint)."""
+    """arm5, joint 1 locked: within 10 steps of asking for a twist the locked joint is distrusted (its
+    response at most ``trust_above``; measured 0.28, 0.23 before distrusted joints forgot at every step),
+    and the free joints make the asked twist far better than A's commands do (A keeps leaning on the
+    locked joint)."""
     task = started_task("arm5", RobotChange(locked_joints=[1]), worlds=1)
     online = OnlineOutputBase(AnalyticalOutputBase(ARM5, smoothing=0.0))
     plain = AnalyticalOutputBase(ARM5, smoothing=0.0)
@@ -132,7 +133,7 @@ def test_online_base_learns_a_seized_joint_and_makes_the_twist_with_the_others()
     for _ in range(10):
         task.step(np.clip(online.joint_actions(twist, task.observe()["robot"]), -1.0, 1.0))
     gains = online.memory.gains(1)[0]
-    assert gains[1] < 0.25 and gains[[0, 2, 3, 4]].min() > 0.95
+    assert gains[1] <= online.trust_above and gains[[0, 2, 3, 4]].min() > 0.95
     obs = task.observe()["robot"]
     q = obs[:, :5].astype(float)
     free = np.array([1.0, 0.0, 1.0, 1.0, 1.0])  # what a locked joint 1 makes of any command
@@ -168,3 +169,43 @@ def test_commands_cut_by_the_soft_stop_at_a_joint_limit_are_not_evidence():
     task.step(np.ones((1, 3)))
     online.joint_actions(np.zeros((1, 3)), task.observe()["robot"])
     assert online.memory.gains(1) == pytest.approx(np.ones((1, 3)))
+
+
+def test_a_joint_written_off_forgets_at_every_step_until_the_prior_brings_it_back():
+    """Joint 0 at response 0 (S_uv = -1, S_uu = 5) and asked for nothing (zero instruction at rest):
+    each step forgets its sums by 0.95, so after k steps the response is (1 - x) / (5x + 1) with
+    x = 0.95^k; it passes 0.3 when x < 0.28, at k = 25 (x = 0.2774: 0.3027), and is then trusted
+    and forgets no more (nothing asked, nothing learnt)."""
+    task = started_task("arm3", worlds=1)
+    obs = task.observe()["robot"]
+    online = OnlineOutputBase(AnalyticalOutputBase(task.arm))
+    online.memory.sums = np.array([[[-1.0, 0.0, 0.0], [5.0, 0.0, 0.0]]])
+    online.memory.sent = np.full((1, 3), np.nan)
+    seen = []
+    for _ in range(30):
+        online.joint_actions(np.zeros((1, 3)), obs)
+        seen.append(online.memory.gains(1)[0, 0])
+    x = 0.95 ** np.minimum(np.arange(1, 31), 25)
+    assert seen == pytest.approx((1 - x) / (5 * x + 1))
+    assert seen[23] < 0.3 < seen[24]
+
+
+@pytest.mark.parametrize("locked", [False, True])
+def test_a_joint_written_off_is_tried_again_used_if_it_answers_and_found_out_if_seized(locked):
+    """From the same belief (joint 0 at response 0), 200 steps of a moving instruction on arm3: a free
+    joint 0 is trusted again within 10 steps and ends at its datasheet's 1; a locked one stays distrusted
+    on every step (measured: trusted at step 6 and 1.00; distrusted throughout, at most 0.25)."""
+    task = started_task("arm3", RobotChange(locked_joints=[0]) if locked else None, worlds=1)
+    online = OnlineOutputBase(AnalyticalOutputBase(task.arm))
+    online.memory.sums = np.array([[[-1.0, 0.0, 0.0], [5.0, 0.0, 0.0]]])
+    online.memory.sent = np.full((1, 3), np.nan)
+    gains = []
+    for t in range(200):
+        twist = 0.05 * np.sin(np.array([[t / 10, t / 13, t / 17]]))
+        task.step(np.clip(online.joint_actions(twist, task.observe()["robot"]), -1.0, 1.0))
+        gains.append(online.memory.gains(1)[0, 0])
+    g = np.array(gains)
+    if locked:
+        assert g.max() <= 0.3
+    else:
+        assert np.argmax(g > 0.3) < 10 and g[-1] > 0.95

@@ -17,7 +17,11 @@ operation, with no babbling, no task reward and nothing fitted beforehand:
   has (nearly) stopped answering, not one that lags under load;
 * the wrapped base's inverse kinematics then inverts the Jacobian the robot shows, ``J(q) diag(g)``:
   the joints that still move take over what a seized or weak one no longer does (on a redundant arm
-  through its minimum-norm solution).
+  through its minimum-norm solution);
+* a distrusted joint forgets its evidence at every step, asked to move or not, so the prior brings it
+  back to trust within some 25 steps and its next commands test it again: a joint freed again (or one
+  that only stalled under a load) is used again, a seized one is found out again. Without this, a
+  joint whose estimate reached 0 would be asked for nothing, show nothing, and stay unused for good.
 
 This is adaptive control's oldest idea (a model's parameters estimated online by recursive least
 squares from the plant's own input and output; Astrom & Wittenmark, *Adaptive Control*), kept to
@@ -81,6 +85,11 @@ class JointResponse:
         """Each world's joint responses, ``(W, n)`` in [0, 1] (1 for a batch not seen yet)."""
         sums, _ = self._batch(n_worlds)
         return np.clip((sums[:, 0] + self.prior) / (sums[:, 1] + self.prior), 0.0, 1.0)
+
+    def forget(self, joints: np.ndarray) -> None:
+        """One step of forgetting for the ``joints`` ``(W, n)`` (a mask), whatever they were asked."""
+        sums, _ = self._batch(len(joints))
+        sums *= np.where(joints, self.forgetting, 1.0)[:, None, :]
 
     def observe(self, speed: np.ndarray, counts: np.ndarray) -> None:
         """The joint speeds ``(W, n)`` (units of the top speed) measured after the last commands;
@@ -168,7 +177,9 @@ class OnlineOutputBase:
         speed = qdot / arm.max_joint_speed
         self.memory.observe(speed, self._unhindered(q))
         gains = self.memory.gains(len(q))
-        self._gains = np.where(gains > self.trust_above, 1.0, gains)
+        distrusted = gains <= self.trust_above
+        self.memory.forget(distrusted)  # re-tried, not written off (module docstring)
+        self._gains = np.where(distrusted, gains, 1.0)
         try:
             action = self.inner.joint_actions(instruction, robot_obs)
         finally:
