@@ -154,8 +154,8 @@ class OnlineOutputBase:
         self.trust_above = float(trust_above)
         """A joint whose response is above this is taken at its datasheet's (1): the base adapts to a joint
         that has (nearly) stopped answering, not to one that lags under load, where driving it harder
-        did harm (README: arm3 with a payload kept 124 of 200 presets against A's 181 with no threshold,
-        158 with 0.3; a seized joint's response falls below 0.1)."""
+        did harm (README: with no threshold arm3 with a payload kept 124 of 200 presets against A's 181;
+        a seized joint's response falls below 0.1)."""
         self.inner = inner
         self.arm = inner.arm
         self.model_jacobian = inner.jacobian
