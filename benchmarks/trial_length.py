@@ -44,6 +44,9 @@ def main() -> None:
     parser.add_argument("--window", type=float, default=2e5, help="env steps averaged before each --at step")
     parser.add_argument("--group", nargs="*", default=[], help="also correlate within runs whose folder name starts so")
     args = parser.parse_args()
+    for run in args.runs:
+        if not ((run / "metrics.csv").is_file() and (run / "eval.json").is_file()):
+            parser.error(f"{run}: not a finished `unn train` run folder (needs metrics.csv and eval.json)")
     table = []
     for run in args.runs:
         final = json.loads((run / "eval.json").read_text())["successes"]
