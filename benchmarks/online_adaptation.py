@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 import unn  # noqa: F401  (registers the envs)
+from unn.envs.base import MAX_EPISODE_STEPS
 from unn.evaluation import Step, evaluate
 from unn.experiments.artifacts import transfer_policy
 from unn.robots.changes import load_change
@@ -95,8 +96,8 @@ def main() -> None:
     parser.add_argument("--worlds", type=int, default=64)
     parser.add_argument("--episodes", type=int, default=2)
     args = parser.parse_args()
-    if args.until is not None and not args.at < args.until < 500:
-        parser.error(f"--until must be after --at ({args.at}) and within the first episode (< 500)")
+    if args.until is not None and not args.at < args.until < MAX_EPISODE_STEPS:
+        parser.error(f"--until must be after --at ({args.at}) and within an episode (< {MAX_EPISODE_STEPS})")
     mended = "" if args.until is None else f", mended at step {args.until}"
     print(f"notice {args.notice}, change at step {args.at}{mended}, {args.worlds} worlds x {args.episodes} episodes")
     print("robot  change          base    successes per episode  success back after (median steps)  never  learnt in")
