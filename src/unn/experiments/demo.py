@@ -108,7 +108,7 @@ def run_demo(demo: DemoConfig, console: Console) -> dict:
     for name, result in results.items():
         s = result.summary()
         arm = name.split()[-2] if "->" in name else "arm3"
-        ratio = f"{s['successes'] / max(reference, 1):.0%}"
+        ratio = f"{s['successes'] / reference:.0%}" if reference else "-"  # no ratio to a notice that never succeeds
         table.add_row(name, arm, str(s["successes"]), f"{s['success_rate']:.1%}", f"{s['mean_return']:.1f}", ratio)
         summary[name] = s
     console.print(table)
