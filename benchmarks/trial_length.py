@@ -20,15 +20,20 @@ from pathlib import Path
 import numpy as np
 
 
-def early(metrics: Path, step: float, window: float) -> tuple[float, float]:
-    """Mean training success rate and mean return over the rows in (step - window, step]."""
+def read_metrics(metrics: Path) -> np.ndarray:
+    """``(rows, 3)``: step, training success rate and mean return of each metrics.csv row."""
     with metrics.open() as f:
-        rows = [r for r in csv.DictReader(f) if step - window < float(r["step"]) <= step]
-    if not rows:
-        raise SystemExit(f"{metrics}: no row between steps {step - window:g} and {step:g}")
-    return float(np.mean([float(r["success_rate"]) for r in rows])), float(
-        np.mean([float(r["return_mean"]) for r in rows])
-    )
+        return np.array(
+            [[float(r["step"]), float(r["success_rate"]), float(r["return_mean"])] for r in csv.DictReader(f)]
+        )
+
+
+def early(metrics: np.ndarray, step: float, window: float, name: str) -> tuple[float, float]:
+    """Mean training success rate and mean return over the rows in (step - window, step]."""
+    rows = metrics[(metrics[:, 0] > step - window) & (metrics[:, 0] <= step)]
+    if not len(rows):
+        raise SystemExit(f"{name}: no row between steps {step - window:g} and {step:g}")
+    return float(rows[:, 1].mean()), float(rows[:, 2].mean())
 
 
 def spearman(a: list[float], b: list[float]) -> float:
@@ -50,7 +55,8 @@ def main() -> None:
     table = []
     for run in args.runs:
         final = json.loads((run / "eval.json").read_text())["successes"]
-        table.append((run.name, [early(run / "metrics.csv", s, args.window) for s in args.at], final))
+        metrics = read_metrics(run / "metrics.csv")
+        table.append((run.name, [early(metrics, s, args.window, str(run)) for s in args.at], final))
     head = "  ".join(f"success@{s:g} return@{s:g}" for s in args.at)
     print(f"{'run':24s} {head}  final successes")
     for name, measures, final in table:

@@ -16,6 +16,12 @@ from unn.robots.spec import preset_arm
 ARM5 = preset_arm("arm5")
 
 
+def believe(online, s_uv, s_uu):
+    """Give the (one-world) base these sums of evidence, with no command awaiting its answer."""
+    online.memory.sums = np.array([[s_uv, s_uu]], dtype=float)
+    online.memory.sent = np.full((1, len(s_uv)), np.nan)
+
+
 def started_task(robot="arm3", change=None, worlds=2):
     task = CatcherTask(robot, worlds, None, change=change)
     task.reset_worlds(np.arange(worlds), [0] * worlds, np.random.default_rng(0))
@@ -149,8 +155,7 @@ def test_a_joint_that_still_answers_most_of_its_commands_is_taken_at_its_datashe
     obs = task.observe()["robot"]
     instruction = np.array([[0.2, -0.1, 0.3]])
     online = OnlineOutputBase(AnalyticalOutputBase(task.arm), trust_above=0.3)
-    online.memory.sums = np.array([[[0.5, 0.0, 0.0], [1.0, 0.0, 0.0]]])  # joint 0 answered half of 2 steps
-    online.memory.sent = np.full((1, 3), np.nan)
+    believe(online, [0.5, 0.0, 0.0], [1.0, 0.0, 0.0])  # joint 0 answered half of 2 steps
     assert online.memory.gains(1)[0, 0] == pytest.approx(0.75)  # (0.5 + 1) / (1 + 1)
     assert np.array_equal(
         online.joint_actions(instruction, obs), AnalyticalOutputBase(task.arm).joint_actions(instruction, obs)
@@ -179,8 +184,7 @@ def test_a_joint_written_off_forgets_at_every_step_until_the_prior_brings_it_bac
     task = started_task("arm3", worlds=1)
     obs = task.observe()["robot"]
     online = OnlineOutputBase(AnalyticalOutputBase(task.arm))
-    online.memory.sums = np.array([[[-1.0, 0.0, 0.0], [5.0, 0.0, 0.0]]])
-    online.memory.sent = np.full((1, 3), np.nan)
+    believe(online, [-1.0, 0.0, 0.0], [5.0, 0.0, 0.0])
     seen = []
     for _ in range(30):
         online.joint_actions(np.zeros((1, 3)), obs)
@@ -197,8 +201,7 @@ def test_a_joint_written_off_is_tried_again_used_if_it_answers_and_found_out_if_
     on every step (measured: trusted at step 6 and 1.00; distrusted throughout, at most 0.25)."""
     task = started_task("arm3", RobotChange(locked_joints=[0]) if locked else None, worlds=1)
     online = OnlineOutputBase(AnalyticalOutputBase(task.arm))
-    online.memory.sums = np.array([[[-1.0, 0.0, 0.0], [5.0, 0.0, 0.0]]])
-    online.memory.sent = np.full((1, 3), np.nan)
+    believe(online, [-1.0, 0.0, 0.0], [5.0, 0.0, 0.0])
     gains = []
     for t in range(200):
         twist = 0.05 * np.sin(np.array([[t / 10, t / 13, t / 17]]))
