@@ -3,21 +3,23 @@
 
     python benchmarks/online_adaptation.py [--notice FILE] [--robots arm3 arm5] [--changes FILE...]
         [--at 100] [--until STEP] [--worlds 64] [--episodes 2]
+    python benchmarks/online_adaptation.py --task double-catcher [--robots arm3 arm3] [--arm 0] ...
 
-Each of ``--worlds`` worlds lives ``--episodes`` catcher episodes back to back (world w plays presets
-w, w + worlds, ...). At step ``--at`` of the first episode its robot changes
-(`CatcherTask.change_robot`: a joint seizes where it is, a motor weakens, ...) and stays changed.
-The notice drives it zero-shot through A bases, once with the fixed A output base and once with
-the online one (`unn.bases.online.OnlineOutputBase`, which learns each joint's response from its
-own commands as it runs). Printed per robot, change and output base: the successes of each
-episode of the life (the first is the one the change hit), and the env steps from the change to
-the end of the world's first successful episode after it ("steps until success returns", median
-over the worlds that got it back, and how many did not within the life), and for the online base
-how many steps after the change its estimates settled ("learnt in": median over worlds of the
-last step at which a joint's response was more than 0.1 from where the first episode left it).
-The row "none" changes to the unchanged robot at the same step: the control. With ``--until`` the
-fault is transient: at that step of the first episode the robot is mended (it changes back to the
-unchanged robot) and stays so, which asks whether the online base trusts a joint that answers again.
+Each of ``--worlds`` worlds lives ``--episodes`` episodes back to back (world w plays presets w, w +
+worlds, ...). At step ``--at`` of the first episode its robot changes (`BatchedTask.change_robots`:
+a joint seizes where it is, a motor weakens, ...) and stays changed. On the double-catcher (``--task
+double-catcher``) ``--robots`` is the pair and only arm ``--arm`` changes; a success is then the
+pair's. The notice drives it zero-shot through A bases, once with the fixed A output base and once
+with the online one (`unn.bases.online.OnlineOutputBase`, which learns each joint's response from
+its own commands as it runs). Printed per robot, change and output base: the successes of each
+episode of the life (the first is the one the change hit), and the env steps from the change to the
+end of the world's first successful episode after it ("steps until success returns", median over the
+worlds that got it back, and how many did not within the life), and for the online base how many
+steps after the change its estimates settled ("learnt in": median over worlds of the last step at
+which a joint's response was more than 0.1 from where the first episode left it). The row "none"
+changes to the unchanged robot at the same step: the control. With ``--until`` the fault is
+transient: at that step of the first episode the robot is mended (it changes back to the unchanged
+robot) and stays so, which asks whether the online base trusts a joint that answers again.
 """
 
 from __future__ import annotations
@@ -30,40 +32,49 @@ import numpy as np
 
 import unn  # noqa: F401  (registers the envs)
 from unn.envs.base import MAX_EPISODE_STEPS
+from unn.envs.tasks import get_task
 from unn.evaluation import Step, evaluate
 from unn.experiments.artifacts import transfer_policy
 from unn.robots.changes import load_change
 
+NOTICES = {
+    "catcher": "pretrained/catcher_arm3_A_study2_s0.pt",
+    "double-catcher": "pretrained/double_catcher_arm3_arm3_A_bound_s1.pt",
+}
 CHANGES = ("locked_joint", "weak_motor", "friction", "payload", "encoder_offset")
 
 
 def life(
     notice: str,
-    robot: str,
+    task: str,
+    robots: list[str],
     change_file: str | None,
     online: bool,
     at: int,
     worlds: int,
     episodes: int,
     until: int | None = None,
+    arm: int = 0,
 ):
-    """Successes ``(episodes, worlds)`` and episode lengths of one life per world."""
+    """Successes ``(episodes, worlds)`` and episode lengths of one life per world; arm ``arm`` changes."""
+    spec = get_task(task)
     change = None if change_file is None else load_change(change_file)
-    policy = transfer_policy(notice, "catcher", [robot], ["A"], online=online)
+    changed = [change if k == arm else None for k in range(len(robots))]
+    policy = transfer_policy(notice, task, robots, ["A"] * len(robots), online=online)
 
-    gains: list[np.ndarray] = []  # the online base's joint responses after each step of the first episode
+    gains: list[np.ndarray] = []  # the changed arm's joint responses after each step of the first episode
 
     def watch(step: Step) -> None:
         if step.presets[0] != 0:  # the first episode of every world
             return
         if step.t == at:
-            step.task.change_robot(change)  # type: ignore[attr-defined]
+            step.task.change_robots(changed)
         if step.t == until:
-            step.task.change_robot(None)  # type: ignore[attr-defined]
+            step.task.change_robots(None)
         if online and step.t >= at:
-            gains.append(policy.outputs[0].memory.gains(worlds))  # type: ignore[attr-defined]  (an OnlineOutputBase)
+            gains.append(policy.outputs[arm].memory.gains(worlds))  # type: ignore[attr-defined]  (an OnlineOutputBase)
 
-    result = evaluate("unn/Catcher-v1", policy, worlds * episodes, num_envs=worlds, watch=watch, robot=robot)
+    result = evaluate(spec.env_id, policy, worlds * episodes, num_envs=worlds, watch=watch, **spec.env_kwargs(robots))
     return result.success.reshape(episodes, worlds), result.steps.reshape(episodes, worlds), gains
 
 
@@ -88,8 +99,10 @@ def steps_until_success(success: np.ndarray, steps: np.ndarray, at: int) -> np.n
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--notice", default="pretrained/catcher_arm3_A_study2_s0.pt")
-    parser.add_argument("--robots", nargs="+", default=["arm3", "arm5"])
+    parser.add_argument("--task", default="catcher", choices=["catcher", "double-catcher"])
+    parser.add_argument("--notice", help="default: the pretrained notice of the task (catcher: arm3 study2 s0)")
+    parser.add_argument("--robots", nargs="+", help="catcher: each a row (default arm3 arm5); double-catcher: the pair")
+    parser.add_argument("--arm", type=int, default=0, help="double-catcher: the arm that changes (0: left)")
     parser.add_argument("--changes", nargs="+", default=[f"experiments/changes/{c}.toml" for c in CHANGES])
     parser.add_argument("--at", type=int, default=100, help="the step of the first episode at which the robot changes")
     parser.add_argument("--until", type=int, help="the step of the first episode at which the robot is mended")
@@ -98,23 +111,31 @@ def main() -> None:
     args = parser.parse_args()
     if args.until is not None and not args.at < args.until < MAX_EPISODE_STEPS:
         parser.error(f"--until must be after --at ({args.at}) and within an episode (< {MAX_EPISODE_STEPS})")
+    pair = args.task == "double-catcher"
+    notice = args.notice or NOTICES[args.task]
+    robots = args.robots or (["arm3", "arm3"] if pair else ["arm3", "arm5"])
+    if pair and (len(robots) != 2 or args.arm not in (0, 1)):
+        parser.error("the double-catcher takes --robots LEFT RIGHT and --arm 0 or 1")
+    rows = [robots] if pair else [[robot] for robot in robots]
     mended = "" if args.until is None else f", mended at step {args.until}"
-    print(f"notice {args.notice}, change at step {args.at}{mended}, {args.worlds} worlds x {args.episodes} episodes")
+    where = f", arm {args.arm} changes" if pair else ""
+    print(f"notice {notice}, change at step {args.at}{mended}{where}, {args.worlds} worlds x {args.episodes} episodes")
     print("robot  change          base    successes per episode  success back after (median steps)  never  learnt in")
-    for robot in args.robots:
+    for row in rows:
         for change_file in [None, *args.changes]:
             name = "none" if change_file is None else Path(change_file).stem
             for online in (False, True):
                 start = time.perf_counter()
                 success, steps, gains = life(
-                    args.notice, robot, change_file, online, args.at, args.worlds, args.episodes, args.until
-                )
+                    notice, args.task, row, change_file, online, args.at, args.worlds, args.episodes, args.until,
+                    args.arm,
+                )  # fmt: skip
                 back = steps_until_success(success, steps, args.at)
                 median = np.nanmedian(back) if np.isfinite(back).any() else float("nan")
                 counts = " ".join(f"{int(s)}/{args.worlds}" for s in success.sum(axis=1))
                 seconds = time.perf_counter() - start
                 print(
-                    f"{robot:6} {name:15} {'online' if online else 'A':7} {counts:22} {median:14.0f}"
+                    f"{'+'.join(row):6} {name:15} {'online' if online else 'A':7} {counts:22} {median:14.0f}"
                     f"{int(np.isnan(back).sum()):25} {steps_to_learn(gains):10.0f}   ({seconds:.0f} s)",
                     flush=True,
                 )

@@ -9,6 +9,7 @@ import pytest
 from unn.bases.analytical import AnalyticalOutputBase
 from unn.bases.online import JointResponse, OnlineOutputBase
 from unn.envs.catcher import CatcherTask
+from unn.envs.double_catcher import DoubleCatcherTask
 from unn.robots.changes import RobotChange
 from unn.robots.kinematics import bar_jacobian
 from unn.robots.spec import preset_arm
@@ -68,6 +69,24 @@ def test_a_delay_or_a_link_drift_cannot_start_or_stop_mid_episode(old, new):
     with pytest.raises(ValueError, match="mid-episode"):
         task.change_robot(new)
     assert np.array_equal(task.worlds.read(), state)  # refused before anything changed
+
+
+def test_one_arm_of_the_double_catcher_seizes_mid_episode_and_the_other_does_not():
+    task = DoubleCatcherTask(("arm3", "arm4"), 2, None)
+    task.reset_worlds(np.arange(2), [0, 0], np.random.default_rng(0))
+    drive = np.full((2, 7), 0.5)
+    for _ in range(5):
+        task.step(drive)
+    task.change_robots([None, RobotChange(locked_joints=[2])])
+    left, right = (q.copy() for q, _ in task.joints)
+    for _ in range(20):
+        task.step(drive)
+    assert np.abs(task.joints[1][0][:, 2] - right[:, 2]).max() < 0.02  # the right arm's joint 2 seized
+    assert np.abs(task.joints[1][0][:, 1] - right[:, 1]).min() > 0.1  # its joint 1 did not
+    assert np.abs(task.joints[0][0] - left).min() > 0.1  # nor did any joint of the left arm
+    with pytest.raises(ValueError, match="one change"):
+        task.change_robots([RobotChange(locked_joints=[1])])  # one per arm, or nothing changes
+    assert task.changes.changes[0] is None
 
 
 # ---------------------------------------------------------------------- the estimate, by hand

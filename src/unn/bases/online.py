@@ -42,7 +42,7 @@ import torch
 
 from unn.bases.analytical import AnalyticalOutputBase
 from unn.bases.interface import split_robot_obs
-from unn.envs.physics import PhysicsConfig
+from unn.envs.physics import PhysicsConfig, soft_stop
 
 EXCITED = 0.05
 """The smallest command (share of the top speed) whose answer replaces older evidence."""
@@ -188,11 +188,12 @@ class OnlineOutputBase:
         return action
 
     def _unhindered(self, q: np.ndarray) -> np.ndarray:
-        """Where the last commands were not cut by the soft stop in front of a joint limit (they are
-        judged at the present angles: one step moves a joint by at most top speed x dt)."""
+        """Where the last commands were not cut by the soft stop in front of a joint limit (the physics'
+        own rule, `unn.envs.physics.soft_stop`, for twice the speed: judged at the present angles, one
+        control step after the commands left)."""
         sent = self.memory.sent
         if sent is None or len(sent) != len(q):
             return np.zeros(q.shape, dtype=bool)
-        room = np.where(sent > 0, np.asarray(self.arm.joint_upper) - q, q - np.asarray(self.arm.joint_lower))
-        reach = np.abs(np.nan_to_num(sent)) * self.arm.max_joint_speed * 2.0 * self.dt
-        return room > 2.0 * reach
+        wanted = 2.0 * np.nan_to_num(sent) * self.arm.max_joint_speed
+        lower, upper = np.asarray(self.arm.joint_lower), np.asarray(self.arm.joint_upper)
+        return soft_stop(wanted, q, lower, upper, self.dt) == wanted

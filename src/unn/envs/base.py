@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 from abc import ABC, abstractmethod
+from collections.abc import Sequence
 from typing import Any
 
 import gymnasium as gym
@@ -16,7 +17,10 @@ import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+from unn.envs.changes import ArmChanges
 from unn.envs.physics import BatchedWorlds
+from unn.robots.changes import ChangeSource
+from unn.robots.spec import ArmSpec
 
 MAX_EPISODE_STEPS = 500
 """Both tasks' episode length (the paper's): 500 control steps of 0.02 s. Registered as the env
@@ -43,6 +47,10 @@ class BatchedTask(ABC):
     """The names of the task observation's entries."""
     max_episode_steps: int | None
     """Truncate after this many steps; None leaves the time limit to a `TimeLimit` wrapper."""
+    arms: tuple[ArmSpec, ...]
+    """The robots as modelled, in slot order (presets are drawn from them; changes act on them)."""
+    changes: ArmChanges
+    """The robots' changes (`unn.robots.changes`), one per arm."""
 
     @abstractmethod
     def reset_worlds(self, worlds: np.ndarray, presets: list[int | None], rng: np.random.Generator) -> None:
@@ -133,6 +141,28 @@ class BatchedTask(ABC):
             where = "" if single else f" in env {k} of {self.n_worlds}"
             raise ValueError(f"action contains NaN or inf{where}: {array[k].tolist()}")
         return np.clip(array, self.action_space.low, self.action_space.high)
+
+    def change_robots(self, changes: Sequence[ChangeSource] | None) -> None:
+        """The robots change now, in every world, in the middle of their episodes: one change (or None:
+        the robot as built) per arm in `arms`. Motors, friction, payload, locked joints (seized at the
+        angle they have now) and encoder offsets become those of the new changes and stay so in the
+        episodes that follow.
+
+        What a robot's life does to it, for online adaptation (`unn.bases.online`). Links do not
+        change length mid-episode and a delay has no commands in flight to start from, so a change
+        with `link_drift` or `delay`, before or after, is refused (ValueError). The bodies keep
+        their states; the solver's contact cache starts anew, as at a full reset. Not part of
+        `get_state`: a saved state restores onto the robots of the task it is given to.
+        """
+        new = ArmChanges(self.arms, changes, self.n_worlds, self.max_episode_steps or MAX_EPISODE_STEPS)
+        for c in (*self.changes.changes, *new.changes):
+            if c is not None and (c.link_drift or c.delay):
+                raise ValueError(f"a robot cannot start or stop a link drift or a delay mid-episode ({c.label()})")
+        state = self.worlds.read()
+        self.changes = new
+        self.worlds.set_changes(new.changes)
+        self.worlds.restore(state)
+        self._update(self.worlds.read())
 
     # ------------------------------------------------------------------ saving the episodes in flight
     episode_arrays: tuple[str, ...] = ()

@@ -68,6 +68,7 @@ class CatcherTask(BatchedTask):
     ) -> None:
         max_episode_steps = check_max_episode_steps(max_episode_steps)
         self.arm = resolve_arm(robot)
+        self.arms = (self.arm,)
         self.n_worlds = n_worlds
         self.max_episode_steps = max_episode_steps
         self.changes = ArmChanges([self.arm], [change], n_worlds, max_episode_steps or MAX_EPISODE_STEPS)
@@ -117,25 +118,9 @@ class CatcherTask(BatchedTask):
         self._update(self.worlds.read())
 
     def change_robot(self, change: RobotChange | dict | str | Path | None) -> None:
-        """The robot changes now, in every world, in the middle of its episodes: its motors, friction,
-        payload, locked joints (seized at the angle they have now) and encoder offsets become those
-        of ``change`` (None: the unchanged robot), and stay so in the episodes that follow.
-
-        What a robot's life does to it, for online adaptation (`unn.bases.online`). Links do not
-        change length mid-episode and a delay has no commands in flight to start from, so a change
-        with `link_drift` or `delay`, before or after, is refused (ValueError). The bodies keep
-        their states; the solver's contact cache starts anew, as at a full reset. Not part of
-        `get_state`: a saved state restores onto the robot of the task it is given to.
-        """
-        changes = ArmChanges([self.arm], [change], self.n_worlds, self.max_episode_steps or MAX_EPISODE_STEPS)
-        for c in (self.change, changes.changes[0]):
-            if c is not None and (c.link_drift or c.delay):
-                raise ValueError(f"a robot cannot start or stop a link drift or a delay mid-episode ({c.label()})")
-        state = self.worlds.read()
-        self.changes, self.change = changes, changes.changes[0]
-        self.worlds.set_changes([self.change])
-        self.worlds.restore(state)
-        self._update(self.worlds.read())
+        """The robot changes now, mid-episode, and stays so: `BatchedTask.change_robots` for one arm."""
+        self.change_robots([change])
+        self.change = self.changes.changes[0]
 
     def step(self, actions: np.ndarray):
         self.worlds.step(self.changes.arriving(actions) * self.arm.max_joint_speed, self.q)

@@ -188,7 +188,7 @@ class BatchedWorlds:
 
     def set_changes(self, changes: Sequence[RobotChange | None] | None) -> None:
         """The arms' physical changes (one `RobotChange` or None each), used from the next `build` on
-        (`restore` builds: a robot that changes mid-episode, `unn.envs.catcher.CatcherTask.change_robot`)."""
+        (`restore` builds: a robot that changes mid-episode, `unn.envs.base.BatchedTask.change_robots`)."""
         changes = tuple(changes) if changes is not None else (None,) * len(self.arms)
         if len(changes) != len(self.arms):
             raise ValueError(f"give one change (or None) per arm: {len(self.arms)} arms, {len(changes)} changes")
@@ -354,8 +354,7 @@ class BatchedWorlds:
         (pymunk's limit joints alone let a joint at full speed overshoot by up to 0.16 rad).
         """
         if q is not None:
-            horizon = 2 * self.config.dt
-            joint_speeds = np.clip(joint_speeds, (self._lower - q) / horizon, (self._upper - q) / horizon)
+            joint_speeds = soft_stop(joint_speeds, q, self._lower, self._upper, self.config.dt)
         if self._locked.any():
             joint_speeds = np.where(self._locked, 0.0, joint_speeds)  # a seized joint ignores its commands
         # SimpleMotor holds b.angular_velocity - a.angular_velocity at -rate, hence the sign.
@@ -364,6 +363,13 @@ class BatchedWorlds:
         for _ in range(self.config.solver_steps[0]):
             for space in self.spaces:
                 space.step(h)
+
+
+def soft_stop(joint_speeds: np.ndarray, q: np.ndarray, lower: np.ndarray, upper: np.ndarray, dt: float) -> np.ndarray:
+    """The joint speeds (rad/s) `BatchedWorlds.step` lets through at angles ``q``: none covers more
+    than half its remaining distance to a limit (``lower``, ``upper``) within a control step ``dt``."""
+    horizon = 2.0 * dt
+    return np.clip(joint_speeds, (lower - q) / horizon, (upper - q) / horizon)
 
 
 # ---------------------------------------------------------------------- robot changes
