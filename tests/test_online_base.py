@@ -148,7 +148,8 @@ def test_online_base_acts_as_a_until_it_has_seen_its_robot_move():
 
 def test_online_base_learns_a_seized_joint_and_makes_the_twist_with_the_others():
     """arm5, joint 1 locked: within 10 steps of asking for a twist the locked joint is distrusted (its
-    response at most ``trust_above``; measured 0.28, 0.23 before distrusted joints forgot at every step),
+    response at most ``trust_above``; measured 0.23: 0.28 when a distrusted joint asked to move forgot twice a
+    step, 0.23 before distrusted joints forgot at every step),
     and the free joints make the asked twist far better than A's commands do (A keeps leaning on the
     locked joint)."""
     task = started_task("arm5", RobotChange(locked_joints=[1]), worlds=1)
@@ -217,7 +218,8 @@ def test_a_joint_written_off_forgets_at_every_step_until_the_prior_brings_it_bac
 def test_a_joint_written_off_is_tried_again_used_if_it_answers_and_found_out_if_seized(locked):
     """From the same belief (joint 0 at response 0), 200 steps of a moving instruction on arm3: a free
     joint 0 is trusted again within 10 steps and ends at its datasheet's 1; a locked one stays distrusted
-    on every step (measured: trusted at step 6 and 1.00; distrusted throughout, at most 0.25)."""
+    on every step (measured: trusted at step 7 and 1.00; distrusted throughout, at most 0.05; when a
+    distrusted joint asked to move forgot twice a step: step 6, and at most 0.25)."""
     task = started_task("arm3", RobotChange(locked_joints=[0]) if locked else None, worlds=1)
     online = OnlineOutputBase(AnalyticalOutputBase(task.arm))
     believe(online, [-1.0, 0.0, 0.0], [5.0, 0.0, 0.0])
@@ -231,3 +233,14 @@ def test_a_joint_written_off_is_tried_again_used_if_it_answers_and_found_out_if_
         assert g.max() <= 0.3
     else:
         assert np.argmax(g > 0.3) < 10 and g[-1] > 0.95
+
+
+def test_a_distrusted_joint_asked_to_move_forgets_once_a_step_not_twice():
+    """Joint 0 at response 0 (S_uv = -1, S_uu = 5), sent a full command that it did not answer (speed 0):
+    the step forgets its old sums once, by 0.95, and adds the new sample, (0.95 x (-1, 5) + (0, 1))."""
+    task = started_task("arm3", worlds=1)
+    online = OnlineOutputBase(AnalyticalOutputBase(task.arm))
+    believe(online, [-1.0, 0.0, 0.0], [5.0, 0.0, 0.0])
+    online.memory.sent[:] = [[1.0, 0.0, 0.0]]
+    online.joint_actions(np.zeros((1, 3)), task.observe()["robot"])  # at rest: joint 0 showed speed 0
+    assert online.memory.sums[0, :, 0] == pytest.approx([-0.95, 0.95 * 5 + 1])

@@ -18,7 +18,7 @@ operation, with no babbling, no task reward and nothing fitted beforehand:
 * the wrapped base's inverse kinematics then inverts the Jacobian the robot shows, ``J(q) diag(g)``:
   the joints that still move take over what a seized or weak one no longer does (on a redundant arm
   through its minimum-norm solution);
-* a distrusted joint forgets its evidence at every step, asked to move or not, so the prior brings it
+* a distrusted joint forgets its evidence at every step (once), asked to move or not, so the prior brings it
   back to trust within some 25 steps and its next commands test it again: a joint freed again (or one
   that only stalled under a load) is used again, a seized one is found out again. Without this, a
   joint whose estimate reached 0 would be asked for nothing, show nothing, and stay unused for good.
@@ -91,17 +91,20 @@ class JointResponse:
         sums, _ = self._batch(len(joints))
         sums *= np.where(joints, self.forgetting, 1.0)[:, None, :]
 
-    def observe(self, speed: np.ndarray, counts: np.ndarray) -> None:
+    def observe(self, speed: np.ndarray, counts: np.ndarray) -> np.ndarray:
         """The joint speeds ``(W, n)`` (units of the top speed) measured after the last commands;
-        ``counts`` ``(W, n)`` says which samples are evidence."""
+        ``counts`` ``(W, n)`` says which samples are evidence. Returns where older evidence was
+        forgotten (``(W, n)``: the commands that were large enough)."""
         sums, sent = self._batch(len(speed))
         use = counts & ~np.isnan(sent)
         u = np.where(use, sent, 0.0)
         # Forget only on a step that brings evidence: a joint the base has stopped asking to move keeps
         # what it showed, where forgetting every step would let the prior pull it back (estimator drift).
-        sums *= np.where(np.abs(u) > EXCITED, self.forgetting, 1.0)[:, None, :]
+        excited = np.abs(u) > EXCITED
+        sums *= np.where(excited, self.forgetting, 1.0)[:, None, :]
         sums[:, 0] += u * speed
         sums[:, 1] += u * u
+        return excited
 
     def send(self, commands: np.ndarray) -> None:
         """``commands`` ``(W, n)``, in [-1, 1], leave for the motors: the next `observe` answers them."""
@@ -175,10 +178,10 @@ class OnlineOutputBase:
         arm = self.arm
         q, qdot = split_robot_obs(robot_obs, arm.n_joints)
         speed = qdot / arm.max_joint_speed
-        self.memory.observe(speed, self._unhindered(q))
+        forgotten = self.memory.observe(speed, self._unhindered(q))
         gains = self.memory.gains(len(q))
         distrusted = gains <= self.trust_above
-        self.memory.forget(distrusted)  # re-tried, not written off (module docstring)
+        self.memory.forget(distrusted & ~forgotten)  # re-tried, not written off (module docstring); once a step
         self._gains = np.where(distrusted, gains, 1.0)
         try:
             action = self.inner.joint_actions(instruction, robot_obs)
