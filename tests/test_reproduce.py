@@ -166,6 +166,18 @@ def test_table3_and_table4_readings():
     assert t4["(4,4) A/C"].bases == ("A", "C") and t4["(4,4) A/C"].notice_robots == ("arm3", "arm3")
 
 
+def test_over_seeds_gives_the_mean_std_and_a_students_t_interval_by_hand():
+    """Five seeds 1 .. 5: mean 3, std sqrt(2.5) = 1.5811, t(4) = 2.776, half-width 2.776 x 1.5811 / sqrt(5)."""
+    row = tables._over_seeds("x", [1.0, 2.0, 3.0, 4.0, 5.0])
+    assert row["x_mean"] == 3.0 and row["x_std"] == pytest.approx(1.58114, abs=1e-5)
+    assert (row["x_ci_low"], row["x_ci_high"]) == pytest.approx((3 - 1.96297, 3 + 1.96297), abs=1e-4)
+    assert tables._cell(row, "x", 1) == "3.0 ± 1.6 [1.0 .. 5.0]"
+    one = tables._over_seeds("x", [7.0])
+    assert one["x_std"] == 0.0 and one["x_ci_low"] is None and tables._cell(one, "x", 0) == "7 ± 0"
+    assert tables.t_975(10) == 2.228 and tables.t_975(30) == pytest.approx(2.042, abs=1e-3)
+    assert tables.t_975(1000) == pytest.approx(1.962, abs=1e-3)
+
+
 def test_unknown_target_is_a_value_error_naming_it():
     with pytest.raises(ValueError, match="unknown target 'table9'"):
         load_target("table9")

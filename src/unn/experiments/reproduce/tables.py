@@ -1,10 +1,10 @@
 """A target's outputs, written from its jobs' results only: tables (Markdown, CSV, JSON) and figures.
 
-``<target>.md`` and ``<target>.csv`` hold mean ± std over seeds (ddof=1), ``<target>.json`` the
-per-seed values; a curves target is drawn by `unn.experiments.figures` (``<target>.png`` and the
-plotted numbers as ``<target>.csv``). An adapt target's table has one line per changed robot and
-recovery, its steps to 95 % of the successes before the change, and its recovery curves are drawn
-as ``<target>_recovery.png`` (and ``.csv``).
+``<target>.md`` and ``<target>.csv`` hold mean ± std over seeds (ddof=1) and the mean's 95 %
+confidence interval (Student's t), ``<target>.json`` the per-seed values; a curves target is drawn
+by `unn.experiments.figures` (``<target>.png`` and the plotted numbers as ``<target>.csv``). An
+adapt target's table has one line per changed robot and recovery, its steps to 95 % of the successes
+before the change, and its recovery curves are drawn as ``<target>_recovery.png`` (and ``.csv``).
 """
 
 from __future__ import annotations
@@ -62,11 +62,48 @@ def table_rows(plan: Plan, jobs: dict[str, Job], jobs_root: Path) -> list[dict[s
     return rows
 
 
+T_975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228)
+"""Student's t, 0.975 quantile, for 1 .. 10 degrees of freedom (seeds - 1)."""
+
+
+def t_975(df: int) -> float:
+    """Student's t 0.975 quantile for ``df`` >= 1 degrees of freedom: tabulated to 10, then the
+    Cornish-Fisher expansion about the normal's 1.96 (within 0.001 from 11 on)."""
+    if df < 1:
+        raise ValueError(f"a t quantile needs at least 1 degree of freedom, got {df}")
+    if df <= len(T_975):
+        return T_975[df - 1]
+    z = 1.959964
+    return z + (z**3 + z) / (4 * df) + (5 * z**5 + 16 * z**3 + 3 * z) / (96 * df**2)
+
+
 def _over_seeds(key: str, values: list[float]) -> dict[str, Any]:
-    """``<key>_mean``, ``<key>_std`` (ddof=1; 0 for one value, None for none) and ``<key>_per_seed``."""
+    """``<key>_mean``, ``<key>_std`` (ddof=1; 0 for one value, None for none), the mean's 95 % interval
+    ``<key>_ci_low`` .. ``<key>_ci_high`` (Student's t; None below two values) and ``<key>_per_seed``."""
     mean = float(np.mean(values)) if values else None
     std = (float(np.std(values, ddof=1)) if len(values) > 1 else 0.0) if values else None
-    return {f"{key}_mean": mean, f"{key}_std": std, f"{key}_per_seed": values}
+    low = high = None
+    if mean is not None and std is not None and len(values) > 1:
+        half = t_975(len(values) - 1) * std / np.sqrt(len(values))
+        low, high = mean - half, mean + half
+    return {
+        f"{key}_mean": mean,
+        f"{key}_std": std,
+        f"{key}_ci_low": low,
+        f"{key}_ci_high": high,
+        f"{key}_per_seed": values,
+    }
+
+
+def _cell(entry: dict[str, Any], key: str, digits: int = 0, grouped: bool = False) -> str:
+    """``mean ± std [low .. high]`` of `_over_seeds` (the interval where there is one; "-" without values);
+    ``grouped``: thousands separated by commas."""
+    mean, std, low, high = (entry.get(f"{key}_{s}") for s in ("mean", "std", "ci_low", "ci_high"))
+    if mean is None:
+        return "-"
+    number = f"{{:{',' if grouped else ''}.{digits}f}}".format
+    text = f"{number(mean)} ± {number(std)}"
+    return text if low is None else f"{text} [{number(low)} .. {number(high)}]"
 
 
 def _headers(target: Target) -> list[tuple[str, str]]:
@@ -92,7 +129,7 @@ def write_table(plan: Plan, rows: list[dict[str, Any]], out: Path, provenance: d
     headers = _headers(target)
     has_oracle = any("oracle_successes" in r for r in rows)
     has_paper = any("paper" in r for r in rows)
-    keys = ["row", *(f"{k}_{s}" for k, _ in headers for s in ("mean", "std"))]
+    keys = ["row", *(f"{k}_{s}" for k, _ in headers for s in ("mean", "std", "ci_low", "ci_high"))]
     keys += ["oracle_successes"] * has_oracle + ["paper"] * has_paper + ["seeds", "presets"]
     csv_path, md_path, json_path = out / f"{target.name}.csv", out / f"{target.name}.md", out / f"{target.name}.json"
     _write_csv(csv_path, keys, rows)
@@ -100,7 +137,8 @@ def write_table(plan: Plan, rows: list[dict[str, Any]], out: Path, provenance: d
     digits = 3 if target.kind == "rewards" else 1
     lines = _heading(target)
     lines += [
-        f"Mean ± std (ddof=1) over {len(budget.seeds)} seeds {list(budget.seeds)}; "
+        f"Mean ± std (ddof=1) [95 % interval of the mean, Student's t] over {len(budget.seeds)} seeds "
+        f"{list(budget.seeds)}; "
         f"{budget.eval_presets} evaluation presets; preset `{plan.preset}`: {budget.total_steps} training steps"
         + (f", {budget.bases_steps} for C/D bases" if budget.bases_steps else "")
         + ".",
@@ -111,7 +149,7 @@ def write_table(plan: Plan, rows: list[dict[str, Any]], out: Path, provenance: d
     names += [f"paper ({', '.join(h for _, h in headers[:paper_values])})"] * has_paper
     lines += ["| " + " | ".join(names) + " |", "|" + "---|" * len(names)]
     for r in rows:
-        cells = [r["row"], *(f"{r[k + '_mean']:.{digits}f} ± {r[k + '_std']:.{digits}f}" for k, _ in headers)]
+        cells = [r["row"], *(_cell(r, k, digits) for k, _ in headers)]
         if has_oracle:
             cells.append(str(r.get("oracle_successes", "")))
         if has_paper:
@@ -240,11 +278,6 @@ def _panel(name: str, seeds: list[dict[str, Any]]) -> figures.RecoveryPanel:
     return figures.RecoveryPanel(name, float(np.mean(targets)) if targets else None, levels, curves)
 
 
-def _cell(entry: dict[str, Any], key: str, digits: int = 0) -> str:
-    mean, std = entry[f"{key}_mean"], entry[f"{key}_std"]
-    return "-" if mean is None else f"{mean:,.{digits}f} ± {std:,.{digits}f}"
-
-
 def write_adapt_table(
     plan: Plan, rows: list[dict[str, Any]], goals: list[dict[str, Any]], out: Path, provenance: dict[str, Any]
 ) -> list[Path]:
@@ -271,8 +304,9 @@ def write_adapt_table(
         "|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
-        cells = [r["row"], r["method"], _cell(r, "successes", 1), f"{r['env_steps']:,}", _cell(r, "steps_to_target")]
-        cells += [_cell(r, "robot_seconds_to_target", 1), _cell(r, "wall_seconds_to_target", 1)]
+        cells = [r["row"], r["method"], _cell(r, "successes", 1, True), f"{r['env_steps']:,}"]
+        cells += [_cell(r, "steps_to_target", 0, True), _cell(r, "robot_seconds_to_target", 1, True)]
+        cells += [_cell(r, "wall_seconds_to_target", 1, True)]
         lines.append("| " + " | ".join([*cells, f"{r['reached']}/{r['seeds']}"]) + " |")
     lines += [
         "",
