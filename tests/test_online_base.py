@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 
 from unn.bases.analytical import AnalyticalOutputBase
 from unn.bases.online import JointResponse, OnlineOutputBase
@@ -19,8 +20,8 @@ ARM5 = preset_arm("arm5")
 
 def believe(online, s_uv, s_uu):
     """Give the (one-world) base these sums of evidence, with no command awaiting its answer."""
+    online.memory.gains(1)  # a batch of one world, nothing sent yet
     online.memory.sums = np.array([[s_uv, s_uu]], dtype=float)
-    online.memory.sent = np.full((1, len(s_uv)), np.nan)
 
 
 def started_task(robot="arm3", change=None, worlds=2):
@@ -129,7 +130,17 @@ def test_joint_response_outlives_episodes_but_not_the_command_awaiting_its_answe
     assert JointResponse(1).gains(3) == pytest.approx(np.ones((3, 1)))  # another batch: the prior
 
 
-@pytest.mark.parametrize("kwargs", [{"forgetting": 1.0}, {"forgetting": 0.0}, {"prior": 0.0}])
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"forgetting": 1.0},
+        {"forgetting": 0.0},
+        {"prior": 0.0},
+        {"lag_forgetting": 1.0},
+        {"max_latency": -1},
+        {"switch_ratio": 0.5},
+    ],
+)
 def test_joint_response_refuses_bad_settings(kwargs):
     with pytest.raises(ValueError):
         JointResponse(3, **kwargs)
@@ -241,6 +252,57 @@ def test_a_distrusted_joint_asked_to_move_forgets_once_a_step_not_twice():
     task = started_task("arm3", worlds=1)
     online = OnlineOutputBase(AnalyticalOutputBase(task.arm))
     believe(online, [-1.0, 0.0, 0.0], [5.0, 0.0, 0.0])
-    online.memory.sent[:] = [[1.0, 0.0, 0.0]]
+    online.memory.send(np.array([[1.0, 0.0, 0.0]]))
     online.joint_actions(np.zeros((1, 3)), task.observe()["robot"])  # at rest: joint 0 showed speed 0
     assert online.memory.sums[0, :, 0] == pytest.approx([-0.95, 0.95 * 5 + 1])
+
+
+# ---------------------------------------------------------------------- an actuation delay, learned online
+def test_the_lag_whose_commands_explain_the_speeds_becomes_the_latency():
+    """Commands 1, -1, -1, 1 answered two steps late (speeds 0, 0, 1, -1), lag forgetting 0.5. After the
+    third answer lag 2 explains 1 (S_uv 1, S_uu 1), lag 0 1 / 1.75 ((1, -1) against S_uu 0.25 + 0.5 + 1) and
+    lag 1 1 / 1.5: 1 > 1.5 x 1 / 1.75, so the latency moves from 0 to 2 there, not before."""
+    response = JointResponse(1, max_latency=3, lag_forgetting=0.5, switch_ratio=1.5)
+    commands, speeds = [1.0, -1.0, -1.0, 1.0], [0.0, 0.0, 1.0, -1.0]
+    latencies = []
+    for command, speed in zip(commands, speeds, strict=True):
+        response.send(np.array([[command]]))
+        response.observe(np.array([[speed]]), np.ones((1, 1), bool))
+        latencies.append(int(response.latency[0]))
+    assert latencies == [0, 0, 2, 2]
+    assert response.lag_sums[0, 2, :, 0] == pytest.approx([0.5 * 1 + (-1) * (-1), 0.5 + 1])
+    assert response.sent[0, 0] == -1.0  # the next speed answers the command sent two before the last
+    assert response.in_flight(1)[0, :, 0] == pytest.approx([0.0, 0.0, -1.0, 1.0])  # the last two
+
+
+def test_the_prediction_runs_the_joints_through_the_commands_in_flight():
+    """arm3, lag 2, every response 1: q + dt x top speed x (u1 + u2) and the speed top x u2 of the last."""
+    arm = preset_arm("arm3")
+    online = OnlineOutputBase(AnalyticalOutputBase(arm), dt=0.02)
+    obs = np.array([[0.1, -0.2, 0.3, 1.0, 2.0, 3.0]])
+    assert online.predicted_observation(obs) is obs  # lag 0: the observation itself
+    u1, u2 = np.array([0.5, -0.25, 0.0]), np.array([1.0, 0.5, -1.0])
+    online.memory.send(u1[None])
+    online.memory.send(u2[None])
+    online.memory.latency[:] = 2
+    top = arm.max_joint_speed
+    expected = np.concatenate([obs[0, :3] + 0.02 * top * (u1 + u2), top * u2])
+    assert online.predicted_observation(obs)[0] == pytest.approx(expected)
+
+
+@pytest.mark.parametrize("delay", [0, 2])
+def test_the_online_base_finds_the_robots_delay_and_keeps_lag_0_on_an_unchanged_one(delay):
+    task = started_task("arm3", RobotChange(delay=delay) if delay else None, worlds=2)
+    online = OnlineOutputBase(AnalyticalOutputBase(task.arm))
+    for t in range(100):
+        twist = 0.05 * np.sin(np.array([[t / 10, t / 13, t / 17], [t / 11, t / 7, t / 19]]))
+        task.step(np.clip(online.joint_actions(twist, task.observe()["robot"]), -1.0, 1.0))
+        if not delay:
+            assert not online.memory.latency.any()  # never off 0: exactly what it did without delays
+    assert online.memory.latency.tolist() == [delay, delay]
+    assert online.memory.gains(2).min() > 0.9  # fitted to the commands that arrived: the motors are sound
+    copy = JointResponse(3)
+    copy.load_state_dict(online.memory.state_dict())
+    assert np.array_equal(copy.latency, online.memory.latency) and np.array_equal(copy.sent, online.memory.sent)
+    with pytest.raises(ValueError, match="lag_sums and latency"):
+        copy.load_state_dict({"sums": torch.zeros(0, 2, 3), "sent": torch.zeros(0, 3)})  # before delays were learned
