@@ -288,6 +288,8 @@ def test_the_prediction_runs_the_joints_through_the_commands_in_flight():
     top = arm.max_joint_speed
     expected = np.concatenate([obs[0, :3] + 0.02 * top * (u1 + u2), top * u2])
     assert online.predicted_observation(obs)[0] == pytest.approx(expected)
+    online.predict = False  # the lag only fits the responses
+    assert online.predicted_observation(obs) is obs
 
 
 @pytest.mark.parametrize("delay", [0, 2])

@@ -21,8 +21,7 @@ operation, with no babbling, no task reward and nothing fitted beforehand:
 * a distrusted joint forgets its evidence at every step (once), asked to move or not, so the prior brings it
   back to trust within some 25 steps and its next commands test it again: a joint freed again (or one
   that only stalled under a load) is used again, a seized one is found out again. Without this, a
-  joint whose estimate reached 0 would be asked for nothing, show nothing, and stay unused for good.
-
+  joint whose estimate reached 0 would be asked for nothing, show nothing, and stay unused for good;
 * an actuation delay is learned the same way: per world, a forgetting least-squares fit of the
   joint speeds on each of the last ``max_latency + 1`` commands says which one they answer (the
   lag whose commands explain most of them; a lag replaces the one in use only when it explains
@@ -31,7 +30,8 @@ operation, with no babbling, no task reward and nothing fitted beforehand:
   joint state is run through the ``k`` commands still in flight (each moving its joint by its
   response x top speed x dt), the policy gives the robot's input base that predicted state
   (`predicted_observation`), so the notice instructs for where the bar will be, and the inverse
-  kinematics is solved there. While the lag in use is 0 it computes exactly what it did without this.
+  kinematics is solved there (``predict=False``: only the fit uses the lag). While the lag in use is
+  0 it computes exactly what it did without this.
 
 This is adaptive control's oldest idea (a model's parameters estimated online by recursive least
 squares from the plant's own input and output; Astrom & Wittenmark, *Adaptive Control*), kept to
@@ -242,6 +242,7 @@ class OnlineOutputBase:
         dt: float | None = None,
         trust_above: float = 0.3,
         max_latency: int = MAX_LATENCY,
+        predict: bool = True,
     ) -> None:
         if not 0.0 <= trust_above < 1.0:
             raise ValueError(f"trust_above must be in [0, 1), got {trust_above}")
@@ -250,6 +251,10 @@ class OnlineOutputBase:
         that has (nearly) stopped answering, not to one that lags under load, where driving it harder
         did harm (README: with no threshold arm3 with a payload kept 124 of 200 presets against A's 181;
         a seized joint's response falls below 0.1)."""
+        self.predict = bool(predict)
+        """With a lag, run the state through the commands in flight for the notice and the inverse kinematics.
+        False: the lag is only used to fit the responses (README: on the double-catcher with one arm delayed,
+        predicting that arm alone lost presets that the pair kept without it)."""
         self.inner = inner
         self.arm = inner.arm
         self.model_jacobian = inner.jacobian
@@ -284,13 +289,13 @@ class OnlineOutputBase:
     def predicted_observation(self, robot_obs: np.ndarray) -> np.ndarray:
         """The robot observation ``[q, qdot]`` expected when the command chosen now reaches the motors,
         the responses run through the commands in flight (`unn.bases.prediction.predicted_joint_state`);
-        ``robot_obs`` itself while every world's lag is 0."""
+        ``robot_obs`` itself while every world's lag is 0, or without ``predict``."""
         gains = self.memory.gains(len(robot_obs))
         return self._predicted(robot_obs, np.where(gains <= self.trust_above, gains, 1.0))
 
     def _predicted(self, robot_obs: np.ndarray, gains: np.ndarray) -> np.ndarray:
         latency = self.memory.latency
-        if latency is None or len(latency) != len(robot_obs) or not latency.any():
+        if not self.predict or latency is None or len(latency) != len(robot_obs) or not latency.any():
             return robot_obs
         q, qdot = split_robot_obs(robot_obs, self.arm.n_joints)
         top = self.arm.max_joint_speed
