@@ -260,6 +260,22 @@ def test_bad_arguments_give_a_usage_message(argv, message, capsys):
     assert "Traceback" not in err
 
 
+def test_transfer_online_with_the_prediction_for_the_inverse_kinematics_only(capsys):
+    """`--predict ik`: the online bases' setting (`unn.bases.online.PREDICT`), as `transfer_policy(predict="ik")`."""
+    notice, delay = "pretrained/catcher_arm3_A_study2_s0.pt", "experiments/changes/delay.toml"
+    assert (
+        main(
+            ["transfer", notice, "--robot", "arm3", "--change", delay, "--presets", "8", "--online", "--predict", "ik"]
+        )
+        == 0
+    )
+    out = capsys.readouterr().out
+    policy = transfer_policy(notice, "catcher", [preset_arm("arm3")], ["A"], changes=[delay], online=True, predict="ik")
+    assert [b.predict for b in policy.outputs] == ["ik"]
+    s = evaluate("unn/Catcher-v1", policy, 8, robot="arm3", change=delay).summary()
+    assert f"(A online bases, predict ik, zero-shot): {s['successes']}/8 successes" in out
+
+
 @pytest.mark.parametrize(
     ("argv", "message"),
     [
@@ -270,6 +286,7 @@ def test_bad_arguments_give_a_usage_message(argv, message, capsys):
         (["train", "--task", "double-catcher", "--robot", "arm3"], "takes 2 robot(s)"),
         (["transfer", "missing.pt", "--robot", "arm5"], "notice file missing.pt does not exist"),
         (["transfer", "n.pt", "--robot", "arm5", "--bases", "B", "--online"], "online adaptation wraps A output bases"),
+        (["transfer", "n.pt", "--robot", "arm5", "--predict", "ik"], "give --online too"),
         (["render", "--agent", "nowhere"], "nowhere is not a run folder"),
     ],
 )

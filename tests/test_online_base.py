@@ -288,8 +288,28 @@ def test_the_prediction_runs_the_joints_through_the_commands_in_flight():
     top = arm.max_joint_speed
     expected = np.concatenate([obs[0, :3] + 0.02 * top * (u1 + u2), top * u2])
     assert online.predicted_observation(obs)[0] == pytest.approx(expected)
-    online.predict = False  # the lag only fits the responses
+    online.predict = "ik"  # the notice sees the present
     assert online.predicted_observation(obs) is obs
+    with pytest.raises(ValueError, match="predict must be one of all, ik, none"):
+        OnlineOutputBase(AnalyticalOutputBase(arm), predict="notice")
+
+
+@pytest.mark.parametrize("predict", ["all", "ik", "none"])
+def test_the_inverse_kinematics_is_solved_at_the_predicted_state_unless_nobody_is_given_it(predict):
+    arm = preset_arm("arm3")
+    online = OnlineOutputBase(AnalyticalOutputBase(arm), dt=0.02, predict=predict)
+    u1, u2 = np.array([0.5, -0.25, 0.0]), np.array([1.0, 0.5, -1.0])
+    online.memory.send(u1[None])
+    online.memory.send(u2[None])
+    online.memory.latency[:] = 2
+    online.memory.lag_sums[0, 2] = 10.0  # lag 2 has explained much: one more sample does not move it
+    obs = np.array([[0.1, -0.2, 0.3, 1.0, 2.0, 3.0]])
+    top = arm.max_joint_speed
+    ahead = np.concatenate([obs[0, :3] + 0.02 * top * (u1 + u2), top * u2])[None]
+    instruction = np.array([[0.2, -0.1, 0.3]])
+    expected = AnalyticalOutputBase(arm).joint_actions(instruction, obs if predict == "none" else ahead)
+    assert online.joint_actions(instruction, obs) == pytest.approx(expected)
+    assert online.memory.latency[0] == 2
 
 
 @pytest.mark.parametrize("delay", [0, 2])

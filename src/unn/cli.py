@@ -22,6 +22,7 @@ from rich.console import Console
 from rich.table import Table
 from rich.text import Text
 
+from unn.bases.online import PREDICT
 from unn.config import add_options, from_table, merge, option_values
 from unn.envs.tasks import CATCHER, TaskSpec, get_task, task_names
 from unn.evaluation import EvalResult, RandomPolicy, ZeroPolicy, compare, evaluate, record_episode
@@ -221,11 +222,23 @@ def cmd_transfer(args: argparse.Namespace, console: Console) -> int:
     bases = args.bases * len(arms) if len(args.bases) == 1 else args.bases
     if len(bases) != len(arms):
         raise ValueError(f"give one base type (or one for all) per robot: {len(arms)} robot(s), bases {args.bases}")
+    if args.predict and not args.online:
+        raise ValueError("--predict is a setting of the online bases: give --online too")
     kwargs = task.env_kwargs(arms, args.change or ())  # the change files, checked before the notice is read
-    policy = transfer_policy(args.notice, task.name, arms, bases, changes=args.change or (), online=args.online)
+    policy = transfer_policy(
+        args.notice,
+        task.name,
+        arms,
+        bases,
+        changes=args.change or (),
+        online=args.online,
+        predict=args.predict or "all",
+    )
     result = run_evaluation(console, f"{args.notice} on {robots}", task.env_id, policy, presets, **kwargs)
-    kinds = "/".join(bases) + (" online" if args.online else "")
-    label = f"notice {args.notice} -> {robots}{change_label(task, kwargs)} ({kinds} bases, zero-shot)"
+    kinds = "/".join(bases) + (" online" if args.online else "") + " bases"
+    if args.predict:
+        kinds += f", predict {args.predict}"
+    label = f"notice {args.notice} -> {robots}{change_label(task, kwargs)} ({kinds}, zero-shot)"
     console.print(summary_line(label, result))
     if args.against:
         native, config = load_policy(args.against)
@@ -450,8 +463,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--online",
         action="store_true",
-        help="A output bases that learn each joint's response while they run (unn.bases.online); what they "
-        "learn carries over from one batch of presets to the next, as in a robot's life",
+        help="A output bases that learn each joint's response and the actuation delay while they run "
+        "(unn.bases.online); what they learn carries over from one batch of presets to the next, as in a robot's life",
+    )
+    p.add_argument(
+        "--predict",
+        choices=list(PREDICT),
+        help="with --online: who is given the state predicted across a learned delay (default all): "
+        + "; ".join(f"{k}: {v}" for k, v in PREDICT.items()),
     )
     p.set_defaults(func=cmd_transfer)
 

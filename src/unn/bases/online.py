@@ -30,8 +30,8 @@ operation, with no babbling, no task reward and nothing fitted beforehand:
   joint state is run through the ``k`` commands still in flight (each moving its joint by its
   response x top speed x dt), the policy gives the robot's input base that predicted state
   (`predicted_observation`), so the notice instructs for where the bar will be, and the inverse
-  kinematics is solved there (``predict=False``: only the fit uses the lag). While the lag in use is
-  0 it computes exactly what it did without this.
+  kinematics is solved there (``predict``: `PREDICT`). While the lag in use is 0 it computes exactly
+  what it did without this.
 
 This is adaptive control's oldest idea (a model's parameters estimated online by recursive least
 squares from the plant's own input and output; Astrom & Wittenmark, *Adaptive Control*), kept to
@@ -58,6 +58,13 @@ EXCITED = 0.05
 """The smallest command (share of the top speed) whose answer replaces older evidence."""
 MAX_LATENCY = 5
 """The longest actuation delay (control steps) the online base looks for."""
+PREDICT = {
+    "all": "the notice (through the input base) and the inverse kinematics: a Smith predictor",
+    "ik": "the inverse kinematics only; the notice sees the present (README: better where one arm of a "
+    "pair is delayed, whose bar the notice would otherwise see ahead of the beam it holds)",
+    "none": "nobody; the lag only says which command the joint speeds answer",
+}
+"""Who is given the state predicted across a learned lag (`OnlineOutputBase` ``predict``)."""
 
 
 class JointResponse:
@@ -242,8 +249,10 @@ class OnlineOutputBase:
         dt: float | None = None,
         trust_above: float = 0.3,
         max_latency: int = MAX_LATENCY,
-        predict: bool = True,
+        predict: str = "all",
     ) -> None:
+        if predict not in PREDICT:
+            raise ValueError(f"predict must be one of {', '.join(PREDICT)}; got {predict!r}")
         if not 0.0 <= trust_above < 1.0:
             raise ValueError(f"trust_above must be in [0, 1), got {trust_above}")
         self.trust_above = float(trust_above)
@@ -251,10 +260,8 @@ class OnlineOutputBase:
         that has (nearly) stopped answering, not to one that lags under load, where driving it harder
         did harm (README: with no threshold arm3 with a payload kept 124 of 200 presets against A's 181;
         a seized joint's response falls below 0.1)."""
-        self.predict = bool(predict)
-        """With a lag, run the state through the commands in flight for the notice and the inverse kinematics.
-        False: the lag is only used to fit the responses (README: on the double-catcher with one arm delayed,
-        predicting that arm alone lost presets that the pair kept without it)."""
+        self.predict = predict
+        """Who is given the state predicted across a lag (`PREDICT`)."""
         self.inner = inner
         self.arm = inner.arm
         self.model_jacobian = inner.jacobian
@@ -289,13 +296,15 @@ class OnlineOutputBase:
     def predicted_observation(self, robot_obs: np.ndarray) -> np.ndarray:
         """The robot observation ``[q, qdot]`` expected when the command chosen now reaches the motors,
         the responses run through the commands in flight (`unn.bases.prediction.predicted_joint_state`);
-        ``robot_obs`` itself while every world's lag is 0, or without ``predict``."""
+        ``robot_obs`` itself while every world's lag is 0, or unless ``predict`` is ``"all"``."""
+        if self.predict != "all":
+            return robot_obs
         gains = self.memory.gains(len(robot_obs))
         return self._predicted(robot_obs, np.where(gains <= self.trust_above, gains, 1.0))
 
     def _predicted(self, robot_obs: np.ndarray, gains: np.ndarray) -> np.ndarray:
         latency = self.memory.latency
-        if not self.predict or latency is None or len(latency) != len(robot_obs) or not latency.any():
+        if self.predict == "none" or latency is None or len(latency) != len(robot_obs) or not latency.any():
             return robot_obs
         q, qdot = split_robot_obs(robot_obs, self.arm.n_joints)
         top = self.arm.max_joint_speed

@@ -9,7 +9,7 @@ import gymnasium as gym
 
 from unn.bases.analytical import AnalyticalOutputBase
 from unn.bases.files import FIXED_TYPES, BasesConfig, load_bases, make_bases
-from unn.bases.online import OnlineOutputBase
+from unn.bases.online import PREDICT, OnlineOutputBase
 from unn.envs.tasks import Change, Robot, get_task
 from unn.experiments.run_folder import CONFIG, LEGACY_CONFIG, read_run_config
 from unn.experiments.train import BASELINE_FORMATS, TrainConfig, observation_size, signature_for
@@ -62,14 +62,18 @@ def transfer_policy(
     changes: Sequence[Change] = (),
     config: BasesConfig | None = None,
     online: bool = False,
+    predict: str = "all",
 ) -> ModularPolicy:
     """A notice (a file, or one in memory) plugged zero-shot into other robots through new bases of
     type A, B or S (or saved bases files). S bases babble on each robot as ``changes``
     (`TaskSpec.robot_changes`) make it. A file is checked against the task's signature; a notice in
     memory is taken as fitting it. ``online``: the A output bases learn each joint's response while
-    they run (`unn.bases.online.OnlineOutputBase`); other base types are then refused."""
+    they run, and their actuation delay (`unn.bases.online.OnlineOutputBase`; ``predict``: who is given
+    the state predicted across it, `unn.bases.online.PREDICT`); other base types are then refused."""
     if online and any(kind != "A" for kind in bases):
         raise ValueError(f"online adaptation wraps A output bases; got bases {list(bases)}")
+    if predict not in PREDICT:
+        raise ValueError(f"predict must be one of {', '.join(PREDICT)}; got {predict!r}")
     spec = get_task(task)
     arms = spec.arms(robots)
     robot_changes = spec.robot_changes(changes, arms)  # bad change files fail before the notice is read
@@ -85,7 +89,7 @@ def transfer_policy(
         else:
             raise ValueError(f"zero-shot transfer uses bases of type A, B or S (or a bases .pt file), got {kind!r}")
         inputs.append(i)
-        outputs.append(OnlineOutputBase(AnalyticalOutputBase(arm)) if online else o)
+        outputs.append(OnlineOutputBase(AnalyticalOutputBase(arm), predict=predict) if online else o)
     return ModularPolicy(notice, inputs, outputs)
 
 
