@@ -116,6 +116,8 @@ def main() -> None:
     robots = args.robots or (["arm3", "arm3"] if pair else ["arm3", "arm5"])
     if pair and (len(robots) != 2 or args.arm not in (0, 1)):
         parser.error("the double-catcher takes --robots LEFT RIGHT and --arm 0 or 1")
+    if not pair and args.arm != 0:
+        parser.error("--arm chooses the changing arm of the double-catcher; the catcher has one (0)")
     rows = [robots] if pair else [[robot] for robot in robots]
     mended = "" if args.until is None else f", mended at step {args.until}"
     where = f", arm {args.arm} changes" if pair else ""

@@ -260,19 +260,25 @@ def test_bad_arguments_give_a_usage_message(argv, message, capsys):
     assert "Traceback" not in err
 
 
-def test_transfer_online_with_the_prediction_for_the_inverse_kinematics_only(capsys):
-    """`--predict ik`: the online bases' setting (`unn.bases.online.PREDICT`), as `transfer_policy(predict="ik")`."""
+def test_transfer_online_with_the_prediction_for_the_inverse_kinematics_only(capsys, monkeypatch):
+    """`--predict ik` reaches the online bases (`unn.bases.online.PREDICT`) that the CLI evaluates."""
+    import unn.experiments.artifacts as artifacts
+
+    built, build = [], artifacts.transfer_policy
+
+    def recording(*args, **kwargs):
+        built.append(build(*args, **kwargs))
+        return built[-1]
+
+    monkeypatch.setattr(artifacts, "transfer_policy", recording)
     notice, delay = "pretrained/catcher_arm3_A_study2_s0.pt", "experiments/changes/delay.toml"
-    assert (
-        main(
-            ["transfer", notice, "--robot", "arm3", "--change", delay, "--presets", "8", "--online", "--predict", "ik"]
-        )
-        == 0
-    )
+    argv = ["transfer", notice, "--robot", "arm3", "--change", delay, "--presets", "8", "--online", "--predict", "ik"]
+    assert main(argv) == 0
     out = capsys.readouterr().out
-    policy = transfer_policy(notice, "catcher", [preset_arm("arm3")], ["A"], changes=[delay], online=True, predict="ik")
-    assert [b.predict for b in policy.outputs] == ["ik"]
-    s = evaluate("unn/Catcher-v1", policy, 8, robot="arm3", change=delay).summary()
+    (policy,) = built
+    assert [b.predict for b in policy.outputs] == ["ik"] and set(policy.outputs[0].memory.latency) == {2}  # found
+    again = build(notice, "catcher", [preset_arm("arm3")], ["A"], changes=[delay], online=True, predict="ik")
+    s = evaluate("unn/Catcher-v1", again, 8, robot="arm3", change=delay).summary()
     assert f"(A online bases, predict ik, zero-shot): {s['successes']}/8 successes" in out
 
 

@@ -175,6 +175,7 @@ def test_over_seeds_gives_the_mean_std_and_a_students_t_interval_by_hand():
     one = tables._over_seeds("x", [7.0])
     assert one["x_std"] == 0.0 and one["x_ci_low"] is None and tables._cell(one, "x", 0) == "7 ± 0"
     assert tables.t_975(10) == 2.228 and tables.t_975(30) == pytest.approx(2.042, abs=1e-3)
+    assert tables.t_975(11) == pytest.approx(2.20099, abs=2e-4)  # the first df past the table
     assert tables.t_975(1000) == pytest.approx(1.962, abs=1e-3)
 
 

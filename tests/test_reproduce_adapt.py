@@ -66,6 +66,7 @@ def test_an_adapt_target_end_to_end_on_a_tiny_budget_then_resumed(tmp_path):
     _, jobs = planned(path)
     deployed = json.loads((out / "jobs" / jobs["deployed"].folder / "result.json").read_text())["rows"]
     assert float(rows[0]["successes_mean"]) == deployed[0]["successes"] > 0
+    assert rows[0]["successes_ci_low"] == ""  # one seed: no interval
     assert seed["target"] == pytest.approx(0.95 * deployed[0]["successes"])
     for key in TRAINED:
         curve = seed["rows"][key]["curve"]

@@ -72,7 +72,6 @@ class CatcherTask(BatchedTask):
         self.n_worlds = n_worlds
         self.max_episode_steps = max_episode_steps
         self.changes = ArmChanges([self.arm], [change], n_worlds, max_episode_steps or MAX_EPISODE_STEPS)
-        self.change = self.changes.changes[0]
         self.body_arm = self.changes.body_arms[0]
         """The arm the physics simulates: `arm` unless the change drifted its links."""
         if self.changes.history is not None:
@@ -89,7 +88,9 @@ class CatcherTask(BatchedTask):
             }
         )
         self.action_space = gym.spaces.Box(-1.0, 1.0, (n,), np.float32)
-        self.worlds = BatchedWorlds([self.body_arm], n_worlds, self._add_ball, self.physics, changes=[self.change])
+        self.worlds = BatchedWorlds(
+            [self.body_arm], n_worlds, self._add_ball, self.physics, changes=self.changes.changes
+        )
         # The bar tracker's lever: from the last link's centre of gravity to its bar (body frame).
         last = self.worlds.bodies[0][n - 1]
         self._bar_lever = np.array([self.body_arm.link_lengths[-1], 0.0]) - np.array(last.center_of_gravity)
@@ -120,7 +121,11 @@ class CatcherTask(BatchedTask):
     def change_robot(self, change: RobotChange | dict | str | Path | None) -> None:
         """The robot changes now, mid-episode, and stays so: `BatchedTask.change_robots` for one arm."""
         self.change_robots([change])
-        self.change = self.changes.changes[0]
+
+    @property
+    def change(self) -> RobotChange | None:
+        """The robot's change now (None: as built), whether made at construction or mid-episode."""
+        return self.changes.changes[0]
 
     def step(self, actions: np.ndarray):
         self.worlds.step(self.changes.arriving(actions) * self.arm.max_joint_speed, self.q)

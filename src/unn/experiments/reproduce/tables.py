@@ -68,13 +68,18 @@ T_975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228)
 
 def t_975(df: int) -> float:
     """Student's t 0.975 quantile for ``df`` >= 1 degrees of freedom: tabulated to 10, then the
-    Cornish-Fisher expansion about the normal's 1.96 (within 0.001 from 11 on)."""
+    Cornish-Fisher expansion about the normal's 1.96 to its third term (within 2e-4 from 11 on)."""
     if df < 1:
         raise ValueError(f"a t quantile needs at least 1 degree of freedom, got {df}")
     if df <= len(T_975):
         return T_975[df - 1]
     z = 1.959964
-    return z + (z**3 + z) / (4 * df) + (5 * z**5 + 16 * z**3 + 3 * z) / (96 * df**2)
+    return (
+        z
+        + (z**3 + z) / (4 * df)
+        + (5 * z**5 + 16 * z**3 + 3 * z) / (96 * df**2)
+        + (3 * z**7 + 19 * z**5 + 17 * z**3 - 15 * z) / (384 * df**3)
+    )
 
 
 def _over_seeds(key: str, values: list[float]) -> dict[str, Any]:
@@ -286,7 +291,7 @@ def write_adapt_table(
     target, budget = plan.target, plan.budget
     out.mkdir(parents=True, exist_ok=True)
     csv_path, md_path, json_path = out / f"{target.name}.csv", out / f"{target.name}.md", out / f"{target.name}.json"
-    keys = ["row", "method", *(f"{k}_{s}" for k in ADAPT_KEYS for s in ("mean", "std"))]
+    keys = ["row", "method", *(f"{k}_{s}" for k in ADAPT_KEYS for s in ("mean", "std", "ci_low", "ci_high"))]
     keys += ["reached", "seeds", "env_steps", "presets"]
     _write_csv(csv_path, keys, rows)
 
@@ -296,7 +301,8 @@ def write_adapt_table(
         f"{len(budget.seeds)} seeds {list(budget.seeds)}, {budget.eval_presets} presets, preset `{plan.preset}`, "
         f"{budget.evaluations} evaluations per training run. Steps, robot time (steps x {adapt.CONTROL_DT:g} s) and "
         f"wall time (the PPO loop's, evaluations left out) to reach {share} of the successes before the change: "
-        "mean ± std (ddof=1) over the seeds that reached it, how many did under 'reached'. Successes and env "
+        "mean ± std (ddof=1) [the mean's 95 % interval] over the seeds that reached it, how many did under "
+        "'reached'. Successes and env "
         "steps: at the end of each row's budget ((a): its babbling).",
         "",
         f"| changed robot | row | successes | env steps | steps to {share} | robot time (s) | wall time (s) "
