@@ -283,9 +283,8 @@ class OnlineOutputBase:
         speed = qdot / arm.max_joint_speed
         forgotten = self.memory.observe(speed, self._unhindered(q))
         gains = self.memory.gains(len(q))
-        distrusted = gains <= self.trust_above
-        self.memory.forget(distrusted & ~forgotten)  # re-tried, not written off (module docstring); once a step
-        self._gains = np.where(distrusted, gains, 1.0)
+        self.memory.forget((gains <= self.trust_above) & ~forgotten)  # re-tried, not written off; once a step
+        self._gains = self._trusted(gains)
         try:
             action = self.inner.joint_actions(instruction, self._predicted(robot_obs, self._gains))
         finally:
@@ -299,8 +298,11 @@ class OnlineOutputBase:
         ``robot_obs`` itself while every world's lag is 0, or unless ``predict`` is ``"all"``."""
         if self.predict != "all":
             return robot_obs
-        gains = self.memory.gains(len(robot_obs))
-        return self._predicted(robot_obs, np.where(gains <= self.trust_above, gains, 1.0))
+        return self._predicted(robot_obs, self._trusted(self.memory.gains(len(robot_obs))))
+
+    def _trusted(self, gains: np.ndarray) -> np.ndarray:
+        """The responses the base acts on: 1 (the datasheet's) for a joint above ``trust_above``."""
+        return np.where(gains <= self.trust_above, gains, 1.0)
 
     def _predicted(self, robot_obs: np.ndarray, gains: np.ndarray) -> np.ndarray:
         latency = self.memory.latency

@@ -82,6 +82,10 @@ def t_975(df: int) -> float:
     )
 
 
+STATISTICS = ("mean", "std", "ci_low", "ci_high")
+"""What `_over_seeds` gives per key, beside the per-seed values (the tables' CSV columns)."""
+
+
 def _over_seeds(key: str, values: list[float]) -> dict[str, Any]:
     """``<key>_mean``, ``<key>_std`` (ddof=1; 0 for one value, None for none), the mean's 95 % interval
     ``<key>_ci_low`` .. ``<key>_ci_high`` (Student's t; None below two values) and ``<key>_per_seed``."""
@@ -103,7 +107,7 @@ def _over_seeds(key: str, values: list[float]) -> dict[str, Any]:
 def _cell(entry: dict[str, Any], key: str, digits: int = 0, grouped: bool = False) -> str:
     """``mean ± std [low .. high]`` of `_over_seeds` (the interval where there is one; "-" without values);
     ``grouped``: thousands separated by commas."""
-    mean, std, low, high = (entry.get(f"{key}_{s}") for s in ("mean", "std", "ci_low", "ci_high"))
+    mean, std, low, high = (entry.get(f"{key}_{s}") for s in STATISTICS)
     if mean is None:
         return "-"
     number = f"{{:{',' if grouped else ''}.{digits}f}}".format
@@ -134,7 +138,7 @@ def write_table(plan: Plan, rows: list[dict[str, Any]], out: Path, provenance: d
     headers = _headers(target)
     has_oracle = any("oracle_successes" in r for r in rows)
     has_paper = any("paper" in r for r in rows)
-    keys = ["row", *(f"{k}_{s}" for k, _ in headers for s in ("mean", "std", "ci_low", "ci_high"))]
+    keys = ["row", *(f"{k}_{s}" for k, _ in headers for s in STATISTICS)]
     keys += ["oracle_successes"] * has_oracle + ["paper"] * has_paper + ["seeds", "presets"]
     csv_path, md_path, json_path = out / f"{target.name}.csv", out / f"{target.name}.md", out / f"{target.name}.json"
     _write_csv(csv_path, keys, rows)
@@ -291,7 +295,7 @@ def write_adapt_table(
     target, budget = plan.target, plan.budget
     out.mkdir(parents=True, exist_ok=True)
     csv_path, md_path, json_path = out / f"{target.name}.csv", out / f"{target.name}.md", out / f"{target.name}.json"
-    keys = ["row", "method", *(f"{k}_{s}" for k in ADAPT_KEYS for s in ("mean", "std", "ci_low", "ci_high"))]
+    keys = ["row", "method", *(f"{k}_{s}" for k in ADAPT_KEYS for s in STATISTICS)]
     keys += ["reached", "seeds", "env_steps", "presets"]
     _write_csv(csv_path, keys, rows)
 
