@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import warnings
 from pathlib import Path
 
@@ -38,3 +39,39 @@ def test_the_pretrained_double_catcher_notice_transfers_from_the_cli(capsys):
     argv = ["transfer", notice, "--task", "double-catcher", "--robot", "arm3", "arm4", "--presets", "2"]
     assert main(argv) == 0
     assert "/2 successes" in capsys.readouterr().out.replace("\n", " ")
+
+
+ROOT = Path(__file__).parent.parent
+FULL_ROWS = [
+    line.split("|")[1:-1]
+    for line in (ROOT / "pretrained" / "README.md").read_text().splitlines()
+    if line.startswith("| `results/full/jobs/")
+]
+
+
+def test_the_results_full_notices_are_listed():
+    # Table I's notices: arm3..arm6 x seeds 0-4
+    listed = {(cells[2].strip(), int(cells[4])) for cells in FULL_ROWS}
+    assert listed == {(f"arm{n}", seed) for n in range(3, 7) for seed in range(5)}
+
+
+@pytest.mark.parametrize("cells", FULL_ROWS, ids=lambda cells: f"{cells[2].strip()}_s{cells[4].strip()}")
+def test_a_results_full_notice_row_matches_its_jobs(cells):
+    path = ROOT / cells[0].strip().strip("`")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        notice = Notice.load(path)
+    assert notice.signature.task_id == "unn/Catcher-v1"
+    train_dir = path.parent.parent
+    train_job = json.loads((train_dir / "job.json").read_text())
+    config = train_job["spec"]["config"]
+    assert (config["agent"], config["env"]["robots"], config["seed"]) == ("notice", [cells[2].strip()], int(cells[4]))
+    evaluations = [
+        json.loads((d / "result.json").read_text())["eval"]["successes"]
+        for d in train_dir.parent.glob("evaluate-*")
+        if json.loads((d / "job.json").read_text())["spec"]["train_job"] == train_job["hash"]
+    ]
+    assert evaluations == [int(cells[5])]
+    commit, cpu = (part.strip() for part in cells[6].split(","))
+    ran_on = json.loads((train_dir / "result.json").read_text())["ran_on"]
+    assert (ran_on["git_commit"][:7], ran_on["cpu_capability"]) == (commit, cpu)
