@@ -16,6 +16,7 @@ from unn.bases.files import BasesConfig
 from unn.cli import main
 from unn.experiments.adapt import (
     METHODS,
+    TRAINED,
     AdaptConfig,
     adapt,
     deployment_of,
@@ -104,7 +105,7 @@ def test_adapt_end_to_end_on_a_tiny_budget_gives_every_row(tmp_path):
     rows = payload["rows"]
     assert [r["key"] for r in rows] == list(METHODS) and [r["method"] for r in rows] == list(METHODS.values())
     assert all(r["episodes"] == 4 for r in rows)
-    assert [r["env_steps"] for r in rows] == [0, 0, 256, 128, 128, 128, 128]
+    assert [r["env_steps"] for r in rows] == [0, 0, 256, 128, 128, 128, 128, 128]
     before = rows[0]["successes"]
     assert before > 0 and payload["target"] == pytest.approx(0.95 * before) == result.target
     for row in rows:
@@ -118,9 +119,7 @@ def test_adapt_end_to_end_on_a_tiny_budget_gives_every_row(tmp_path):
         assert [p["step"] for p in row["curve"]] == [64, 128]
         assert 0 < row["curve"][0]["seconds"] < row["curve"][1]["seconds"] == row["wall_seconds"]
     # Each trained row is a run folder of the expected job, its metrics timed at its evaluations.
-    agents = {
-        key: json.loads((out / key / "train.json").read_text()) for key in ("C", "finetune", "baseline", "scratch")
-    }
+    agents = {key: json.loads((out / key / "train.json").read_text()) for key in TRAINED}
     assert all(done["steps"] == 128 for done in agents.values())
     metrics = read_metrics(out / "finetune" / "metrics.csv")
     assert metrics[0]["eval_seconds"] > 0 and math.isnan(metrics[1]["eval_seconds"])
@@ -128,7 +127,7 @@ def test_adapt_end_to_end_on_a_tiny_budget_gives_every_row(tmp_path):
     assert (out / "s_bases_0.pt").is_file() and (out / "C" / "bases_0.pt").is_file()
     assert (out / "recovery.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" == result.figure.read_bytes()[:8]
     plotted = (out / "recovery.csv").read_text().splitlines()
-    assert plotted[0] == "panel,curve,seed,step,successes" and len(plotted) == 1 + 1 + 4 * 2  # S: one point
+    assert plotted[0] == "panel,curve,seed,step,successes" and len(plotted) == 1 + 1 + 5 * 2  # S: one point
 
 
 def test_recovery_runs_start_where_each_row_says(tmp_path):
@@ -136,6 +135,7 @@ def test_recovery_runs_start_where_each_row_says(tmp_path):
     configs = recovery_configs(deployment, tiny(weak_motor(tmp_path)))
     assert {k: (c.agent, c.notice_path, c.bases.types) for k, c in configs.items() if k != "baseline"} == {
         "C": ("bases", str(NOTICE), ("C",)),
+        "together": ("notice", str(NOTICE), ("C",)),
         "finetune": ("notice", str(NOTICE), ("A",)),
         "scratch": ("notice", None, ("A",)),
     }

@@ -17,6 +17,7 @@ from unn.bases.analytical import AnalyticalInputBase, AnalyticalOutputBase
 from unn.bases.identity import DirectOutput, RawObservation
 from unn.bases.interface import FEATURES
 from unn.bases.learned import LearnedInputBase, LearnedOutputBase, RLOutputBase
+from unn.cli import main
 from unn.envs import CATCHER_ID, DOUBLE_CATCHER_ID
 from unn.evaluation import evaluate
 from unn.experiments.artifacts import load_policy, run_config
@@ -70,11 +71,13 @@ CASES = [
     Case("catcher", "notice", ("B",)),
     Case("catcher", "bases", ("C",)),
     Case("catcher", "bases", ("D",)),
+    Case("catcher", "together", ("C",)),
     Case("catcher", "baseline", ()),
     Case("double-catcher", "notice", ("A", "A")),
     Case("double-catcher", "notice", ("A", "B")),
     Case("double-catcher", "bases", ("A", "C")),
     Case("double-catcher", "bases", ("C", "D")),
+    Case("double-catcher", "together", ("C", "D")),
     Case("double-catcher", "baseline", ()),
 ]
 
@@ -91,7 +94,8 @@ def build(case: Case, env: gym.vector.VectorEnv) -> ModularPolicy:
     pairs = [make_bases(arm, kind, seed=k) for k, (arm, kind) in enumerate(zip(arms, case.bases, strict=True))]
     inputs, outputs = [p[0] for p in pairs], [p[1] for p in pairs]
     torch.manual_seed(0)
-    return ModularPolicy(Notice(signature_for(env, env_id)), inputs, outputs, Critic(n_obs_of(env)))
+    notice = Notice(signature_for(env, env_id))
+    return ModularPolicy(notice, inputs, outputs, Critic(n_obs_of(env)), notice_trained=case.agent != "bases")
 
 
 @pytest.fixture(params=CASES, ids=lambda c: c.id)
@@ -121,6 +125,8 @@ def test_agent_contract(setup):
     elif case.agent == "bases":
         trained = [n for n, kind in zip(joints, case.bases, strict=True) if kind in "CD"]
         width, dims = sum(3 + 2 * n for n in trained), sum(trained)
+    elif case.agent == "together":  # the notice's input, then every robot's observation for its base
+        width, dims = len(joints) * len(FEATURES) + n_task + sum(2 * n for n in joints), sum(joints)
     else:
         width, dims = sum(2 * n for n in joints) + n_task, n_actions
     assert step.raw.shape == step.x.shape == (batch, width) and step.raw.dtype == torch.float32
@@ -163,6 +169,11 @@ def test_trainable_parameters_are_exactly_the_learning_part(setup):
         expected |= {id(p) for b in agent.outputs if b.kind in "CD" for p in b.parameters()}
         assert not any(p.requires_grad for p in agent.notice.parameters())
         assert agent.gaussian_on == tuple(b for b in agent.outputs if b.kind in "CD")
+    elif case.agent == "together":  # the Gaussian on the bases, the notice trained through them (not its log-std)
+        expected |= {id(p) for b in agent.outputs for p in b.parameters()}
+        expected |= {id(p) for p in agent.notice.net.parameters()}
+        assert not agent.notice.log_std.requires_grad
+        assert agent.gaussian_on == tuple(agent.outputs)
     else:  # the Gaussian on the notice (the baseline's network is in its place)
         expected |= {id(p) for p in agent.notice.parameters()}
         assert agent.gaussian_on == (agent.notice,)
@@ -330,3 +341,66 @@ def test_diagonal_gaussian_is_torch_normal_bit_for_bit(shape):
     one = DiagonalGaussian(torch.zeros(1, 1), torch.zeros(1))
     assert float(one.log_prob(torch.full((1, 1), 0.5))) == pytest.approx(-1.0439385, abs=1e-6)
     assert float(one.entropy()) == pytest.approx(1.4189385, abs=1e-6)  # 0.5 + 0.5 log(2 pi)
+
+
+# ---------------------------------------------------------------------- a notice trained with its bases
+def test_trained_together_the_update_starts_at_the_rollouts_probabilities():
+    # The bases' inputs are rebuilt from the notice in the update, so their statistics must stay those of
+    # the rollout: PPO's ratio is exactly 1 before the first gradient step, after the statistics moved.
+    env = make_env("catcher", num_envs=8)
+    agent = build(Case("catcher", "together", ("C",)), env)
+    ppo = PPO(agent, env, PPOConfig(num_steps=8), total_steps=64, seed=0)
+    norm_before = agent.notice.norm.mean.clone()
+    batch, _ = ppo.collect()
+    assert not torch.equal(agent.notice.norm.mean, norm_before)  # the notice's statistics did absorb the rollout
+    logprob, _ = agent.evaluate(batch.actor_x, batch.actions)
+    assert torch.equal(logprob, batch.logprobs)
+    env.close()
+
+
+def test_trained_together_a_gradient_step_moves_the_notices_instructions():
+    env = make_env("catcher", num_envs=8)
+    obs, _ = env.reset(seed=4)
+    agent = build(Case("catcher", "together", ("C",)), env)
+    s_prime = agent._notice_inputs(obs)
+    before = agent.notice(s_prime)
+    step = agent.sample(obs)
+    ppo = PPO(agent, env, PPOConfig(num_steps=2), total_steps=16, seed=0)
+    logprob, _ = agent.evaluate(step.x, step.dist.mean + 0.5)  # pull every joint action up
+    ppo.optimizer.zero_grad()
+    (-logprob.sum()).backward()
+    ppo.optimizer.step()
+    with torch.no_grad():
+        assert (agent.notice(s_prime) - before).abs().max() > 1e-4
+    env.close()
+
+
+def test_a_notice_trained_with_its_bases_needs_every_robots_trainable():
+    env = make_env("double-catcher", num_envs=2)
+    notice = Notice(signature_for(env, DOUBLE_CATCHER_ID))
+    (a_in, a_out), (c_in, c_out) = make_bases(preset_arm("arm3"), "A", 0), make_bases(preset_arm("arm4"), "C", 0)
+    with pytest.raises(ValueError, match="every output base trainable"):
+        ModularPolicy(notice, [a_in, c_in], [a_out, c_out], Critic(40), notice_trained=True)
+    with pytest.raises(ValueError, match="needs a trainable output base"):
+        ModularPolicy(notice, [a_in, a_in], [a_out, a_out], Critic(40), notice_trained=False)
+    env.close()
+
+
+def test_unn_train_fine_tunes_a_notice_together_with_c_bases(tmp_path):
+    given = Path(__file__).parent.parent / "pretrained" / "catcher_arm3_A_study2_s0.pt"
+    run = tmp_path / "run"
+    result = main(
+        ["train", "--agent", "notice", "--notice", str(given), "--bases", "C", "--steps", "4096", "--num-envs", "16"]
+        + ["--eval-presets", "4", "--run-dir", str(run)]
+    )
+    assert result == 0
+    trained, start = Notice.load(run / "notice.pt"), Notice.load(given)
+    moved = [not torch.equal(a, b) for a, b in zip(trained.net.parameters(), start.net.parameters(), strict=True)]
+    assert all(moved) and torch.equal(trained.log_std, start.log_std)  # the notice's own Gaussian is unused
+    # The run folder is a deployable policy: the notice through the trained C base.
+    policy, config = load_policy(run)
+    assert [b.kind for b in policy.outputs] == ["C"] and config.agent == "notice"
+    env = make_env("catcher", num_envs=4)
+    obs, _ = env.reset(seed=0)
+    assert np.isfinite(policy.act(obs)).all()
+    env.close()

@@ -259,7 +259,11 @@ CLI_CASES = [
         "is not a notice file (format 'unn-bases/1', expected unn-notice/3)",
     ),
     ("bases-not-c-or-d", ["train", "--agent", "bases", "--bases", "A", "--notice", "{I}/notice.pt"], "trains C or D"),
-    ("notice-through-c", ["train", "--agent", "notice", "--bases", "C"], "fixed bases (A, B or S)"),
+    (
+        "notice-through-a-and-c",
+        ["train", "--task", "double-catcher", "--robot", "arm3", "arm3", "--bases", "A", "C"],
+        "fixed bases (A, B or S) or together with trained ones (C or D) on every robot, not a mix",
+    ),
     ("bases-unknown", ["train", "--bases", "X"], "unknown base type 'X'"),
     ("bases-too-many", ["train", "--bases", "A", "A"], "give one base type per robot (1)"),
     ("agent-unknown", ["train", "--agent", "nobody"], "invalid choice: 'nobody'"),

@@ -288,7 +288,10 @@ def test_transfer_online_with_the_prediction_for_the_inverse_kinematics_only(cap
         (["train", "--num-envs", "100000", "--steps", "1e7"], "EnvConfig.num_envs must be in 1 .. 6400, got 100000"),
         (["train", "--robot", "arm9"], "unknown robot preset 'arm9'"),
         (["train", "--agent", "bases"], "agent=bases needs notice_path"),
-        (["train", "--agent", "notice", "--bases", "C"], "a notice is trained through fixed bases (A, B or S)"),
+        (
+            ["train", "--task", "double-catcher", "--robot", "arm3", "arm3", "--bases", "A", "C"],
+            "a notice is trained through fixed bases (A, B or S) or together with trained ones",
+        ),
         (["train", "--task", "double-catcher", "--robot", "arm3"], "takes 2 robot(s)"),
         (["transfer", "missing.pt", "--robot", "arm5"], "notice file missing.pt does not exist"),
         (["transfer", "n.pt", "--robot", "arm5", "--bases", "B", "--online"], "online adaptation wraps A output bases"),

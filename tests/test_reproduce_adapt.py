@@ -51,7 +51,7 @@ def test_an_adapt_target_end_to_end_on_a_tiny_budget_then_resumed(tmp_path):
     path = target_file(tmp_path / "def")
     out = tmp_path / "out"
     report = reproduce(path, "quick", out, workers=1, log=lambda m: None)
-    assert len(report.ran) == 7 and report.skipped == []  # before/after/S, 4 recovery runs, the oracle untold/told
+    assert len(report.ran) == 8 and report.skipped == []  # before/after/S, 5 recovery runs, the oracle untold/told
     assert {p.name for p in report.files} == {
         "tiny-adapt.md", "tiny-adapt.csv", "tiny-adapt.json", "tiny-adapt_recovery.png", "tiny-adapt_recovery.csv",
         "provenance.json",
@@ -59,7 +59,7 @@ def test_an_adapt_target_end_to_end_on_a_tiny_budget_then_resumed(tmp_path):
     with (out / "tiny-adapt.csv").open() as f:
         rows = list(csv.DictReader(f))
     assert [r["method"] for r in rows] == list(METHODS.values())
-    assert [int(r["env_steps"]) for r in rows] == [0, 0, 256, 128, 128, 128, 128]
+    assert [int(r["env_steps"]) for r in rows] == [0, 0, 256, 128, 128, 128, 128, 128]
     table = json.loads((out / "tiny-adapt.json").read_text())
     (seed,) = table["goals"][0]["per_seed"]
     # The table's numbers are the jobs' own: the adapt job's before, and each run folder's curve.
@@ -106,7 +106,7 @@ def test_adapt_jobs_are_named_by_content_not_by_where_the_files_are(tmp_path):
     data[-30] ^= 0xFF
     (copy.parent / "n_s0.pt").write_bytes(bytes(data))
     second = planned(target_file(tmp_path / "d", str(copy)))[1]
-    assert [first[k].hash != second[k].hash for k in ("deployed", *TRAINED)] == [True, True, True, False, False]
+    assert [first[k].hash != second[k].hash for k in ("deployed", *TRAINED)] == [True, True, True, True, False, False]
 
 
 def test_a_notice_trained_per_seed_is_the_deployed_one(tmp_path):
@@ -115,7 +115,7 @@ def test_a_notice_trained_per_seed_is_the_deployed_one(tmp_path):
     trained = planner.jobs[notice].spec["config"]
     assert (trained["agent"], trained["bases"]["types"], trained["env"]["change"]) == ("notice", ("A",), ())
     assert trained["total_steps"] == 128 and jobs["deployed"].spec["run"] == f"job:{notice}"
-    for key in ("C", "finetune"):
+    for key in ("C", "together", "finetune"):
         assert jobs[key].deps == (notice,) and jobs[key].spec["config"]["notice_path"] == f"job:{notice}"
     for key in ("baseline", "scratch"):
         assert jobs[key].deps == () and jobs[key].spec["config"].get("notice_path") is None

@@ -479,7 +479,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="a deployed notice on a changed robot: its drop, and the cost of each way to recover",
         description="Measure a trained notice's successes before and after a robot change, then recover them "
         "on the changed robot by (a) self-supervised S bases fitted on babbling (no reward), (b) C output bases "
-        "trained by PPO under the frozen notice, (c) the notice fine-tuned by PPO through its bases, (d) a "
+        "trained by PPO under the frozen notice, (c) the notice and C output bases fine-tuned together by PPO, "
+        "(c') the notice alone fine-tuned by PPO through its deployed bases, (d) a "
         "baseline trained from scratch, (e) a notice trained from scratch. Each row reports the env steps, "
         "robot time and wall time to reach 95 % of the successes before the change. Writes adapt.json, "
         "recovery.png / .csv and every row's run folder in --out.",
@@ -490,7 +491,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--task", type=_task, default=CATCHER, metavar="TASK", help="task of a notice file: " + task_help())
     p.add_argument("--presets", type=_positive, default=200, help="evaluate on presets 0 .. N-1 (default 200)")
     p.add_argument("--c-steps", type=_steps, default=200_000, help="(b) env steps of the C bases' PPO (default 2e5)")
-    p.add_argument("--finetune-steps", type=_steps, default=200_000, help="(c) env steps of fine-tuning (2e5)")
+    p.add_argument("--finetune-steps", type=_steps, default=200_000, help="(c), (c') env steps of fine-tuning (2e5)")
     p.add_argument("--baseline-steps", type=_steps, default=3_000_000, help="(d) env steps of the baseline (3e6)")
     p.add_argument("--scratch-steps", type=_steps, default=3_000_000, help="(e) env steps of the new notice (3e6)")
     p.add_argument("--evaluations", type=_positive, default=20, help="evaluations during each of (b)-(e) (20)")

@@ -38,8 +38,9 @@ class BasesConfig:
     """The robots' bases: their types and what building them costs (the ``[bases]`` table of a train config)."""
 
     types: tuple[str, ...] = ("A",)
-    """Base type per robot (one type for all robots): A or B for agent=notice; C or D (A or B for robots whose
-    bases stay fixed) for agent=bases. The baseline has no bases."""
+    """Base type per robot (one type for all robots): A, B or S for agent=notice, or C or D on every robot to
+    train the notice together with them; C or D (A or B for robots whose bases stay fixed) for agent=bases.
+    The baseline has no bases."""
     fit_steps: int = 4000
     """Type B: supervised fitting steps of each of a robot's two networks (minibatches of 1024)."""
     fit_samples: int = 200_000

@@ -9,7 +9,8 @@ of any number of joints. Shapes carry a leading batch dimension.
 
 An output base also says whether PPO trains it (``trainable``): a fixed one (types A, B) is a
 deterministic part of the pipeline; a trainable one (types C, D) carries a Gaussian over its joint
-actions (`TrainableOutputBase`), and the notice above it is then frozen. Input bases are never
+actions (`TrainableOutputBase`), and the notice above it is then frozen, or trained with it (a
+notice fine-tuned together with its bases: `unn.policy.agents.ModularPolicy`). Input bases are never
 trained: the forward model is known (DESIGN.md section 2).
 
 Bases are stateless calls, except where a robot's actuation delay makes an output base remember
@@ -68,8 +69,8 @@ class TrainableOutputBase(OutputBase, Protocol):
     log_std: torch.Tensor
     """The Gaussian's state-independent log-std, one per joint."""
 
-    def inputs(self, instruction: np.ndarray, robot_obs: np.ndarray) -> torch.Tensor:
-        """The raw (unnormalized) network input of a batch."""
+    def inputs(self, instruction: np.ndarray | torch.Tensor, robot_obs: np.ndarray | torch.Tensor) -> torch.Tensor:
+        """The raw (unnormalized) network input of a batch; differentiable in a tensor ``instruction``."""
         ...
 
     def mean(self, x_normalized: torch.Tensor) -> torch.Tensor:
@@ -114,7 +115,7 @@ def observation_for_inputs(output_base: object, robot_obs: np.ndarray) -> np.nda
     return robot_obs if predict is None else predict(robot_obs)
 
 
-def check_robot_obs(robot_obs: np.ndarray, n: int) -> None:
+def check_robot_obs(robot_obs: np.ndarray | torch.Tensor, n: int) -> None:
     """Refuse (ValueError) a robot observation whose width is not ``[q, qdot]`` of ``n`` joints."""
     if robot_obs.shape[-1] != 2 * n:
         raise ValueError(f"robot observation has {robot_obs.shape[-1]} entries, expected {2 * n} for {n} joints")

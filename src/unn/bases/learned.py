@@ -22,7 +22,7 @@ import torch
 from torch import nn
 
 from unn.bases.analytical import AnalyticalInputBase, AnalyticalOutputBase, saturate, smooth
-from unn.bases.interface import FEATURES, INSTRUCTION, INSTRUCTION_SCALE, split_robot_obs
+from unn.bases.interface import FEATURES, INSTRUCTION, INSTRUCTION_SCALE, check_robot_obs, split_robot_obs
 from unn.nets import GaussianNet, mlp
 from unn.robots.spec import ArmSpec
 
@@ -247,9 +247,12 @@ class RLOutputBase(GaussianNet):
         self.arm = arm
         self.kind = kind
 
-    def inputs(self, instruction: np.ndarray, robot_obs: np.ndarray) -> torch.Tensor:
-        split_robot_obs(robot_obs, self.arm.n_joints)
-        return torch.as_tensor(np.concatenate([np.clip(instruction, -1, 1), robot_obs], -1), dtype=torch.float32)
+    def inputs(self, instruction: np.ndarray | torch.Tensor, robot_obs: np.ndarray | torch.Tensor) -> torch.Tensor:
+        """``[clip(instruction, -1, 1), robot_obs]``; a tensor instruction keeps its gradient (a notice
+        trained together with its bases, `unn.policy.agents.ModularPolicy`)."""
+        check_robot_obs(robot_obs, self.arm.n_joints)
+        u = torch.as_tensor(instruction, dtype=torch.float32).clamp(-1.0, 1.0)
+        return torch.cat([u, torch.as_tensor(robot_obs, dtype=torch.float32)], -1)
 
     @torch.no_grad()
     def joint_actions(self, instruction: np.ndarray, robot_obs: np.ndarray) -> np.ndarray:

@@ -12,10 +12,12 @@ then recovers by each of these, on the changed robot:
   robot (no task reward, no model; `unn.bases.self_supervised`);
 * (b) ``C``: the notice, frozen, through C output bases trained by PPO on the task reward
   (``agent = "bases"``; the input bases stay the model's A);
-* (c) ``finetune``: the notice fine-tuned by PPO through the deployed (fixed) bases, starting from
-  its trained weights (``agent = "notice"`` with ``notice_path``). Notice-only: the modular policy
-  carries its Gaussian either on the notice or on trainable output bases under a frozen notice, so
-  training both at once is not something it does;
+* (c) ``together``: the notice and C output bases fine-tuned together by PPO, the notice from its
+  trained weights, the bases initialized from the forward model (``agent = "notice"`` with
+  ``notice_path`` and C bases: the Gaussian on the bases' joint actions, the gradient through them
+  into the notice; `unn.policy.agents.ModularPolicy`);
+* (c') ``finetune``: the notice alone fine-tuned by PPO through the deployed (fixed) bases, from its
+  trained weights (``agent = "notice"`` with ``notice_path``), with the same budget as (c);
 * (d) ``baseline``: the paper's baseline R_j trained by PPO from scratch on the changed robot;
 * (e) ``scratch``: a new notice trained by PPO from scratch through bases of the deployed types.
 
@@ -70,16 +72,17 @@ METHODS = {
     "after": "after (changed robot)",
     "S": "(a) S bases, babbling",
     "C": "(b) C bases, PPO",
-    "finetune": "(c) notice fine-tuned",
+    "together": "(c) notice + C bases fine-tuned",
+    "finetune": "(c') notice fine-tuned alone",
     "baseline": "(d) baseline, scratch",
     "scratch": "(e) notice, scratch",
 }
 """The rows of the table, in order: key -> label."""
-TRAINED = ("C", "finetune", "baseline", "scratch")
+TRAINED = ("C", "together", "finetune", "baseline", "scratch")
 """The rows obtained by PPO on the changed robot, each a training run (`recovery_configs`)."""
 SCRATCH_ROLES = {"scratch": "notice", "baseline": "baseline"}
 """The rows trained from scratch, and the role whose hyperparameters they may take (`recovery_configs`)."""
-NOTICE_ROWS = ("C", "finetune")
+NOTICE_ROWS = ("C", "together", "finetune")
 """The trained rows that start from the deployed notice (and so depend on it)."""
 FEASIBLE = 0.8
 """Issue 13: a change is feasible when the oracle told of it still succeeds on this share of the presets."""
@@ -103,7 +106,7 @@ class AdaptConfig:
     c_steps: int = 200_000
     """(b): PPO env steps of the C output bases."""
     finetune_steps: int = 200_000
-    """(c): PPO env steps of the notice's fine-tuning."""
+    """(c) and (c'): PPO env steps of the notice's fine-tuning, with C bases and alone."""
     baseline_steps: int = 3_000_000
     """(d): PPO env steps of the baseline from scratch."""
     scratch_steps: int = 3_000_000
@@ -140,11 +143,11 @@ class Deployment:
     """A trained notice as deployed: its file, its task and robots, its bases' types."""
 
     notice: str
-    """The notice file (what (b) trains under and (c) fine-tunes)."""
+    """The notice file (what (b) trains under and (c), (c') fine-tune)."""
     task: str
     robots: tuple[str, ...]
     types: tuple[str, ...]
-    """The deployed bases' types, fixed ones (A, B or S): (c) and (e) train through bases of these types."""
+    """The deployed bases' types, fixed ones (A, B or S): (c') and (e) train through bases of these types."""
 
 
 @dataclass
@@ -203,7 +206,7 @@ def recovery_configs(
     """The training runs of rows (b)-(e) (`TRAINED`) on the changed robot, each evaluated on the presets
     every budget / ``config.evaluations`` env steps. ``hyperparameters`` may give, per role of a run from
     scratch (`SCRATCH_ROLES`: "notice" for (e), "baseline" for (d)), the [ppo], [network] and [bases]
-    sections to use instead of the config's (e.g. tuned ones); (b) and (c) keep the config's. Building them
+    sections to use instead of the config's (e.g. tuned ones); (b), (c) and (c') keep the config's. Building them
     checks the budgets against the rollout size and the change files against the robots."""
     if not set(deployment.types) <= set(FIXED_TYPES):
         raise ValueError(f"the deployed bases must be fixed ones {list(FIXED_TYPES)}, got {list(deployment.types)}")
@@ -227,8 +230,10 @@ def recovery_configs(
             bases=replace(sections["bases"], types=types),
         )
 
+    c_bases = ("C",) * len(deployment.robots)
     return {
-        "C": job("C", "bases", config.c_steps, ("C",) * len(deployment.robots), deployment.notice),
+        "C": job("C", "bases", config.c_steps, c_bases, deployment.notice),
+        "together": job("together", "notice", config.finetune_steps, c_bases, deployment.notice),
         "finetune": job("finetune", "notice", config.finetune_steps, deployment.types, deployment.notice),
         "baseline": job("baseline", "baseline", config.baseline_steps, BasesConfig().types),
         "scratch": job("scratch", "notice", config.scratch_steps, deployment.types),

@@ -129,7 +129,8 @@ class TrainConfig:
     """One training job. In a ``unn train --config`` file: these fields at the top, then one table per section."""
 
     agent: Agent = "notice"
-    """notice (trained through A/B bases), baseline (plain PPO, no bases) or bases (C/D under a frozen notice)."""
+    """notice (trained through fixed A/B/S bases, or together with C/D bases: every robot's then), baseline (plain
+    PPO, no bases) or bases (C/D under a frozen notice)."""
     notice_path: str | None = None
     """A notice file: the frozen notice of agent=bases; for agent=notice, the notice to fine-tune (its weights,
     statistics, log-std and task frame; network.hidden and task_frame are then the file's), instead of a new one."""
@@ -168,8 +169,12 @@ class TrainConfig:
                 self.bases = replace(self.bases, types=types * 2)
             if len(self.bases.types) != expected:
                 raise ValueError(f"give one base type per robot ({expected}), got {list(types)}")
-        if self.agent == "notice" and not set(self.bases.types) <= set(FIXED_TYPES):
-            raise ValueError(f"a notice is trained through fixed bases (A, B or S), got {list(self.bases.types)}")
+        fixed = [kind in FIXED_TYPES for kind in self.bases.types]
+        if self.agent == "notice" and any(fixed) and not all(fixed):
+            raise ValueError(
+                "a notice is trained through fixed bases (A, B or S) or together with trained ones (C or D) on "
+                f"every robot, not a mix: got {list(self.bases.types)}"
+            )
         if self.agent == "bases":
             if self.notice_path is None:
                 raise ValueError("agent=bases needs notice_path: the frozen notice to train bases under")
@@ -186,7 +191,7 @@ class TrainConfig:
             raise ValueError(f"NetworkConfig.task_frame is what a trained notice sees: agent={self.agent} has none")
         if self.agent == "baseline" and self.notice_path is not None:
             raise ValueError("agent=baseline has no notice: notice_path is for agent=bases or agent=notice")
-        if self.imitation.episodes and self.agent == "bases":
+        if self.imitation.episodes and self.agent != "baseline" and not all(fixed):
             raise ValueError("ImitationConfig.episodes: imitation starts a notice or a baseline, not C/D bases")
         if self.imitation.episodes and not self.env.spec.has_oracle:
             raise ValueError(f"ImitationConfig.episodes: the {self.env.task} has no oracle to imitate")
@@ -313,7 +318,8 @@ def build_agent(config: TrainConfig, env: gym.vector.VectorEnv, run_dir: Path, n
         )
     if notice is None:
         raise ValueError("an agent=bases job trains under a frozen notice: give it (given_notice)")
-    return ModularPolicy(notice, inputs, outputs, Critic(n_obs, net.critic_hidden, generator))
+    critic = Critic(n_obs, net.critic_hidden, generator)
+    return ModularPolicy(notice, inputs, outputs, critic, notice_trained=config.agent == "notice")
 
 
 def observation_size(env: gym.vector.VectorEnv) -> int:

@@ -7,6 +7,10 @@ and where its Gaussian sits follows from its parts, not from a choice of class:
 * when an output base says it is ``trainable`` (types C and D), the Gaussian is on those bases'
   joint actions, under the notice, which is then frozen; robots with fixed bases follow the
   notice's instructions;
+* a notice trained *together* with its output bases (``notice_trained=True`` over bases that are all
+  trainable): the Gaussian is on the bases' joint actions too, and the notice's mean instruction is
+  their input, so PPO's gradient reaches the notice through them (fine-tuning a robot's whole skill:
+  issue 13's row (c));
 * when no output base is trainable (types A and B), the Gaussian is on the notice's output: the
   instructions, which the fixed output bases turn into joint commands;
 * the paper's baseline R_j is the same composition (`baseline`): a plain network on the raw
@@ -108,6 +112,7 @@ class ModularPolicy(nn.Module):
         inputs: Sequence[InputBase],
         outputs: Sequence[OutputBase],
         critic: Critic | None = None,
+        notice_trained: bool | None = None,
     ) -> None:
         super().__init__()
         n_robots = len(notice.output_widths)
@@ -120,7 +125,19 @@ class ModularPolicy(nn.Module):
         self.inputs, self.outputs = tuple(inputs), tuple(outputs)
         trained = [b for b in outputs if is_trainable(b)]
         self.trained = nn.ModuleList(cast(list[nn.Module], trained))  # ModuleList refuses a base that is no module
-        if self.trained:
+        notice_trained = not trained if notice_trained is None else notice_trained
+        if not (trained or notice_trained):
+            raise ValueError("a policy with a frozen notice needs a trainable output base (C or D) to train")
+        if trained and notice_trained and len(trained) != len(outputs):
+            raise ValueError(
+                "a notice trained together with its output bases needs every output base trainable (C or D): "
+                "a fixed base passes no gradient back to it"
+            )
+        self.together = bool(trained) and notice_trained
+        """The notice is trained with the trainable output bases, through them (module docstring)."""
+        if self.together:
+            notice.log_std.requires_grad_(False)  # the Gaussian is the bases': the notice's own is not sampled
+        elif trained:
             notice.requires_grad_(False)  # the notice is frozen under bases that learn
         self.gaussian_on: tuple[PolicyNetwork | TrainableOutputBase, ...] = tuple(trained) or (notice,)
         """The trained parts, where the Gaussian sits: the trainable output bases, or else the notice."""
@@ -177,7 +194,9 @@ class ModularPolicy(nn.Module):
         x = self.normalize(raw)
         dist = self.distribution(x)
         action = dist.sample(generator, noise)
-        if instructions is not None:  # under the frozen notice: the sample is the trained bases' joint actions
+        if self.together:  # every base is trained: the sample is all the robots' joint actions
+            env_action = np.clip(action.numpy(), -1.0, 1.0).astype(np.float32)
+        elif instructions is not None:  # under the frozen notice: the sample is the trained bases' joint actions
             env_action = self._env_actions(obs, instructions, trained_actions=action.numpy())
         else:  # the sample is the instructions
             env_action = self._env_actions(obs, self._split(action.numpy()))
@@ -214,17 +233,29 @@ class ModularPolicy(nn.Module):
         return dist.log_prob(actions).sum(-1), dist.entropy().sum(-1)
 
     def normalize(self, raw: torch.Tensor) -> torch.Tensor:
-        """The trained parts' raw input normalized, each part by its own statistics."""
+        """The trained parts' raw input normalized, each part by its own statistics. Trained together, the
+        notice's input is normalized here and the robots' observations are kept raw: the bases' inputs are
+        built from the notice's output in `distribution`."""
+        if self.together:
+            n = self._notice_width()
+            return torch.cat([self.notice.norm(raw[..., :n]), raw[..., n:]], -1)
         segments = raw.split(self._input_widths(), dim=-1)
         return torch.cat([part.norm(segment) for part, segment in zip(self.gaussian_on, segments, strict=True)], -1)
 
     def distribution(self, x: torch.Tensor) -> DiagonalGaussian:
+        if self.together:
+            x = self._bases_inputs(x)
         segments = x.split(self._input_widths(), dim=-1)
         mean = torch.cat([part.mean(segment) for part, segment in zip(self.gaussian_on, segments, strict=True)], -1)
         return DiagonalGaussian(mean, torch.cat([part.log_std for part in self.gaussian_on]))
 
     def update_statistics(self, raw: torch.Tensor) -> None:
-        """The trained parts' input statistics absorb a rollout's raw inputs (frozen parts keep theirs)."""
+        """The trained parts' input statistics absorb a rollout's raw inputs (frozen parts keep theirs).
+        Trained together, the bases keep the statistics they were built with: `distribution` normalizes their
+        inputs again in the update, which must see the rollout's normalization for PPO's ratio to start at 1."""
+        if self.together:
+            self.notice.norm.update(raw[..., : self._notice_width()])
+            return
         for part, segment in zip(self.gaussian_on, raw.split(self._input_widths(), dim=-1), strict=True):
             part.norm.update(segment)
 
@@ -240,12 +271,28 @@ class ModularPolicy(nn.Module):
         s_prime = self._notice_inputs(obs)
         if not self.trained:
             return self.notice.inputs(s_prime), None
+        if self.together:  # the notice's input, then every robot's observation (for its base: `_bases_inputs`)
+            robots = [torch.as_tensor(obs[key], dtype=torch.float32) for key in robot_keys(obs)]
+            return torch.cat([self.notice.inputs(s_prime), *robots], -1), None
         instructions = self._instructions(s_prime)
         raw = torch.cat([base.inputs(u, obs[key]) for base, u, key in self._trained_robots(obs, instructions)], -1)
         return raw, instructions
 
     def _instructions(self, s_prime: torch.Tensor) -> list[np.ndarray]:
         return self._split(self.notice(s_prime).numpy())
+
+    def _bases_inputs(self, x: torch.Tensor) -> torch.Tensor:
+        """Trained together: the bases' normalized inputs from `normalize`'s output, each built on the notice's
+        mean instruction (with gradient) and its robot's observation."""
+        n = self._notice_width()
+        instructions = self.notice.mean(x[..., :n]).split(list(self.notice.output_widths), -1)
+        bases = [base for base in self.outputs if is_trainable(base)]  # all of them, in robot order
+        observations = x[..., n:].split([2 * base.arm.n_joints for base in bases], -1)
+        parts = zip(bases, instructions, observations, strict=True)
+        return torch.cat([base.norm(base.inputs(u, o)) for base, u, o in parts], -1)
+
+    def _notice_width(self) -> int:
+        return self.notice.norm.mean.shape[0]
 
     def _split(self, flat: np.ndarray) -> list[np.ndarray]:
         """The notice's output, one robot's share each."""
