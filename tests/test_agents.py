@@ -404,3 +404,39 @@ def test_unn_train_fine_tunes_a_notice_together_with_c_bases(tmp_path):
     obs, _ = env.reset(seed=0)
     assert np.isfinite(policy.act(obs)).all()
     env.close()
+
+
+def test_trained_together_the_gradient_passes_the_bases_clip_of_a_saturated_instruction():
+    # A notice trained through A bases asks for more than 1 in some entries (A scales the whole twist down),
+    # which the C base clips: its gradient must still reach the notice on those rows (straight through).
+    env = make_env("catcher", num_envs=16)
+    obs, _ = env.reset(seed=0)
+    notice = Notice.load(Path(__file__).parent.parent / "pretrained" / "catcher_arm3_A_study2_s0.pt")
+    arm = preset_arm("arm3")
+    forward, inverse = make_bases(arm, "C", seed=0)
+    agent = ModularPolicy(notice, [forward], [inverse], Critic(n_obs_of(env)), notice_trained=True)
+    for _ in range(30):
+        obs, *_ = env.step(agent.act(obs))
+    step = agent.sample(obs)
+    with torch.no_grad():
+        u = agent.notice(agent._notice_inputs(obs))
+    saturated = u.abs().amax(-1) > 1.0
+    assert saturated.any()
+    logprob, _ = agent.evaluate(step.x[saturated], step.dist.mean[saturated] + 0.3)
+    logprob.sum().backward()
+    last = agent.notice.net[-1].weight.grad  # one row per instruction entry
+    assert (last.abs().sum(-1) > 0).all()
+    # The values the bases see are still the clipped ones: the sample's mean is the deterministic action's.
+    np.testing.assert_array_equal(np.clip(step.dist.mean.numpy(), -1, 1), agent.act(obs))
+    env.close()
+
+
+def test_a_frozen_notice_wrapped_to_train_with_its_bases_trains():
+    env = make_env("catcher", num_envs=2)
+    notice = Notice(signature_for(env, CATCHER_ID))
+    forward, inverse = make_bases(preset_arm("arm3"), "C", seed=0)
+    ModularPolicy(notice, [forward], [inverse])  # deployed: the notice frozen under its trainable base
+    assert not any(p.requires_grad for p in notice.parameters())
+    ModularPolicy(notice, [forward], [inverse], Critic(n_obs_of(env)), notice_trained=True)
+    assert all(p.requires_grad for p in notice.net.parameters()) and not notice.log_std.requires_grad
+    env.close()

@@ -259,6 +259,7 @@ CLI_CASES = [
         "is not a notice file (format 'unn-bases/1', expected unn-notice/3)",
     ),
     ("bases-not-c-or-d", ["train", "--agent", "bases", "--bases", "A", "--notice", "{I}/notice.pt"], "trains C or D"),
+    ("notice-with-d", ["train", "--agent", "notice", "--bases", "D"], "trained together with C bases, not D"),
     (
         "notice-through-a-and-c",
         ["train", "--task", "double-catcher", "--robot", "arm3", "arm3", "--bases", "A", "C"],

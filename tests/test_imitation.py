@@ -88,7 +88,7 @@ def test_the_fit_moves_the_mean_only(tmp_path):
         ({"imitation": {"learning_rate": 0.0}}, "ImitationConfig.learning_rate must be positive"),
         (
             {"agent": "bases", "notice_path": "x.pt", "bases": {"types": ["C"]}, "imitation": {"episodes": 2}},
-            "imitation starts a notice or a baseline",
+            "imitation starts a notice through fixed bases or a baseline",
         ),
         ({"bases": {"types": ["S"]}, "imitation": {"episodes": 2}}, "imitation needs stateless output bases"),
         ({"imitation": {"episodes": 2, "keep_weight": 1.0}}, "keep_weight needs keep_steps >= 1"),

@@ -410,7 +410,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser(
         "train",
-        help="train a notice, a baseline, or C/D bases under a frozen notice",
+        help="train a notice, a baseline, C/D bases under a frozen notice, or a notice with C bases",
         description="Train one agent. Every field of a train config file is an option here and overrides the file.",
     )
     p.add_argument("--config", metavar="FILE", help="a train config TOML file (write one with --print-config)")

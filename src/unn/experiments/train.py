@@ -11,8 +11,8 @@ is written (`check_job`): a refused job leaves no folder and no file.
 
 Three kinds of job (``agent``):
 
-* ``notice``: train a notice through fixed bases of type A or B, one per robot (from random weights, or
-  fine-tuned from the notice file ``notice_path``);
+* ``notice``: train a notice through fixed bases of type A, B or S, one per robot, or together with C
+  bases on every robot (from random weights, or fine-tuned from the notice file ``notice_path``);
 * ``baseline``: the paper's R_j, plain PPO from the whole observation to joint velocities;
 * ``bases``: under a frozen notice (``notice_path``), train output bases of type C or D.
 """
@@ -175,6 +175,11 @@ class TrainConfig:
                 "a notice is trained through fixed bases (A, B or S) or together with trained ones (C or D) on "
                 f"every robot, not a mix: got {list(self.bases.types)}"
             )
+        if self.agent == "notice" and "D" in self.bases.types:
+            raise ValueError(
+                "a notice is trained together with C bases, not D: the bases' input statistics stay fixed in that "
+                "mode, and a D base starts without any (C's are primed on its initialization samples)"
+            )
         if self.agent == "bases":
             if self.notice_path is None:
                 raise ValueError("agent=bases needs notice_path: the frozen notice to train bases under")
@@ -192,7 +197,10 @@ class TrainConfig:
         if self.agent == "baseline" and self.notice_path is not None:
             raise ValueError("agent=baseline has no notice: notice_path is for agent=bases or agent=notice")
         if self.imitation.episodes and self.agent != "baseline" and not all(fixed):
-            raise ValueError("ImitationConfig.episodes: imitation starts a notice or a baseline, not C/D bases")
+            raise ValueError(
+                "ImitationConfig.episodes: imitation starts a notice through fixed bases or a baseline, "
+                "not C/D bases (under a frozen notice or trained with it)"
+            )
         if self.imitation.episodes and not self.env.spec.has_oracle:
             raise ValueError(f"ImitationConfig.episodes: the {self.env.task} has no oracle to imitate")
         if self.imitation.episodes and "S" in self.bases.types and self.agent == "notice":
@@ -287,8 +295,9 @@ def signature_for(env: gym.vector.VectorEnv, env_id: str) -> NoticeSignature:
 def build_agent(config: TrainConfig, env: gym.vector.VectorEnv, run_dir: Path, notice: Notice | None) -> ModularPolicy:
     """The policy a job trains, with its critic, its bases built (B fitted, C initialized) and saved to the run
     folder. Where its Gaussian sits follows from the bases (`ModularPolicy`): on the notice through A/B bases,
-    on the C/D output bases under the frozen ``notice`` of an ``agent=bases`` job (`given_notice`; a notice
-    job fine-tunes the ``notice`` it is given, else starts a new one). The
+    on the C/D output bases under the frozen ``notice`` of an ``agent=bases`` job (`given_notice`), on C bases
+    trained with the notice of a notice job over C bases (a notice job fine-tunes the ``notice`` it is given,
+    else starts a new one). The
     trained networks are initialized from one generator seeded with ``config.seed`` (the bases draw from
     their own), so they depend on the seed alone, not on the bases built before them.
     """

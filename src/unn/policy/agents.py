@@ -84,9 +84,11 @@ class Decision:
     """One stochastic step of the policy for a batch of envs: what a PPO rollout keeps of it."""
 
     raw: torch.Tensor
-    """The trained parts' input, unnormalized (for `ModularPolicy.update_statistics`)."""
+    """The trained parts' input, unnormalized (for `ModularPolicy.update_statistics`); for a notice trained
+    with its bases, the notice's input followed by every robot's observation."""
     x: torch.Tensor
-    """That input normalized: where the update evaluates the action (`ModularPolicy.evaluate`)."""
+    """That input normalized (trained together: the notice's part only): where the update evaluates the action
+    (`ModularPolicy.evaluate`)."""
     dist: DiagonalGaussian
     action: torch.Tensor
     """The Gaussian's sample, as stored (unclipped)."""
@@ -135,10 +137,9 @@ class ModularPolicy(nn.Module):
             )
         self.together = bool(trained) and notice_trained
         """The notice is trained with the trainable output bases, through them (module docstring)."""
+        notice.requires_grad_(notice_trained)  # also a notice another policy froze: what trains is said here
         if self.together:
             notice.log_std.requires_grad_(False)  # the Gaussian is the bases': the notice's own is not sampled
-        elif trained:
-            notice.requires_grad_(False)  # the notice is frozen under bases that learn
         self.gaussian_on: tuple[PolicyNetwork | TrainableOutputBase, ...] = tuple(trained) or (notice,)
         """The trained parts, where the Gaussian sits: the trainable output bases, or else the notice."""
         self.critic = critic
@@ -267,7 +268,8 @@ class ModularPolicy(nn.Module):
         return torch.as_tensor(np.concatenate([*features, obs["task"]], axis=-1), dtype=torch.float32)
 
     def _trained_inputs(self, obs: dict[str, np.ndarray]) -> tuple[torch.Tensor, list[np.ndarray] | None]:
-        """The trained parts' raw input and, under a frozen notice, its instructions (the trained bases' inputs)."""
+        """The trained parts' raw input (`Decision.raw`) and, under a frozen notice, its instructions (the
+        trained bases' inputs)."""
         s_prime = self._notice_inputs(obs)
         if not self.trained:
             return self.notice.inputs(s_prime), None
@@ -283,9 +285,13 @@ class ModularPolicy(nn.Module):
 
     def _bases_inputs(self, x: torch.Tensor) -> torch.Tensor:
         """Trained together: the bases' normalized inputs from `normalize`'s output, each built on the notice's
-        mean instruction (with gradient) and its robot's observation."""
+        mean instruction and its robot's observation. The bases clip each entry to [-1, 1], where a notice
+        trained through A bases often asks for more (A scales the whole twist down), so the gradient passes the
+        clip unchanged (straight through): the values are the clipped ones, to the bit."""
         n = self._notice_width()
-        instructions = self.notice.mean(x[..., :n]).split(list(self.notice.output_widths), -1)
+        mean = self.notice.mean(x[..., :n])
+        mean = mean.clamp(-1.0, 1.0).detach() + (mean - mean.detach())
+        instructions = mean.split(list(self.notice.output_widths), -1)
         bases = [base for base in self.outputs if is_trainable(base)]  # all of them, in robot order
         observations = x[..., n:].split([2 * base.arm.n_joints for base in bases], -1)
         parts = zip(bases, instructions, observations, strict=True)
