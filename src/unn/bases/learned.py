@@ -6,10 +6,11 @@
   samples and saved with them.
 * Types C and D: `RLOutputBase`, the paper's inverse model (one layer of 64 tanh units feeding a
   Gaussian with a state-independent diagonal std of size n), trained by PPO on the task reward
-  while the notice stays frozen (or, fine-tuning a robot's skill, with the notice: `ModularPolicy`). Our reading of the paper: the forward model is known, the
-  inverse model is recovered. **C** starts from an initialization built from the forward model
-  alone (its mean is fitted to a Jacobian-transpose controller, qdot = k J(q)^T v, with J the
-  forward model's Jacobian); **D** starts from random weights.
+  while the notice stays frozen (or, fine-tuning a robot's skill, with the notice: `ModularPolicy`).
+  Our reading of the paper: the forward model is known, the inverse model is recovered. **C**
+  starts from an initialization built from the forward model alone (its mean is fitted to a
+  Jacobian-transpose controller, qdot = k J(q)^T v, with J the forward model's Jacobian); **D**
+  starts from random weights.
 """
 
 from __future__ import annotations
