@@ -32,14 +32,14 @@ import numpy as np
 
 import unn  # noqa: F401  (registers the envs)
 from unn.envs.base import MAX_EPISODE_STEPS
-from unn.envs.tasks import get_task
+from unn.envs.tasks import CATCHER, DOUBLE_CATCHER, get_task
 from unn.evaluation import Step, evaluate
 from unn.experiments.artifacts import transfer_policy
 from unn.robots.changes import load_change
 
 NOTICES = {
-    "catcher": "pretrained/catcher_arm3_A_study2_s0.pt",
-    "double-catcher": "pretrained/double_catcher_arm3_arm3_A_bound_s1.pt",
+    CATCHER.name: "pretrained/catcher_arm3_A_study2_s0.pt",
+    DOUBLE_CATCHER.name: "pretrained/double_catcher_arm3_arm3_A_bound_s1.pt",
 }
 CHANGES = ("locked_joint", "weak_motor", "friction", "payload", "encoder_offset")
 
@@ -99,7 +99,7 @@ def steps_until_success(success: np.ndarray, steps: np.ndarray, at: int) -> np.n
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--task", default="catcher", choices=["catcher", "double-catcher"])
+    parser.add_argument("--task", default=CATCHER.name, choices=sorted(NOTICES))
     parser.add_argument("--notice", help="default: the pretrained notice of the task (catcher: arm3 study2 s0)")
     parser.add_argument("--robots", nargs="+", help="catcher: each a row (default arm3 arm5); double-catcher: the pair")
     parser.add_argument("--arm", type=int, default=0, help="double-catcher: the arm that changes (0: left)")
@@ -111,9 +111,9 @@ def main() -> None:
     args = parser.parse_args()
     if args.until is not None and not args.at < args.until < MAX_EPISODE_STEPS:
         parser.error(f"--until must be after --at ({args.at}) and within an episode (< {MAX_EPISODE_STEPS})")
-    pair = args.task == "double-catcher"
+    pair = get_task(args.task).n_robots == 2
     notice = args.notice or NOTICES[args.task]
-    robots = args.robots or (["arm3", "arm3"] if pair else ["arm3", "arm5"])
+    robots = args.robots or (list(get_task(args.task).default_robots) if pair else ["arm3", "arm5"])
     if pair and (len(robots) != 2 or args.arm not in (0, 1)):
         parser.error("the double-catcher takes --robots LEFT RIGHT and --arm 0 or 1")
     if not pair and args.arm != 0:
