@@ -11,9 +11,11 @@ import numpy as np
 import pytest
 
 from unn.experiments.reproduce import TARGETS, Job, Planner, load_target, plan_target
+from unn.experiments.reproduce.tables import write_outputs
 
 JOBS = Path(__file__).parents[1] / "results" / "full" / "jobs"
 FOLDERS = sorted(JOBS.iterdir()) if JOBS.is_dir() else []
+PROVENANCE = {"command": "unn reproduce (test)", "git_commit": "-", "finished": "-"}
 
 
 def test_every_committed_job_is_named_by_its_spec_and_finished():
@@ -44,3 +46,17 @@ def test_every_committed_job_is_planned_by_a_target_at_the_full_preset():
         plan_target(planner, load_target(name), "full")
     stale = [f.name for f in FOLDERS if f.name.split("-", 1)[1] not in planner.jobs]
     assert not stale, f"committed jobs that no target plans (delete them): {stale}"
+
+
+@pytest.mark.parametrize("name", TARGETS)
+def test_a_committed_targets_numbers_are_what_its_committed_jobs_give(name, tmp_path):
+    # Every table or figure of results/full whose jobs are all committed is recomputed from them by this
+    # code: its CSV (every number it shows) must be the committed one, byte for byte.
+    planner = Planner()
+    plan = plan_target(planner, load_target(name), "full")
+    missing = [h for h, job in planner.jobs.items() if not (JOBS / job.folder / "result.json").is_file()]
+    if missing:
+        pytest.skip(f"{name}: {len(missing)} of its {len(planner.jobs)} jobs are not committed yet")
+    _, files = write_outputs(plan, planner.jobs, JOBS, tmp_path, PROVENANCE)
+    (csv,) = [f for f in files if f.suffix == ".csv" and not f.stem.endswith("_recovery")]
+    assert csv.read_text() == (JOBS.parent / csv.name).read_text()
