@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from unn.bases.analytical import AnalyticalOutputBase
+from unn.bases.interface import observations_for_inputs
 from unn.bases.online import JointResponse, OnlineOutputBase
 from unn.envs.catcher import CatcherTask
 from unn.envs.double_catcher import DoubleCatcherTask
@@ -290,11 +291,11 @@ def test_the_prediction_runs_the_joints_through_the_commands_in_flight():
     assert online.predicted_observation(obs)[0] == pytest.approx(expected)
     online.predict = "ik"  # the notice sees the present
     assert online.predicted_observation(obs) is obs
-    with pytest.raises(ValueError, match="predict must be one of all, ik, none"):
+    with pytest.raises(ValueError, match="predict must be one of auto, all, ik, none"):
         OnlineOutputBase(AnalyticalOutputBase(arm), predict="notice")
 
 
-@pytest.mark.parametrize("predict", ["all", "ik", "none"])
+@pytest.mark.parametrize("predict", ["auto", "all", "ik", "none"])
 def test_the_inverse_kinematics_is_solved_at_the_predicted_state_unless_nobody_is_given_it(predict):
     arm = preset_arm("arm3")
     online = OnlineOutputBase(AnalyticalOutputBase(arm), dt=0.02, predict=predict)
@@ -328,3 +329,65 @@ def test_the_online_base_finds_the_robots_delay_and_keeps_lag_0_on_an_unchanged_
     assert np.array_equal(copy.latency, online.memory.latency) and np.array_equal(copy.sent, online.memory.sent)
     with pytest.raises(ValueError, match="lag_sums and latency"):
         copy.load_state_dict({"sums": torch.zeros(0, 2, 3), "sent": torch.zeros(0, 3)})  # before delays were learned
+
+
+class _Ahead:
+    """A base that predicts by adding its lag to every entry, and asks for its views to be kept in step."""
+
+    def __init__(self, lags, asks=True):
+        self.lags, self.asks = np.asarray(lags), asks
+
+    def predicted_observation(self, robot_obs):
+        return robot_obs + self.lags[:, None]
+
+    def view_lags(self, n_worlds):
+        return self.lags if self.asks else None
+
+
+def test_a_pairs_views_are_predicted_only_in_worlds_whose_lags_agree():
+    obs = [np.zeros((3, 2)), np.zeros((3, 2))]
+    left, right = _Ahead([2, 2, 0]), _Ahead([2, 0, 0])  # world 1: the arms look ahead by 2 and 0
+    views = observations_for_inputs([left, right], obs)
+    np.testing.assert_array_equal(views[0][:, 0], [2, 0, 0])  # world 1 sees the present
+    np.testing.assert_array_equal(views[1][:, 0], [2, 0, 0])
+    # A base that does not ask (predict = all) keeps its prediction and counts as looking 0 ahead.
+    views = observations_for_inputs([left, _Ahead([2, 2, 2], asks=False)], obs)
+    np.testing.assert_array_equal(views[0][:, 0], [0, 0, 0])  # 2 against 0 in worlds 0, 1; 0 against 0 in 2
+    np.testing.assert_array_equal(views[1][:, 0], [2, 2, 2])
+    # One robot: its prediction, whatever its lag.
+    np.testing.assert_array_equal(observations_for_inputs([right], obs[:1])[0][:, 0], [2, 0, 0])
+
+
+@pytest.mark.parametrize("predict", ["auto", "all", "ik"])
+def test_the_online_base_asks_for_views_in_step_only_in_auto(predict):
+    online = OnlineOutputBase(AnalyticalOutputBase(preset_arm("arm3")), dt=0.02, predict=predict)
+    lags = online.view_lags(4)
+    if predict == "auto":
+        np.testing.assert_array_equal(lags, np.zeros(4))  # before any step: nothing in flight
+        online.memory.send(np.zeros((4, 3)))
+        online.memory.latency[:] = [0, 1, 2, 0]
+        np.testing.assert_array_equal(online.view_lags(4), [0, 1, 2, 0])
+    else:
+        assert lags is None
+
+
+@pytest.mark.parametrize("delays", [(2, 0), (2, 2)])
+def test_a_pair_with_one_arm_delayed_shows_the_notice_the_present_and_with_both_the_prediction(delays):
+    changes = [RobotChange(delay=d) if d else None for d in delays]
+    task = DoubleCatcherTask(("arm3", "arm3"), 2, None, change=changes)
+    task.reset_worlds(np.arange(2), [0, 0], np.random.default_rng(0))
+    bases = [OnlineOutputBase(AnalyticalOutputBase(preset_arm("arm3"))) for _ in delays]  # predict: auto
+    for t in range(100):
+        twist = 0.05 * np.sin(np.array([[t / 10, t / 13, t / 17], [t / 11, t / 7, t / 19]]))
+        obs = task.observe()
+        actions = [b.joint_actions(twist, obs[f"robot_{k}"]) for k, b in enumerate(bases)]
+        task.step(np.clip(np.concatenate(actions, -1), -1.0, 1.0))
+    assert [b.memory.latency.tolist() for b in bases] == [[d, d] for d in delays]
+    obs = task.observe()
+    robot_obs = [obs["robot_0"], obs["robot_1"]]
+    views = observations_for_inputs(bases, robot_obs)
+    predicted = [b.predicted_observation(o) for b, o in zip(bases, robot_obs, strict=True)]
+    for k, d in enumerate(delays):
+        expected = robot_obs[k] if delays[0] != delays[1] else predicted[k]
+        np.testing.assert_array_equal(views[k], expected)
+        assert (d == 0) or not np.array_equal(predicted[k], robot_obs[k])  # a delayed arm is predicted

@@ -232,7 +232,7 @@ def cmd_transfer(args: argparse.Namespace, console: Console) -> int:
         bases,
         changes=args.change or (),
         online=args.online,
-        predict=args.predict or "all",
+        predict=args.predict or "auto",
     )
     result = run_evaluation(console, f"{args.notice} on {robots}", task.env_id, policy, presets, **kwargs)
     kinds = "/".join(bases) + (" online" if args.online else "") + " bases"
@@ -469,7 +469,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--predict",
         choices=list(PREDICT),
-        help="with --online: who is given the state predicted across a learned delay (default all): "
+        help="with --online: who is given the state predicted across a learned delay (default auto): "
         + "; ".join(f"{k}: {v}" for k, v in PREDICT.items()),
     )
     p.set_defaults(func=cmd_transfer)

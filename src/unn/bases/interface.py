@@ -23,6 +23,7 @@ without them is stateless: for it both hooks are no-ops.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import TYPE_CHECKING, Protocol, TypeGuard
 
 import numpy as np
@@ -113,6 +114,30 @@ def observation_for_inputs(output_base: object, robot_obs: np.ndarray) -> np.nda
     now arrives (``predicted_observation``, across an actuation delay), or the observation itself."""
     predict = getattr(output_base, "predicted_observation", None)
     return robot_obs if predict is None else predict(robot_obs)
+
+
+def observations_for_inputs(output_bases: Sequence[object], robot_obs: Sequence[np.ndarray]) -> list[np.ndarray]:
+    """Every robot's `observation_for_inputs`, except in a world where the bases that ask for it (their
+    ``view_lags(n_worlds)``: how many steps ahead each world's prediction looks, or None when they do not
+    ask) look ahead by different lags, a robot without such a base counting as 0: there those robots give
+    the present, for the notice would see one arm's bar ahead of the object the other holds (README: a pair
+    with one arm delayed 2 steps, 117 of 200 presets with its view predicted against 174 without)."""
+    seen = [observation_for_inputs(base, obs) for base, obs in zip(output_bases, robot_obs, strict=True)]
+    lags = [_view_lags(base, len(obs)) for base, obs in zip(output_bases, robot_obs, strict=True)]
+    if len(seen) < 2 or all(lag is None for lag in lags):
+        return seen
+    zeros = np.zeros(len(robot_obs[0]), dtype=np.int64)
+    ahead = np.stack([zeros if lag is None else lag for lag in lags])
+    mixed = (ahead != ahead[0]).any(axis=0)[:, None]
+    if not mixed.any():
+        return seen
+    robots = zip(lags, robot_obs, seen, strict=True)
+    return [view if lag is None else np.where(mixed, obs, view) for lag, obs, view in robots]
+
+
+def _view_lags(output_base: object, n_worlds: int) -> np.ndarray | None:
+    view_lags = getattr(output_base, "view_lags", None)
+    return None if view_lags is None else view_lags(n_worlds)
 
 
 def check_robot_obs(robot_obs: np.ndarray | torch.Tensor, n: int) -> None:

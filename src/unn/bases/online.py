@@ -59,6 +59,8 @@ EXCITED = 0.05
 MAX_LATENCY = 5
 """The longest actuation delay (control steps) the online base looks for."""
 PREDICT = {
+    "auto": "as all, but in a world where a pair's arms are found delayed by different lags the notice sees "
+    "the present (`unn.bases.interface.observations_for_inputs`); for one arm, all",
     "all": "the notice (through the input base) and the inverse kinematics: a Smith predictor",
     "ik": "the inverse kinematics only; the notice sees the present (README: better where one arm of a "
     "pair is delayed, whose bar the notice would otherwise see ahead of the beam it holds)",
@@ -249,7 +251,7 @@ class OnlineOutputBase:
         dt: float | None = None,
         trust_above: float = 0.3,
         max_latency: int = MAX_LATENCY,
-        predict: str = "all",
+        predict: str = "auto",
     ) -> None:
         if predict not in PREDICT:
             raise ValueError(f"predict must be one of {', '.join(PREDICT)}; got {predict!r}")
@@ -295,10 +297,18 @@ class OnlineOutputBase:
     def predicted_observation(self, robot_obs: np.ndarray) -> np.ndarray:
         """The robot observation ``[q, qdot]`` expected when the command chosen now reaches the motors,
         the responses run through the commands in flight (`unn.bases.prediction.predicted_joint_state`);
-        ``robot_obs`` itself while every world's lag is 0, or unless ``predict`` is ``"all"``."""
-        if self.predict != "all":
+        ``robot_obs`` itself while every world's lag is 0, or unless ``predict`` is ``"all"`` or ``"auto"``."""
+        if self.predict not in ("all", "auto"):
             return robot_obs
         return self._predicted(robot_obs, self._trusted(self.memory.gains(len(robot_obs))))
+
+    def view_lags(self, n_worlds: int) -> np.ndarray | None:
+        """How many control steps ahead `predicted_observation` looks in each world, for a policy that keeps
+        a pair's views in step (``predict = "auto"``); None in the other modes."""
+        if self.predict != "auto":
+            return None
+        latency = self.memory.latency
+        return latency if latency is not None and len(latency) == n_worlds else np.zeros(n_worlds, dtype=np.int64)
 
     def _trusted(self, gains: np.ndarray) -> np.ndarray:
         """The responses the base acts on: 1 (the datasheet's) for a joint above ``trust_above``."""

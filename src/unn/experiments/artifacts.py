@@ -62,7 +62,7 @@ def transfer_policy(
     changes: Sequence[Change] = (),
     config: BasesConfig | None = None,
     online: bool = False,
-    predict: str = "all",
+    predict: str = "auto",
 ) -> ModularPolicy:
     """A notice (a file, or one in memory) plugged zero-shot into other robots through new bases of
     type A, B or S (or saved bases files). S bases babble on each robot as ``changes``

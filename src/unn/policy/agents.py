@@ -44,7 +44,7 @@ from unn.bases.interface import (
     TrainableOutputBase,
     episode_memory,
     is_trainable,
-    observation_for_inputs,
+    observations_for_inputs,
 )
 from unn.nets import RunningNorm, mlp
 from unn.policy.gaussian import DiagonalGaussian
@@ -263,8 +263,8 @@ class ModularPolicy(nn.Module):
     # ------------------------------------------------------------------ the pipeline
     def _notice_inputs(self, obs: dict[str, np.ndarray]) -> torch.Tensor:
         """``s' = concat[B_in(s_i) for every robot, s_t]``, ``s_i`` as its output base predicts it across a delay."""
-        robots = zip(self.inputs, self.outputs, robot_keys(obs), strict=True)
-        features = [base.features(observation_for_inputs(out, obs[key])) for base, out, key in robots]
+        views = observations_for_inputs(self.outputs, [obs[key] for key in robot_keys(obs)])
+        features = [base.features(view) for base, view in zip(self.inputs, views, strict=True)]
         return torch.as_tensor(np.concatenate([*features, obs["task"]], axis=-1), dtype=torch.float32)
 
     def _trained_inputs(self, obs: dict[str, np.ndarray]) -> tuple[torch.Tensor, list[np.ndarray] | None]:
