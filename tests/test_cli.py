@@ -157,7 +157,7 @@ def test_transfer_online_on_a_robot_whose_joint_is_locked(capsys):
     policy = transfer_policy(notice, "catcher", [preset_arm("arm5")], ["A"], changes=[locked], online=True)
     assert [b.kind for b in policy.outputs] == ["online"]
     s = evaluate("unn/Catcher-v1", policy, 16, robot="arm5", change=locked).summary()
-    assert f"(A online bases, zero-shot): {s['successes']}/16 successes" in out
+    assert f"(A online bases, predict auto, zero-shot): {s['successes']}/16 successes" in out
 
 
 def test_train_c_bases_under_the_frozen_notice(notice_run, runs):

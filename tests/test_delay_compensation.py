@@ -18,6 +18,7 @@ import torch
 
 from unn.algorithm.ppo import PPO, PPOConfig
 from unn.bases.files import load_bases, save_bases
+from unn.bases.interface import observations_for_inputs
 from unn.bases.prediction import CommandsInFlight, datasheet_gains, fit_joint_gains, predicted_joint_state
 from unn.bases.self_supervised import (
     BabblingConfig,
@@ -286,3 +287,18 @@ def test_an_evaluation_during_training_leaves_training_s_commands_in_flight(tmp_
     assert row["eval_successes"] == row["eval_successes"]  # an evaluation ran (not NaN)
     np.testing.assert_array_equal(agent.outputs[0].memory.commands, before)
     env.close()
+
+
+def test_a_pair_of_s_bases_with_one_arm_delayed_shows_the_notice_both_arms_present():
+    # The S base says how far its prediction looks (its latency), so a pair's views are kept in step
+    # (`observations_for_inputs`): README, 26 -> 79 of 200 double-catcher presets with one arm delayed.
+    delayed, prompt = delayed_base(2), delayed_base(0)
+    np.testing.assert_array_equal(delayed.view_lags(3), [2, 2, 2])
+    obs = np.tile(np.array([[0.1, -0.2, 0.3, 1.0, 2.0, 3.0]]), (3, 1))
+    delayed.memory.reset(np.arange(3))
+    delayed.memory.send(np.full((3, 3), 0.5))
+    assert not np.array_equal(delayed.predicted_observation(obs), obs)
+    views = observations_for_inputs([delayed, prompt], [obs, obs])
+    assert all(np.array_equal(view, obs) for view in views)
+    views = observations_for_inputs([delayed, delayed_base(2)], [obs, obs])
+    np.testing.assert_array_equal(views[0], delayed.predicted_observation(obs))

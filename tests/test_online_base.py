@@ -3,6 +3,8 @@ learns each joint's response from its own commands while it runs."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -12,6 +14,8 @@ from unn.bases.interface import observations_for_inputs
 from unn.bases.online import JointResponse, OnlineOutputBase
 from unn.envs.catcher import CatcherTask
 from unn.envs.double_catcher import DoubleCatcherTask
+from unn.evaluation import evaluate
+from unn.experiments.artifacts import transfer_policy
 from unn.robots.changes import RobotChange
 from unn.robots.kinematics import bar_jacobian
 from unn.robots.spec import preset_arm
@@ -391,3 +395,14 @@ def test_a_pair_with_one_arm_delayed_shows_the_notice_the_present_and_with_both_
         expected = robot_obs[k] if delays[0] != delays[1] else predicted[k]
         np.testing.assert_array_equal(views[k], expected)
         assert (d == 0) or not np.array_equal(predicted[k], robot_obs[k])  # a delayed arm is predicted
+
+
+def test_on_one_arm_auto_acts_as_all_to_the_bit():
+    root = Path(__file__).parents[1]
+    notice, delay = root / "pretrained" / "catcher_arm3_A_study2_s0.pt", root / "experiments" / "changes" / "delay.toml"
+    returns = []
+    for predict in ("auto", "all"):
+        policy = transfer_policy(notice, "catcher", ["arm3"], ["A"], changes=[delay], online=True, predict=predict)
+        returns.append(evaluate("unn/Catcher-v1", policy, 6, num_envs=4, robot="arm3", change=delay).returns)
+    assert returns[0].std() > 0
+    np.testing.assert_array_equal(returns[0], returns[1])

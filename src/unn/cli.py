@@ -236,8 +236,8 @@ def cmd_transfer(args: argparse.Namespace, console: Console) -> int:
     )
     result = run_evaluation(console, f"{args.notice} on {robots}", task.env_id, policy, presets, **kwargs)
     kinds = "/".join(bases) + (" online" if args.online else "") + " bases"
-    if args.predict:
-        kinds += f", predict {args.predict}"
+    if args.online:
+        kinds += f", predict {args.predict or 'auto'}"
     label = f"notice {args.notice} -> {robots}{change_label(task, kwargs)} ({kinds}, zero-shot)"
     console.print(summary_line(label, result))
     if args.against:

@@ -17,8 +17,9 @@ Bases are stateless calls, except where a robot's actuation delay makes an outpu
 what it sent (the S output base: `unn.bases.prediction`). Such a base has a ``memory`` (an
 `EpisodeMemory`) that whoever runs the episodes resets when they start (`episode_memory`; the policy
 relays it: `unn.policy.agents.ModularPolicy.reset`), and a ``predicted_observation`` that the
-policy gives the robot's input base in place of the observation (`observation_for_inputs`). A base
-without them is stateless: for it both hooks are no-ops.
+policy gives the robot's input base in place of the observation (`observation_for_inputs`; with
+``view_lags`` a base lets the policy keep a pair's views in step: `observations_for_inputs`). A base
+without them is stateless: for it the hooks are no-ops.
 """
 
 from __future__ import annotations

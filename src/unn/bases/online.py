@@ -29,8 +29,9 @@ operation, with no babbling, no task reward and nothing fitted beforehand:
   with a lag ``k > 0`` the base is a Smith predictor, as the S base is (`unn.bases.prediction`): the
   joint state is run through the ``k`` commands still in flight (each moving its joint by its
   response x top speed x dt), the policy gives the robot's input base that predicted state
-  (`predicted_observation`), so the notice instructs for where the bar will be, and the inverse
-  kinematics is solved there (``predict``: `PREDICT`). While the lag in use is 0 it computes exactly
+  (`predicted_observation`), so the notice instructs for where the bar will be (on a pair, only where
+  every arm looks ahead by the same lag: ``predict = "auto"``), and the inverse kinematics is solved
+  there (``predict``: `PREDICT`). While the lag in use is 0 it computes exactly
   what it did without this.
 
 This is adaptive control's oldest idea (a model's parameters estimated online by recursive least
@@ -308,7 +309,9 @@ class OnlineOutputBase:
         if self.predict != "auto":
             return None
         latency = self.memory.latency
-        return latency if latency is not None and len(latency) == n_worlds else np.zeros(n_worlds, dtype=np.int64)
+        return (
+            latency.copy() if latency is not None and len(latency) == n_worlds else np.zeros(n_worlds, dtype=np.int64)
+        )
 
     def _trusted(self, gains: np.ndarray) -> np.ndarray:
         """The responses the base acts on: 1 (the datasheet's) for a joint above ``trust_above``."""

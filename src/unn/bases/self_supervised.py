@@ -288,6 +288,11 @@ class SelfSupervisedOutputBase(_ArmNet):
         jac = self.measured_jacobian(torch.as_tensor(q, dtype=torch.float32)).numpy().astype(np.float64)
         return jac / self.arm.max_joint_speed
 
+    def view_lags(self, n_worlds: int) -> np.ndarray:
+        """How many control steps ahead `predicted_observation` looks: the measured latency, in every world
+        (`unn.bases.interface.observations_for_inputs` keeps a pair's views in step)."""
+        return np.full(n_worlds, int(self.latency), dtype=np.int64)
+
     def predicted_observation(self, robot_obs: np.ndarray) -> np.ndarray:
         """The robot observation ``[q, qdot]`` expected when the command chosen now reaches the motors:
         the joint gains run through the commands in flight. ``robot_obs`` itself with no latency."""
