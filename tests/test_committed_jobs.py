@@ -60,3 +60,5 @@ def test_a_committed_targets_numbers_are_what_its_committed_jobs_give(name, tmp_
     _, files = write_outputs(plan, planner.jobs, JOBS, tmp_path, PROVENANCE)
     (csv,) = [f for f in files if f.suffix == ".csv" and not f.stem.endswith("_recovery")]
     assert csv.read_text() == (JOBS.parent / csv.name).read_text()
+    for table in (f for f in files if f.suffix == ".json"):  # a table's per-seed values (no provenance in them)
+        assert table.read_text() == (JOBS.parent / table.name).read_text()
