@@ -17,8 +17,8 @@ Bases are stateless calls, except where a robot's actuation delay makes an outpu
 what it sent (the S output base: `unn.bases.prediction`). Such a base has a ``memory`` (an
 `EpisodeMemory`) that whoever runs the episodes resets when they start (`episode_memory`; the policy
 relays it: `unn.policy.agents.ModularPolicy.reset`), and a ``predicted_observation`` that the
-policy gives the robot's input base in place of the observation (`observation_for_inputs`; with
-``view_lags`` a base lets the policy keep a pair's views in step: `observations_for_inputs`). A base
+policy gives the robot's input base in place of the observation; with ``view_lags`` a base lets the
+policy keep a pair's views in step (both: `observations_for_inputs`). A base
 without them is stateless: for it the hooks are no-ops.
 """
 
@@ -110,20 +110,15 @@ def episode_memory(base: object) -> EpisodeMemory | None:
     return memory if memory is not None and memory.active else None
 
 
-def observation_for_inputs(output_base: object, robot_obs: np.ndarray) -> np.ndarray:
-    """What a robot's input base is given: the state its output base predicts for when the command chosen
-    now arrives (``predicted_observation``, across an actuation delay), or the observation itself."""
-    predict = getattr(output_base, "predicted_observation", None)
-    return robot_obs if predict is None else predict(robot_obs)
-
-
 def observations_for_inputs(output_bases: Sequence[object], robot_obs: Sequence[np.ndarray]) -> list[np.ndarray]:
-    """Every robot's `observation_for_inputs`, except in a world where the bases that ask for it (their
-    ``view_lags(n_worlds)``: how many steps ahead each world's prediction looks, or None when they do not
-    ask) look ahead by different lags, a robot without such a base counting as 0: there those robots give
-    the present, for the notice would see one arm's bar ahead of the object the other holds (README: a pair
-    with one arm delayed 2 steps, 117 of 200 presets with its view predicted against 174 without)."""
-    seen = [observation_for_inputs(base, obs) for base, obs in zip(output_bases, robot_obs, strict=True)]
+    """What each robot's input base is given: the state its output base predicts for when the command chosen
+    now arrives (``predicted_observation``, across an actuation delay), or the observation itself; except
+    in a world where the bases that ask for it (their ``view_lags(n_worlds)``: how many steps ahead each
+    world's prediction looks, or None when they do not ask) look ahead by different lags, a robot without
+    such a base counting as 0: there those robots give the present, for the notice would see one arm's
+    bar ahead of the object the other holds (README: a pair with one arm delayed 2 steps, 117 of 200
+    presets with its view predicted against 174 without)."""
+    seen = [_predicted_view(base, obs) for base, obs in zip(output_bases, robot_obs, strict=True)]
     lags = [_view_lags(base, len(obs)) for base, obs in zip(output_bases, robot_obs, strict=True)]
     if len(seen) < 2 or all(lag is None for lag in lags):
         return seen
@@ -134,6 +129,11 @@ def observations_for_inputs(output_bases: Sequence[object], robot_obs: Sequence[
         return seen
     robots = zip(lags, robot_obs, seen, strict=True)
     return [view if lag is None else np.where(mixed, obs, view) for lag, obs, view in robots]
+
+
+def _predicted_view(output_base: object, robot_obs: np.ndarray) -> np.ndarray:
+    predict = getattr(output_base, "predicted_observation", None)
+    return robot_obs if predict is None else predict(robot_obs)
 
 
 def _view_lags(output_base: object, n_worlds: int) -> np.ndarray | None:

@@ -292,7 +292,7 @@ class ModularPolicy(nn.Module):
         mean = self.notice.mean(x[..., :n])
         mean = mean.clamp(-1.0, 1.0).detach() + (mean - mean.detach())
         instructions = mean.split(list(self.notice.output_widths), -1)
-        bases = [base for base in self.outputs if is_trainable(base)]  # all of them, in robot order
+        bases = cast(tuple[TrainableOutputBase, ...], self.gaussian_on)  # all the output bases, in robot order
         observations = x[..., n:].split([2 * base.arm.n_joints for base in bases], -1)
         parts = zip(bases, instructions, observations, strict=True)
         return torch.cat([base.norm(base.inputs(u, o)) for base, u, o in parts], -1)
