@@ -406,9 +406,9 @@ def test_unn_train_fine_tunes_a_notice_together_with_c_bases(tmp_path):
     env.close()
 
 
-def test_trained_together_the_gradient_passes_the_bases_clip_of_a_saturated_instruction():
+def test_trained_together_the_gradient_passes_the_bases_saturation_of_an_instruction():
     # A notice trained through A bases asks for more than 1 in some entries (A scales the whole twist down),
-    # which the C base clips: its gradient must still reach the notice on those rows (straight through).
+    # and so does the C base: the gradient must still reach every entry of the notice's output on those rows.
     env = make_env("catcher", num_envs=16)
     obs, _ = env.reset(seed=0)
     notice = Notice.load(Path(__file__).parent.parent / "pretrained" / "catcher_arm3_A_study2_s0.pt")
@@ -426,7 +426,7 @@ def test_trained_together_the_gradient_passes_the_bases_clip_of_a_saturated_inst
     logprob.sum().backward()
     last = agent.notice.net[-1].weight.grad  # one row per instruction entry
     assert (last.abs().sum(-1) > 0).all()
-    # The values the bases see are still the clipped ones: the sample's mean is the deterministic action's.
+    # The sample's mean is the deterministic action.
     np.testing.assert_array_equal(np.clip(step.dist.mean.numpy(), -1, 1), agent.act(obs))
     env.close()
 

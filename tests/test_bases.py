@@ -18,6 +18,7 @@ from unn.bases.learned import (
     RLOutputBase,
     forward_model_jacobian,
     sample_robot_obs,
+    saturate_tensor,
 )
 from unn.bases.self_supervised import BabblingConfig, SelfSupervisedInputBase, SelfSupervisedOutputBase, babble
 from unn.files import atomic_torch_save, read_torch_file
@@ -226,6 +227,36 @@ def test_c_initialization_fits_a_jacobian_transpose_controller():
     # The input statistics were primed on the samples: instructions have mean ~0, variance ~1/3.
     np.testing.assert_allclose(base.norm.mean[:3].numpy(), 0.0, atol=0.02)
     np.testing.assert_allclose(base.norm.var[:3].numpy(), 1 / 3, atol=0.02)
+
+
+def test_rl_output_base_scales_an_instruction_into_range_as_a_whole():
+    arm = preset_arm("arm3")
+    obs = np.zeros((2, 6))
+    u = np.array([[3.0, 0.5, -1.5], [0.5, -0.2, 0.9]])
+    # (3, 0.5, -1.5) / 3 keeps its direction; the second is within [-1, 1] and stays.
+    x = RLOutputBase(arm, "C").inputs(u, obs)
+    np.testing.assert_allclose(x[:, :3].numpy(), [[1.0, 1 / 6, -0.5], [0.5, -0.2, 0.9]], rtol=1e-6)
+    np.testing.assert_array_equal(x[:, 3:].numpy(), obs)
+    np.testing.assert_array_equal(x[:, :3].numpy(), saturate_tensor(torch.as_tensor(u, dtype=torch.float32)))
+    # Version 1 (files saved before) clipped each entry: (1, 0.5, -1), another direction.
+    old = RLOutputBase(arm, "C", version=1).inputs(u, obs)
+    np.testing.assert_array_equal(old[:, :3].numpy(), np.float32([[1.0, 0.5, -1.0], [0.5, -0.2, 0.9]]))
+    with pytest.raises(ValueError, match="version 1 or 2"):
+        RLOutputBase(arm, "C", version=3)
+
+
+def test_an_rl_bases_file_keeps_its_version_and_one_without_it_is_version_1(tmp_path):
+    arm = preset_arm("arm3")
+    forward, inverse = AnalyticalInputBase(arm), RLOutputBase(arm, "C", generator=torch.Generator().manual_seed(0))
+    assert load_bases(save_bases(tmp_path / "new.pt", arm, forward, inverse))[2].version == 2
+    inverse.version = 1
+    assert load_bases(save_bases(tmp_path / "v1.pt", arm, forward, inverse))[2].version == 1
+    payload = read_torch_file(tmp_path / "new.pt", "bases", "unn-bases/1")
+    del payload["output"]["version"]  # as the files written before versions existed
+    old = load_bases(atomic_torch_save(payload, tmp_path / "old.pt"))[2]
+    assert old.version == 1
+    u = np.array([[3.0, 0.5, -1.5]])
+    np.testing.assert_array_equal(old.inputs(u, np.zeros((1, 6)))[:, :3].numpy(), np.float32([[1.0, 0.5, -1.0]]))
 
 
 def test_d_starts_near_zero(preset, rng):

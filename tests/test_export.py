@@ -15,7 +15,7 @@ import torch
 
 from unn.bases import analytical
 from unn.bases.analytical import AnalyticalInputBase, AnalyticalOutputBase
-from unn.bases.learned import LearnedInputBase, LearnedOutputBase, RLOutputBase
+from unn.bases.learned import LearnedInputBase, LearnedOutputBase, RLOutputBase, saturate_tensor
 from unn.cli import main
 from unn.evaluation import evaluate
 from unn.experiments.artifacts import load_policy
@@ -62,10 +62,10 @@ def test_mirror_forward_kinematics_and_jacobian(robot, rng):
 
 def test_mirror_saturation_by_hand_and_against_numpy(rng):
     # (2, -1, 0.5) is scaled by 1/2 as a whole; (0.5, -0.25, 1) is within [-1, 1] and stays.
-    by_hand = T.saturate(t64([[2.0, -1.0, 0.5], [0.5, -0.25, 1.0]])).numpy()
+    by_hand = saturate_tensor(t64([[2.0, -1.0, 0.5], [0.5, -0.25, 1.0]])).numpy()
     np.testing.assert_array_equal(by_hand, [[1.0, -0.5, 0.25], [0.5, -0.25, 1.0]])
     u = rng.uniform(-3, 3, (500, 3)) * 10.0 ** rng.uniform(-2, 0.5, (500, 1))
-    np.testing.assert_array_equal(T.saturate(t64(u)).numpy(), analytical.saturate(u))
+    np.testing.assert_array_equal(saturate_tensor(t64(u)).numpy(), analytical.saturate(u))
 
 
 def test_mirror_smoothing_by_hand_and_against_numpy(rng):

@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from unn.algorithm.imitation import ImitationConfig
+from unn.bases.learned import RL_BASE_VERSION
 from unn.cli import main
 from unn.config import leaf_paths
 from unn.experiments.reproduce import (
@@ -27,7 +28,7 @@ from unn.experiments.reproduce import (
     runner,
     tables,
 )
-from unn.experiments.reproduce.jobs import FIRST_FIELDS, train_spec
+from unn.experiments.reproduce.jobs import FIRST_FIELDS, train_job_spec, train_spec
 from unn.experiments.train import TrainConfig
 
 TINY_BUDGET = """
@@ -113,6 +114,21 @@ def test_options_added_since_the_first_full_jobs_keep_their_hashes_until_used():
     ):
         assert config_hash(train_spec(changed)) != config_hash(train_spec(config))
     assert plan.cells
+
+
+def test_runs_of_c_and_d_bases_name_their_version_and_the_others_do_not():
+    """C/D output bases changed meaning (`RL_BASE_VERSION`: the instruction scaled into range as a whole, no
+    longer clipped per entry): their runs get new hashes; every other job keeps its own (Table I's above)."""
+    planner = Planner()
+    plan_target(planner, load_target("table3"), "full")
+    plan_target(planner, load_target("fig6"), "full")
+    trains = [job for job in planner.jobs.values() if job.kind == "train"]
+    for job in trains:
+        rl = set(job.spec["config"]["bases"]["types"]) & {"C", "D"} and job.spec["config"]["agent"] != "baseline"
+        assert job.spec.get("rl_bases") == (RL_BASE_VERSION if rl else None), job.label
+    assert any("rl_bases" in job.spec for job in trains) and RL_BASE_VERSION == 2
+    config = TrainConfig.from_dict(next(job for job in trains if "rl_bases" in job.spec).spec["config"])
+    assert config_hash(train_job_spec(config)) != config_hash({"config": train_spec(config)})
 
 
 def test_a_dependent_job_hash_follows_its_dependency(tmp_path):

@@ -68,7 +68,7 @@ class PPOConfig:
     [-1, 1]). Where the mean asks for more than the arm can do (past its reach), changing it changes nothing and
     PPO's gradient vanishes; this pulls it back (rl_games' bounds loss, with the arm's own bounds). 0: off. For a
     notice trained with its bases the Gaussian is the bases' (joint actions): the notice's instructions get no
-    bound, and pass the bases' clip straight through (`ModularPolicy`)."""
+    bound; the bases scale them into range as a whole (`ModularPolicy`)."""
     smooth_coef: float = 0.0
     """Weight of the temporal smoothness loss (CAPS: Mysore et al. 2021): the squared distance between the
     Gaussian's means at consecutive states of an episode. PPO alone may settle on bang-bang outputs that flip

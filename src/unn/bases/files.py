@@ -110,7 +110,10 @@ def save_bases(path: str | Path, arm: ArmSpec, input_base: InputBase, output_bas
 
 def _part(base: InputBase | OutputBase) -> dict:
     state = base.state_dict() if hasattr(base, "state_dict") else None
-    return {"kind": base.kind, "state": state, "fit_error": getattr(base, "fit_error", None)}
+    part = {"kind": base.kind, "state": state, "fit_error": getattr(base, "fit_error", None)}
+    if isinstance(base, RLOutputBase):
+        part["version"] = base.version
+    return part
 
 
 def load_bases(path: str | Path, arm: ArmSpec | None = None) -> tuple[ArmSpec, InputBase, OutputBase]:
@@ -132,7 +135,7 @@ def load_bases(path: str | Path, arm: ArmSpec | None = None) -> tuple[ArmSpec, I
         elif kind_out == "S":
             output_base = SelfSupervisedOutputBase(saved)
         else:
-            output_base = RLOutputBase(saved, kind_out)
+            output_base = RLOutputBase(saved, kind_out, version=payload["output"].get("version", 1))
         for base, part in ((input_base, payload["input"]), (output_base, payload["output"])):
             if part["state"] is not None:
                 if not isinstance(base, nn.Module):

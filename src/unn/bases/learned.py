@@ -28,6 +28,18 @@ from unn.nets import GaussianNet, mlp
 from unn.robots.spec import ArmSpec
 
 JACOBIAN_TRANSPOSE_GAIN = 0.25
+
+RL_BASE_VERSION = 2
+"""How a C/D output base brings the notice's instruction into [-1, 1]: 2 scales it as a whole, as the A and B
+bases do (`saturate_tensor`); 1 (files saved before session 19) clipped each entry, which turned an instruction
+beyond the range into another direction (C bases of Table III: 1494 of 2000 presets against 1751, README)."""
+
+
+def saturate_tensor(instruction: torch.Tensor) -> torch.Tensor:
+    """`unn.bases.analytical.saturate` in torch: scaled down as a whole (direction kept) into [-1, 1]."""
+    return instruction / instruction.abs().amax(-1, keepdim=True).clamp_min(1.0)
+
+
 """k of the C bases' initial controller qdot = k J^T v (s/m^2)."""
 
 
@@ -233,26 +245,36 @@ def rmse(model: Callable, split: Callable, x: np.ndarray, y: np.ndarray, names: 
 class RLOutputBase(GaussianNet):
     """Types C and D: the inverse model retrieved by RL, a Gaussian over joint actions (`unn.nets.GaussianNet`).
 
-    Input: the (clipped) instruction and the robot observation, normalized by running statistics
+    Input: the instruction brought into [-1, 1] as the A base does (`saturate_tensor`; ``version`` 1:
+    clipped per entry, `RL_BASE_VERSION`) and the robot observation, normalized by running statistics
     that belong to this base. One hidden layer of 64 tanh units; log-std a free vector of size n.
     """
 
     trainable = True
 
     def __init__(
-        self, arm: ArmSpec, kind: str = "D", log_std: float = -0.5, generator: torch.Generator | None = None
+        self,
+        arm: ArmSpec,
+        kind: str = "D",
+        log_std: float = -0.5,
+        generator: torch.Generator | None = None,
+        version: int = RL_BASE_VERSION,
     ) -> None:
         if kind not in ("C", "D"):
             raise ValueError(f"an RL output base is of type C or D, got {kind!r}")
+        if version not in (1, RL_BASE_VERSION):
+            raise ValueError(f"an RL output base is of version 1 or {RL_BASE_VERSION}, got {version!r}")
         super().__init__(len(INSTRUCTION) + 2 * arm.n_joints, (64,), arm.n_joints, log_std, generator)
         self.arm = arm
         self.kind = kind
+        self.version = version
 
     def inputs(self, instruction: np.ndarray | torch.Tensor, robot_obs: np.ndarray | torch.Tensor) -> torch.Tensor:
-        """``[clip(instruction, -1, 1), robot_obs]``; a tensor instruction keeps its gradient (a notice
+        """``[saturated instruction, robot_obs]``; a tensor instruction keeps its gradient (a notice
         trained together with its bases, `unn.policy.agents.ModularPolicy`)."""
         check_robot_obs(robot_obs, self.arm.n_joints)
-        u = torch.as_tensor(instruction, dtype=torch.float32).clamp(-1.0, 1.0)
+        u = torch.as_tensor(instruction, dtype=torch.float32)
+        u = saturate_tensor(u) if self.version >= 2 else u.clamp(-1.0, 1.0)
         return torch.cat([u, torch.as_tensor(robot_obs, dtype=torch.float32)], -1)
 
     @torch.no_grad()

@@ -38,11 +38,11 @@ from torch.nn import functional as F
 from unn.bases.analytical import AnalyticalInputBase, AnalyticalOutputBase, default_smoothing
 from unn.bases.identity import DirectOutput, RawObservation
 from unn.bases.interface import episode_memory
-from unn.bases.learned import LearnedInputBase, LearnedOutputBase, RLOutputBase
+from unn.bases.learned import LearnedInputBase, LearnedOutputBase, RLOutputBase, saturate_tensor
 from unn.evaluation import Policy
 from unn.experiments.artifacts import load_policy
 from unn.experiments.train import TrainConfig
-from unn.export.torch_bases import TorchAnalyticalInputBase, saturate, smooth
+from unn.export.torch_bases import TorchAnalyticalInputBase, smooth
 from unn.files import atomic_write
 from unn.policy.agents import ModularPolicy, robot_keys
 from unn.robots.spec import resolve_arm
@@ -100,7 +100,7 @@ class _LearnedOutput(nn.Module):
 
     def forward(self, instruction: torch.Tensor, robot_obs: torch.Tensor) -> torch.Tensor:
         arm = self.base.arm
-        instruction = saturate(instruction.to(torch.float64)).to(torch.float32)
+        instruction = saturate_tensor(instruction.to(torch.float64)).to(torch.float32)
         action = self.base(instruction, robot_obs).to(torch.float64)
         return smooth(arm, action, robot_obs[..., arm.n_joints :].to(torch.float64), default_smoothing(arm))
 
@@ -113,7 +113,7 @@ class _RLOutput(nn.Module):
         self.base = base
 
     def forward(self, instruction: torch.Tensor, robot_obs: torch.Tensor) -> torch.Tensor:
-        x = torch.cat([torch.clamp(instruction, -1.0, 1.0), robot_obs], dim=-1)
+        x = self.base.inputs(instruction, robot_obs)
         return torch.clamp(self.base.mean(self.base.norm(x)).to(torch.float64), -1.0, 1.0)
 
 

@@ -4,9 +4,10 @@ The A input base is numpy (`unn.bases.analytical`, `unn.robots.kinematics`). Her
 pieces is one torch function, in float64, with the numpy code's operations in their order:
 forward kinematics (`link_terms`, `bar_state`) and the bar Jacobian (`bar_jacobian`); and the two
 pieces the B output base shares with the A output base: an instruction scaled down as a whole
-into [-1, 1] (`saturate`) and the first-order smoothing with the measured joint speeds
-(`smooth`). ``tests/test_export.py`` compares every piece with its numpy original, so a change
-to the numpy code makes that test fail and say which piece now differs: update the mirror.
+into [-1, 1] (`unn.bases.learned.saturate_tensor`, which the C/D bases use too) and the first-order
+smoothing with the measured joint speeds (`smooth`). ``tests/test_export.py`` compares every piece
+with its numpy original, so a change to the numpy code makes that test fail and say which piece now
+differs: update the mirror.
 
 The A output base itself has no mirror: its inverse kinematics
 (`unn.robots.kinematics.saturated_inverse_kinematics`) takes an SVD of the Jacobian per solve and
@@ -57,12 +58,6 @@ def bar_state(
     pose = torch.stack([x, y, q.sum(dim=-1) + BAR_ANGLE_OFFSET], dim=-1)
     twist = (bar_jacobian(lc, ls) @ qdot.unsqueeze(-1)).squeeze(-1)
     return pose, twist
-
-
-def saturate(instruction: torch.Tensor) -> torch.Tensor:
-    """Instructions scaled down as a whole (direction kept) until every entry is within [-1, 1] (analytical)."""
-    peak = instruction.abs().amax(dim=-1, keepdim=True)
-    return instruction / torch.clamp(peak, min=1.0)
 
 
 def smooth(arm: ArmSpec, action: torch.Tensor, qdot_now: torch.Tensor, smoothing: float) -> torch.Tensor:

@@ -285,12 +285,11 @@ class ModularPolicy(nn.Module):
 
     def _bases_inputs(self, x: torch.Tensor) -> torch.Tensor:
         """Trained together: the bases' normalized inputs from `normalize`'s output, each built on the notice's
-        mean instruction and its robot's observation. The bases clip each entry to [-1, 1], where a notice
-        trained through A bases often asks for more (A scales the whole twist down), so the gradient passes the
-        clip unchanged (straight through): the values are the clipped ones, to the bit."""
+        mean instruction and its robot's observation. A notice trained through A bases often asks for more
+        than the range; the bases scale it down as a whole, as A does, so the gradient keeps every entry's
+        share of the direction (a per-entry clip gave the clipped entries none)."""
         n = self._notice_width()
         mean = self.notice.mean(x[..., :n])
-        mean = mean.clamp(-1.0, 1.0).detach() + (mean - mean.detach())
         instructions = mean.split(list(self.notice.output_widths), -1)
         bases = cast(tuple[TrainableOutputBase, ...], self.gaussian_on)  # all the output bases, in robot order
         observations = x[..., n:].split([2 * base.arm.n_joints for base in bases], -1)

@@ -31,6 +31,8 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from unn.bases.files import FIXED_TYPES
+from unn.bases.learned import RL_BASE_VERSION
 from unn.envs.tasks import get_task
 from unn.experiments.adapt import NOTICE_ROWS, AdaptConfig, Deployment, recovery_configs
 from unn.experiments.reproduce.provenance import REPO_ROOT
@@ -56,6 +58,15 @@ FIRST_FIELDS = frozenset(
 """The train-config fields of the first results/full jobs (commit ed33fc7), recorded once. A field added since
 is left out of a train job's spec while at its default, so a job that does not use it keeps the hash it had
 before the field existed and its finished folder is reused."""
+
+
+def train_job_spec(config: TrainConfig, **fields: Any) -> dict[str, Any]:
+    """A train job's spec: the config (`train_spec`), ``fields``, and for a run that trains C/D output bases
+    their `RL_BASE_VERSION`: runs of bases that meant something else then get new hashes and are rerun."""
+    spec = {"config": train_spec(config), **fields}
+    if config.agent != "baseline" and not set(config.bases.types) <= set(FIXED_TYPES):
+        spec["rl_bases"] = RL_BASE_VERSION
+    return spec
 
 
 def train_spec(config: TrainConfig) -> dict[str, Any]:
@@ -143,7 +154,7 @@ class Planner:
         return self._train(bases, notice, f"bases {_name(spec)} s{seed}")
 
     def _train(self, config: TrainConfig, notice: str | None, label: str) -> str:
-        return self.add(Job("train", {"config": train_spec(config)}, label, (notice,) if notice else ()))
+        return self.add(Job("train", train_job_spec(config), label, (notice,) if notice else ()))
 
     def eval_job(self, target: Target, budget: Budget, spec: PolicySpec, seed: int) -> str:
         """The evaluation of ``spec`` on the budget's presets: of a trained run, or a zero-shot transfer."""
@@ -242,9 +253,8 @@ class Planner:
         jobs = {"deployed": self.add(Job("adapt", deployed, f"adapt {name}: before, after, S bases", deps))}
         for key, train_config in trains.items():
             uses_notice = key in NOTICE_ROWS
-            data = train_spec(train_config)
-            data["env"]["change"] = []  # the runner writes the tables' files into the job folder
-            job_spec = {"config": data, "changes": tables, **(reads if uses_notice else {})}
+            job_spec = train_job_spec(train_config, changes=tables, **(reads if uses_notice else {}))
+            job_spec["config"]["env"]["change"] = []  # the runner writes the tables' files into the job folder
             jobs[key] = self.add(Job("train", job_spec, f"adapt {name}: {key}", deps if uses_notice else ()))
         return jobs
 
