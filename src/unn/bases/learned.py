@@ -28,6 +28,7 @@ from unn.nets import GaussianNet, mlp
 from unn.robots.spec import ArmSpec
 
 JACOBIAN_TRANSPOSE_GAIN = 0.25
+"""k of the C bases' initial controller qdot = k J^T v (s/m^2)."""
 
 RL_BASE_VERSION = 2
 """How a C/D output base brings the notice's instruction into [-1, 1]: 2 scales it as a whole, as the A and B
@@ -38,9 +39,6 @@ beyond the range into another direction (C bases of Table III: 1494 of 2000 pres
 def saturate_tensor(instruction: torch.Tensor) -> torch.Tensor:
     """`unn.bases.analytical.saturate` in torch: scaled down as a whole (direction kept) into [-1, 1]."""
     return instruction / instruction.abs().amax(-1, keepdim=True).clamp_min(1.0)
-
-
-"""k of the C bases' initial controller qdot = k J^T v (s/m^2)."""
 
 
 def sample_robot_obs(arm: ArmSpec, rng: np.random.Generator, count: int) -> np.ndarray:
