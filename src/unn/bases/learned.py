@@ -138,7 +138,7 @@ class LearnedOutputBase(_ArmNet):
 
     def forward(self, instruction: torch.Tensor, robot_obs: torch.Tensor) -> torch.Tensor:
         out = self.raw(instruction, robot_obs[..., : self.arm.n_joints])
-        return out / out.abs().amax(-1, keepdim=True).clamp_min(1.0)
+        return saturate_tensor(out)
 
     @torch.no_grad()
     def joint_actions(self, instruction: np.ndarray, robot_obs: np.ndarray) -> np.ndarray:
