@@ -169,6 +169,8 @@ CLI_CASES = [
     ("seed-negative", ["train", "--seed", "-1"], "argument --seed: must be in 0 .. 4294967295, got -1"),
     ("seed-2**70", ["train", "--seed", str(2**70)], f"got {2**70}"),
     ("seed-fraction", ["train", "--seed", "1.5"], "must be a whole number, got '1.5'"),
+    ("threads-zero", ["train", "--threads", "0"], "argument --threads: must be in 1 .. 256, got 0"),
+    ("threads-word", ["evaluate", "runs/x", "--threads", "two"], "argument --threads: must be a whole number"),
     ("num-envs-huge", ["train", *TINY[:2], "--num-envs", "100000"], "EnvConfig.num_envs must be in 1 .. 6400"),
     ("num-envs-zero", ["train", "--num-envs", "0"], "must be a positive integer"),
     ("rollout-huge", ["train", "--num-envs", "4", "--rollout", "1000000"], "is more than 1048576 transitions"),

@@ -341,3 +341,18 @@ def test_demo_end_to_end_on_a_tiny_budget(tmp_path):
     # A second run in the same folder skips the finished trainings.
     code, text = run_cli(["demo", "--out", out, "--steps", 8192, "--presets", 16])
     assert code == 0 and text.count("is done, skipped") == 3
+
+
+def test_threads_sets_the_processs_torch_threads_and_its_runs_repeat(tmp_path):
+    """`--threads 2`: the run records it, the same seed and count give the same numbers, and the CLI
+    leaves its own process's setting as it sets it (library calls never change it)."""
+    before = torch.get_num_threads()
+    try:
+        for name in ("a", "b"):
+            argv = ["train", *TINY, "--steps", "1024", "--eval-presets", "0", "--threads", "2"]
+            assert run_cli([*argv, "--run-dir", tmp_path / name])[0] == 0
+            assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+    assert json.loads((tmp_path / "a" / "train.json").read_text())["threads"] == 2
+    assert (tmp_path / "a" / "metrics.csv").read_text() == (tmp_path / "b" / "metrics.csv").read_text()

@@ -7,6 +7,7 @@ fault, resuming must give the numbers of an uninterrupted run, to the bit.
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import shutil
@@ -299,3 +300,29 @@ def test_a_checkpoint_without_env_state_still_resumes(tmp_path):
     atomic_torch_save(old, run / "checkpoint.pt")
     train(config, run, resume=True)
     assert metrics_steps(run) == [64.0 * k for k in range(1, 13)]
+
+
+def test_a_resume_with_another_thread_count_says_its_numbers_differ(tmp_path):
+    """The torch thread count is part of the arithmetic (`unn --threads`): the checkpoint and train.json
+    record it, and a resume with another count warns that it no longer equals an uninterrupted run."""
+    config = TrainConfig(
+        total_steps=6 * 64, eval_presets=0, checkpoint_every=2, env={"num_envs": 4}, ppo={"num_steps": 16}
+    )
+
+    def stop(step: int, total: int) -> None:
+        if step == 3 * 64:
+            raise KeyboardInterrupt
+
+    run, before = tmp_path / "run", torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        with pytest.raises(TrainingInterrupted):
+            train(config, run, progress=stop)
+        assert read_checkpoint(run / "checkpoint.pt")["threads"] == 2
+        torch.set_num_threads(1)
+        with pytest.warns(UserWarning, match=r"resuming with 1 torch thread\(s\) a run trained with 2 so far"):
+            train(config, run, resume=True)
+    finally:
+        torch.set_num_threads(before)
+    assert json.loads((run / "train.json").read_text())["threads"] == 1
+    assert metrics_steps(run) == [64.0 * k for k in range(1, 7)]

@@ -545,9 +545,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ray", metavar="ADDRESS", help="run the jobs as Ray tasks: cluster ADDRESS, 'auto', or 'local'")
     p.add_argument("--experiments", help="folder of the target .toml files (default ./experiments)")
     p.set_defaults(func=cmd_reproduce)
+    for command in sub.choices.values():
+        command.add_argument(
+            "--threads",
+            type=_whole(1, MAX_THREADS),
+            default=1,
+            help="torch threads of this process (default 1, fastest for small networks; 2-4 speed up wide ones "
+            "on free cores; the numbers depend on it). Worker processes (--jobs, --workers) keep one each",
+        )
     return parser
 
 
+MAX_THREADS = 256
 CHANGE_HELP = "robot changes: a [change] TOML file per robot ('none' for an unchanged one); see unn.robots.changes"
 TRAIN_ALIASES: dict[str, tuple[str, ...]] = {
     "env.change": ("--change",),
@@ -648,9 +657,9 @@ def main(argv: list[str] | None = None) -> int:
     """Run one command; returns its exit code (0, or `USAGE`, `FAULT`, `INTERRUPTED`)."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    from unn.experiments.processes import single_threaded
+    from unn.experiments.processes import set_threads
 
-    single_threaded()  # measured: single-threaded torch is fastest for these small networks
+    set_threads(args.threads)
     console = Console()
 
     def show_warning(message, category, filename, lineno, file=None, line=None) -> None:  # noqa: ANN001

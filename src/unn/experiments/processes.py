@@ -10,11 +10,16 @@ from collections.abc import Callable
 from typing import Any
 
 
-def single_threaded() -> None:
-    """One torch thread in this process: parallelism comes from running workers side by side."""
+def set_threads(threads: int) -> None:
+    """``threads`` torch threads in this process (intra-op: the networks' arithmetic)."""
     import torch
 
-    torch.set_num_threads(1)
+    torch.set_num_threads(threads)
+
+
+def single_threaded() -> None:
+    """One torch thread in this process: parallelism comes from running workers side by side."""
+    set_threads(1)
 
 
 def in_worker(function: Callable[..., Any], *args: Any) -> Any:

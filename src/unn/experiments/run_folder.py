@@ -17,6 +17,7 @@ import contextlib
 import csv
 import json
 import tomllib
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -154,7 +155,14 @@ def save_checkpoint(path: Path, ppo: PPO, seconds: float) -> None:
     state = env.get_state()
     env.set_state(state)
     ppo.obs = env.observe()
-    atomic_torch_save({"ppo": ppo.state_dict(), "env": _to_torch(state), "seconds": seconds}, path)
+    # The thread count is part of the arithmetic: the update's sums split differently across threads.
+    contents = {
+        "ppo": ppo.state_dict(),
+        "env": _to_torch(state),
+        "seconds": seconds,
+        "threads": torch.get_num_threads(),
+    }
+    atomic_torch_save(contents, path)
 
 
 def read_checkpoint(path: Path) -> dict[str, Any]:
@@ -178,6 +186,13 @@ def load_checkpoint(checkpoint: dict[str, Any], ppo: PPO, seed: int, path: Path)
             ppo.obs, _ = env.reset(seed=seed + ppo.iteration)
     except (KeyError, TypeError, ValueError, RuntimeError) as e:
         raise ValueError(f"{path} is a damaged checkpoint file: {type(e).__name__}: {e}") from None
+    threads = checkpoint.get("threads")
+    if threads is not None and threads != torch.get_num_threads():
+        warnings.warn(
+            f"resuming with {torch.get_num_threads()} torch thread(s) a run trained with {threads} so far: "
+            "from here its numbers differ in their last bits from an uninterrupted run's (--threads)",
+            stacklevel=2,
+        )
     return float(checkpoint.get("seconds", 0.0))
 
 

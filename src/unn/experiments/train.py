@@ -540,7 +540,12 @@ def _train_loop(
         atomic_write(run_dir / "eval_presets.npz", buffer.getvalue())
         atomic_write(run_dir / "eval.json", json.dumps(summary, indent=2))
     # Written last: its presence says the run is complete.
-    done = {"steps": ppo.global_step, "seconds": train_seconds, "stopped_early": stop}
+    done = {
+        "steps": ppo.global_step,
+        "seconds": train_seconds,
+        "stopped_early": stop,
+        "threads": torch.get_num_threads(),
+    }
     atomic_write(run_dir / "train.json", json.dumps(done, indent=2))
     return TrainResult(run_dir, ppo.global_step, train_seconds, summary, metrics.rows, stop)
 
