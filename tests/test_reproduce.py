@@ -462,6 +462,7 @@ def test_a_job_another_process_is_running_is_refused_until_that_process_exits(tm
     assert result["hash"] == "abc" and (folder / "result.json").is_file()
     # What it ran on: across kinds of CPU, long trainings are not bit-identical.
     assert result["ran_on"]["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
+    assert result["ran_on"]["threads"] == str(torch.get_num_threads())
     assert result["ran_on"]["cpu"] and result["ran_on"]["git_commit"] == provenance.git_commit()
 
 

@@ -52,12 +52,13 @@ def package_version(package: str) -> str:
 def machine() -> dict[str, str]:
     """What a job ran on. Long trainings are bit-identical on one kind of CPU but not across kinds: torch
     picks its kernels by the CPU's instruction sets (``cpu_capability``), and the rounding differences
-    grow over millions of steps."""
+    grow over millions of steps. The torch thread count changes the sums as well (`unn --threads`)."""
     import torch
 
     return {
         "cpu": _cpu_model(),
         "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+        "threads": str(torch.get_num_threads()),
         "torch": package_version("torch"),
         "git_commit": git_commit(),
     }
