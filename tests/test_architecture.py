@@ -1,5 +1,6 @@
 """The package's shape, read from its source: layers that only import downwards, private pymunk
-handles in one adapter, no global random state in library code."""
+handles in one adapter, no global random state in library code, thread counts set in one place and
+no private torch APIs."""
 
 from __future__ import annotations
 
@@ -40,18 +41,44 @@ def module_name(path: Path) -> str:
     return ".".join(names[:-1] if names[-1] == "__init__" else names)
 
 
-def unn_imports(path: Path) -> set[str]:
-    """Every ``unn`` module that ``path`` imports, at the top or inside a function."""
+def is_unn(module: str) -> bool:
+    return module == "unn" or module.startswith("unn.")
+
+
+def unn_imports(path: Path, module: str) -> set[str]:
+    """Every ``unn`` module that ``path`` (the module ``module``) imports, at the top or inside a
+    function, relative imports resolved."""
+    package = module.split(".") if path.name == "__init__.py" else module.split(".")[:-1]
     found = set()
     for node in ast.walk(ast.parse(path.read_text())):
-        if isinstance(node, ast.ImportFrom) and node.level == 0 and (node.module or "").startswith("unn"):
-            found.add(node.module)
+        if isinstance(node, ast.ImportFrom):
+            if node.level:  # from . import x / from ..policy import y
+                base = package[: len(package) - node.level + 1]
+                target = ".".join([*base, node.module] if node.module else base)
+            else:
+                target = node.module or ""
+            if is_unn(target):
+                found.add(target)
         elif isinstance(node, ast.Import):
-            found |= {alias.name for alias in node.names if alias.name.startswith("unn")}
+            found |= {alias.name for alias in node.names if is_unn(alias.name)}
     return found
 
 
 SOURCES = sorted(SRC.rglob("*.py"))
+
+
+def upward_imports(modules: dict[str, Path]) -> list[str]:
+    """The imports of ``modules`` (name -> source) that go to their own layer's other parts or up."""
+    upward = []
+    for module, path in modules.items():
+        here = part_of(module)
+        if here == "unn":  # the package's __init__ registers the envs; it sits above everything
+            continue
+        for target in unn_imports(path, module):
+            there = part_of(target)
+            if there != here and (there == "unn" or LEVEL[there] >= LEVEL[here]):
+                upward.append(f"{module} ({here}, layer {LEVEL[here]}) imports {target}")
+    return upward
 
 
 def test_every_part_of_the_package_has_a_layer():
@@ -60,24 +87,22 @@ def test_every_part_of_the_package_has_a_layer():
 
 
 def test_imports_only_point_down():
-    upward = []
-    for path in SOURCES:
-        here = part_of(module_name(path))
-        if here == "unn":  # the package's __init__ registers the envs; it sits above everything
-            continue
-        for target in unn_imports(path):
-            there = part_of(target)
-            if there != here and (there == "unn" or LEVEL[there] >= LEVEL[here]):
-                upward.append(f"{module_name(path)} ({here}, layer {LEVEL[here]}) imports {target}")
-    assert upward == []
+    assert upward_imports({module_name(path): path for path in SOURCES}) == []
 
 
-def test_the_layer_check_sees_an_upward_import(tmp_path):
-    # The check above must fail on a bases module importing from policy (the arrow this layering removed).
+@pytest.mark.parametrize(
+    "source",
+    ["def f():\n    from unn.policy.notice import Notice\n", "from ..policy import notice\n", "import unn.policy\n"],
+    ids=["inside-a-function", "relative", "import"],
+)
+def test_the_layer_check_sees_an_upward_import(tmp_path, source):
+    # A bases module importing from policy (the arrow this layering removed), however it is spelt;
+    # a third-party package whose name starts with "unn" is no part of unn.
     module = tmp_path / "learned.py"
-    module.write_text("def f():\n    from unn.policy.notice import Notice\n")
-    assert [part_of(m) for m in unn_imports(module)] == ["policy"]
-    assert LEVEL["policy"] > LEVEL["bases"]
+    module.write_text(source + "import unnamed\n")
+    (target,) = unn_imports(module, "unn.bases.learned")  # unnamed is not found
+    assert part_of(target) == "policy"
+    assert upward_imports({"unn.bases.learned": module}) == [f"unn.bases.learned (bases, layer 4) imports {target}"]
 
 
 def dotted(node: ast.expr) -> str:
@@ -85,6 +110,11 @@ def dotted(node: ast.expr) -> str:
     if isinstance(node, ast.Attribute):
         return f"{dotted(node.value)}.{node.attr}"
     return node.id if isinstance(node, ast.Name) else "*"
+
+
+def where(path: Path) -> Path:
+    """``path`` as the checks name it: relative to the package (a probe elsewhere: its file name)."""
+    return path.relative_to(SRC) if path.is_relative_to(SRC) else Path(path.name)
 
 
 def _uses(path: Path, names: set[str]) -> list[str]:
@@ -95,9 +125,9 @@ def _uses(path: Path, names: set[str]) -> list[str]:
         if isinstance(node, ast.Attribute):
             chain = dotted(node)
             if chain in names or f"*.{node.attr}" in names:
-                hits.append(f"{path.relative_to(SRC)}:{node.lineno} {chain}")
+                hits.append(f"{where(path)}:{node.lineno} {chain}")
         elif isinstance(node, ast.ImportFrom) and node.module in names:
-            hits.append(f"{path.relative_to(SRC)}:{node.lineno} from {node.module}")
+            hits.append(f"{where(path)}:{node.lineno} from {node.module}")
     return hits
 
 
@@ -107,14 +137,84 @@ def test_private_pymunk_handles_only_in_the_physics_adapter():
     assert hits == []
 
 
-@pytest.mark.parametrize(
-    "names",
-    [
-        {"torch.manual_seed", "torch.seed", "torch.set_rng_state", "torch.get_rng_state"},
-        {"random.seed", "np.random.seed", "np.random.rand", "np.random.randn", "np.random.uniform", "np.random.normal"},
-    ],
-    ids=["torch", "numpy"],
-)
-def test_library_code_keeps_no_global_random_state(names):
+GLOBAL_RANDOM = {
+    "torch.manual_seed",
+    "torch.seed",
+    "torch.set_rng_state",
+    "torch.get_rng_state",
+    "random.seed",
+    "random.random",
+    "random.choice",
+    "random.shuffle",
+    "random.randint",
+    "np.random.seed",
+    "np.random.rand",
+    "np.random.randn",
+    "np.random.uniform",
+    "np.random.normal",
+    "np.random.choice",
+    "np.random.permutation",
+    "np.random.shuffle",
+    "np.random.randint",
+    "np.random.random",
+}
+"""Functions that draw from, seed or read a global random state."""
+TORCH_DRAWS = {
+    "torch.rand",
+    "torch.randn",
+    "torch.randint",
+    "torch.randperm",
+    "torch.normal",
+    "torch.bernoulli",
+    "torch.multinomial",
+    "torch.rand_like",
+    "torch.randn_like",
+    "torch.randint_like",
+}
+"""torch draws that use the global generator unless given ``generator=``."""
+
+
+def _global_draws(path: Path) -> list[str]:
+    """Calls in ``path`` of torch's draws without a generator, and unseeded ``np.random.default_rng()``."""
+    hits = []
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Call):
+            name, keywords = dotted(node.func), {k.arg for k in node.keywords}
+            if (name in TORCH_DRAWS and "generator" not in keywords) or (
+                name == "np.random.default_rng" and not node.args and not node.keywords
+            ):
+                hits.append(f"{where(path)}:{node.lineno} {name}")
+    return hits
+
+
+def test_library_code_keeps_no_global_random_state():
     # Randomness goes through explicit torch.Generator / np.random.Generator objects.
-    assert [hit for path in SOURCES for hit in _uses(path, names)] == []
+    hits = [hit for path in SOURCES for hit in _uses(path, GLOBAL_RANDOM) + _global_draws(path)]
+    assert hits == []
+
+
+def test_the_random_state_check_sees_a_global_draw(tmp_path):
+    module = tmp_path / "probe.py"
+    module.write_text(
+        "import numpy as np, torch\n"
+        "a = torch.randn(3)\nb = torch.randn(3, generator=g)\nc = np.random.default_rng()\n"
+        "d = np.random.default_rng(0)\ne = np.random.choice(4)\n"
+    )
+    assert _global_draws(module) + _uses(module, GLOBAL_RANDOM) == [
+        "probe.py:2 torch.randn",
+        "probe.py:4 np.random.default_rng",
+        "probe.py:6 np.random.choice",
+    ]
+
+
+def test_thread_counts_and_private_torch_apis_have_one_place():
+    # Threads are set by process entry points (`unn.experiments.processes`, which the CLI calls), and
+    # the arithmetic uses torch's public API (no private foreach kernels or tensor versions).
+    threads = [
+        hit
+        for path in SOURCES
+        if path != SRC / "experiments" / "processes.py"
+        for hit in _uses(path, {"torch.set_num_threads"})
+    ]
+    private = {"*._version", "*._foreach_add_", "*._foreach_mul_", "*._foreach_addcmul_", "*._foreach_lerp_"}
+    assert threads == [] and [hit for path in SOURCES for hit in _uses(path, private)] == []

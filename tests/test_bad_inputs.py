@@ -173,6 +173,13 @@ CLI_CASES = [
     ("threads-word", ["evaluate", "runs/x", "--threads", "two"], "argument --threads: must be a whole number"),
     ("num-envs-huge", ["train", *TINY[:2], "--num-envs", "100000"], "EnvConfig.num_envs must be in 1 .. 6400"),
     ("num-envs-zero", ["train", "--num-envs", "0"], "must be a positive integer"),
+    (
+        "num-envs-inf",
+        ["train", "--num-envs", "inf"],
+        "argument --env.num-envs/--num-envs: must be a positive integer, got inf",
+    ),
+    ("num-envs-fraction", ["train", "--num-envs", "2.7"], "must be a positive integer, got 2.7"),
+    ("jobs-nan", ["tune", "--jobs", "nan"], "argument --jobs: must be a positive integer, got nan"),
     ("rollout-huge", ["train", "--num-envs", "4", "--rollout", "1000000"], "is more than 1048576 transitions"),
     # train: evaluation presets
     ("eval-presets-5000", ["train", *TINY[:6], "--eval-presets", "5000"], "in 0 .. 2000 (the catcher's presets)"),
@@ -509,6 +516,11 @@ def test_evaluate_refuses_presets_the_task_does_not_have():
         evaluate("unn/Catcher-v1", ZeroPolicy(), 2001)
     with pytest.raises(ValueError, match="asked for presets -1 .. 3"):
         evaluate("unn/Catcher-v1", ZeroPolicy(), [3, -1])
+    # Not whole numbers: refused, not truncated to other presets.
+    with pytest.raises(ValueError, match=r"presets are whole numbers, got \[1.5, 2\]"):
+        evaluate("unn/Catcher-v1", ZeroPolicy(), [1.5, 2])
+    with pytest.raises(ValueError, match="presets are whole numbers, got 2.5"):
+        evaluate("unn/Catcher-v1", ZeroPolicy(), 2.5)
 
 
 # ---------------------------------------------------------------------- the env API

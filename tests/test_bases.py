@@ -337,3 +337,8 @@ def test_damaged_bases_files_give_a_clear_error(tmp_path):
     atomic_torch_save(payload, tmp_path / "stateful_a.pt")
     with pytest.raises(ValueError, match="damaged bases file: a type-A base holds no network state"):
         load_bases(tmp_path / "stateful_a.pt", arm)
+    # An input base type this version does not know is refused, not read as a B network.
+    payload["input"]["kind"] = "raw"
+    atomic_torch_save(payload, tmp_path / "unknown.pt")
+    with pytest.raises(ValueError, match="damaged bases file: unknown input base type 'raw'"):
+        load_bases(tmp_path / "unknown.pt", arm)

@@ -10,6 +10,7 @@ import torch
 
 from unn.algorithm.ppo import PPOConfig
 from unn.bases.files import BasesConfig
+from unn.experiments.artifacts import load_policy
 from unn.experiments.processes import single_threaded
 from unn.experiments.reproduce.jobs import train_spec
 from unn.experiments.reproduce.runner import run_job
@@ -63,6 +64,9 @@ def test_training_leaves_torch_s_global_generator_and_threads_alone(tmp_path):
     result = train(TrainConfig(agent="notice", bases=bases, **TINY), tmp_path / "run")
     assert result.global_step == 128
     assert torch.get_num_threads() == 2
+    assert torch.equal(torch.get_rng_state(), before)
+    # Loading what it saved builds networks too (then overwrites their weights): no global draw either.
+    load_policy(result.run_dir)
     assert torch.equal(torch.get_rng_state(), before)
 
 

@@ -191,6 +191,8 @@ def test_robot_counts_and_names_are_checked_by_the_entry():
         get_task("juggler")
     with pytest.raises(ValueError, match="there are at most 1500 presets on the double-catcher, got 2000"):
         DOUBLE_CATCHER.preset_count(2000)
+    with pytest.raises(ValueError, match="a number of presets is at least 1, got 0"):
+        CATCHER.preset_count(0)
     assert DOUBLE_CATCHER.preset_count() == 1500 and CATCHER.preset_count(7) == 7
     with pytest.raises(ValueError, match="task 'catcher' is registered already"):
         register_task(TaskSpec(**{**vars(CATCHER), "n_presets": 10}))

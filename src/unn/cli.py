@@ -574,13 +574,14 @@ TUNE_SETS = frozenset({"total_steps", "seed", "eval_presets", "eval_every"})
 
 
 def _positive(text: str) -> int:
+    """A positive whole number, written ``64`` or ``1e3``: not ``2.7``, ``inf`` or ``nan``."""
     try:
-        value = int(float(text))
+        value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}") from None
-    if value < 1:
+    if not (math.isfinite(value) and value.is_integer() and value >= 1):
         raise argparse.ArgumentTypeError(f"must be a positive integer, got {text}")
-    return value
+    return int(value)
 
 
 def _whole(low: int, high: int | None = None) -> Callable[[str], int]:

@@ -91,21 +91,40 @@ def evaluate(
     vec = gym.make_vec(
         env_id, num_envs=num_envs, vectorization_mode="vector_entry_point", autoreset_mode="Disabled", **env_kwargs
     )
-    task = native_env(vec).task
+    try:
+        indices = _preset_indices(presets, native_env(vec).task.n_presets, env_id)
+        return _run_presets(vec, policy, indices, num_envs, progress, watch)
+    finally:
+        vec.close()
+
+
+def _preset_indices(presets: Sequence[int] | int | None, n_presets: int, env_id: str) -> np.ndarray:
+    """`evaluate`'s presets as indices: all, the first N, or the ones listed (whole numbers in range)."""
     if presets is None:
-        chosen = np.arange(task.n_presets)
-    elif np.ndim(presets) == 0:  # a count: the first ``presets`` presets
-        chosen = np.arange(int(np.asarray(presets)))
-    else:
-        chosen = np.asarray(presets)
-    indices = np.asarray(chosen, dtype=np.int64)
+        return np.arange(n_presets)
+    chosen = np.asarray(presets)
+    if chosen.dtype.kind not in "iu" and chosen.size:  # a float or a string is not silently truncated
+        raise ValueError(f"presets are whole numbers, got {presets!r}")
+    indices = np.arange(int(chosen)) if chosen.ndim == 0 else chosen.astype(np.int64)
     if indices.size == 0:
         raise ValueError("no presets to evaluate")
-    if indices.min() < 0 or indices.max() >= task.n_presets:
+    if indices.min() < 0 or indices.max() >= n_presets:
         raise ValueError(
-            f"{env_id} has {task.n_presets} presets (0 .. {task.n_presets - 1}), "
+            f"{env_id} has {n_presets} presets (0 .. {n_presets - 1}), "
             f"asked for presets {indices.min()} .. {indices.max()}"
         )
+    return indices
+
+
+def _run_presets(
+    vec: Any,
+    policy: Policy,
+    indices: np.ndarray,
+    num_envs: int,
+    progress: Any,
+    watch: Callable[[Step], None] | None,
+) -> EvalResult:
+    task = native_env(vec).task
     returns = np.zeros(indices.size)
     held = np.zeros(indices.size, dtype=np.int64)
     success = np.zeros(indices.size, dtype=bool)
@@ -141,7 +160,6 @@ def evaluate(
         steps[start : start + k] = length[:k]
         if progress is not None:
             progress(start + k)
-    vec.close()
     return EvalResult(indices, returns, held, success, steps)
 
 

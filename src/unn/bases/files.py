@@ -119,15 +119,15 @@ def _part(base: InputBase | OutputBase) -> dict:
 def load_bases(path: str | Path, arm: ArmSpec | None = None) -> tuple[ArmSpec, InputBase, OutputBase]:
     """Read one robot's bases; with ``arm``, refuse bases made for another arm."""
     payload = read_torch_file(path, "bases", BASE_FORMAT)
-    if payload.get("format") != BASE_FORMAT:
-        raise ValueError(f"{path} is not a bases file (format {payload.get('format')!r})")
     try:
         saved = arm_from_dict({k: v for k, v in payload["arm"].items() if k != "name"}, payload["arm"]["name"])
         if arm is not None and saved != arm:
             raise ValueError(f"bases {path} were made for arm {saved.name!r}, not {arm.name!r}: {saved} != {arm}")
         kind_in, kind_out = payload["input"]["kind"], payload["output"]["kind"]
-        inputs = {"A": AnalyticalInputBase, "S": SelfSupervisedInputBase}
-        input_base: InputBase = inputs.get(kind_in, LearnedInputBase)(saved)
+        inputs = {"A": AnalyticalInputBase, "B": LearnedInputBase, "S": SelfSupervisedInputBase}
+        if kind_in not in inputs:
+            raise TypeError(f"unknown input base type {kind_in!r}")
+        input_base: InputBase = inputs[kind_in](saved)
         if kind_out == "A":
             output_base: OutputBase = AnalyticalOutputBase(saved)
         elif kind_out == "B":

@@ -15,7 +15,6 @@
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 
 import numpy as np
@@ -25,6 +24,7 @@ from torch import nn
 from unn.bases.analytical import AnalyticalInputBase, AnalyticalOutputBase, saturate, smooth
 from unn.bases.interface import FEATURES, INSTRUCTION, INSTRUCTION_SCALE, check_robot_obs, split_robot_obs
 from unn.nets import GaussianNet, mlp
+from unn.robots.kinematics import wrap_angle
 from unn.robots.spec import ArmSpec
 
 JACOBIAN_TRANSPOSE_GAIN = 0.25
@@ -323,6 +323,6 @@ def forward_model_jacobian(input_base: Callable[[np.ndarray], np.ndarray], robot
         minus[:, j] -= h
         fp, fm = input_base(plus), input_base(minus)
         d_xy = (fp[:, :2] - fm[:, :2]) / (2 * h)
-        d_theta = (np.arctan2(fp[:, 3], fp[:, 2]) - np.arctan2(fm[:, 3], fm[:, 2]) + math.pi) % (2 * math.pi) - math.pi
+        d_theta = wrap_angle(np.arctan2(fp[:, 3], fp[:, 2]) - np.arctan2(fm[:, 3], fm[:, 2]))
         columns.append(np.concatenate([d_xy, (d_theta / (2 * h))[:, None]], axis=-1))
     return np.stack(columns, axis=-1)

@@ -49,7 +49,15 @@ from unn.control.told import ToldModel
 from unn.envs.double_catcher import BEAM_RADIUS, place_arms
 from unn.envs.physics import BAR_RADIUS, PhysicsConfig
 from unn.robots.changes import RobotChange
-from unn.robots.kinematics import bar_jacobian, bar_pose, inverse_kinematics, null_space_project, wrap_angle
+from unn.robots.kinematics import (
+    bar_jacobian,
+    bar_pose,
+    inverse_kinematics,
+    joint_limits,
+    limit_joint_speed,
+    null_space_project,
+    wrap_angle,
+)
 from unn.robots.spec import ArmSpec
 
 GRAVITY = 9.81
@@ -342,14 +350,13 @@ def solve_pose(
 ) -> np.ndarray:
     """Configurations near ``q`` ``(W, n)`` that put the bar at ``pose`` ``(W, 3)``, by damped Newton steps;
     only the joints ``free`` ``(n,)`` move (all by default)."""
-    lower, upper = np.asarray(arm.joint_lower), np.asarray(arm.joint_upper)
+    lower, upper = joint_limits(arm)
     locked = free is not None and not free.all()
     for _ in range(iterations):
         error = pose - bar_pose(arm, q)
         error[:, 2] = wrap_angle(error[:, 2])
         dq = inverse_kinematics(arm, q, error, jac=bar_jacobian(arm, q) * free if locked else None)
-        dq *= np.minimum(1.0, step / np.maximum(np.abs(dq).max(axis=-1, keepdims=True), 1e-12))
-        q = np.clip(q + dq, lower, upper)
+        q = np.clip(q + limit_joint_speed(dq, step), lower, upper)
     return q
 
 

@@ -67,6 +67,7 @@ from unn.robots.kinematics import (
     bar_twist,
     damped_least_squares,
     inverse_kinematics,
+    limit_joint_speed,
     null_space_project,
     wrap_angle,
 )
@@ -469,9 +470,7 @@ class CatcherOracle:
         jac = self.model.jacobian(q)
         qdot = inverse_kinematics(self.arm, q, twist, jac=jac)
         posture = self.model.hold_locked(null_space_project(jac, self.posture_gain * (state["q_rest"] - q)))
-        qdot = qdot + posture
-        peak = np.abs(qdot).max(axis=-1, keepdims=True)
-        return qdot * np.minimum(1.0, self.arm.max_joint_speed / np.maximum(peak, 1e-12))
+        return limit_joint_speed(qdot + posture, self.arm.max_joint_speed)
 
     def _advance_reference(self, state: dict[str, np.ndarray]) -> None:
         """Move the holding reference one step towards the holding point.

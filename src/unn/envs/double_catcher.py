@@ -353,9 +353,10 @@ class DoubleCatcherEnv(TaskEnv):
 
     ## Starting state
 
-    Each arm in a random configuration (link 1 between 0.35 and pi - 0.35 rad, other joints within
-    +-1.2 rad). The beam at x in [-0.1, 0.1], y in [2.4, 2.7], theta in [-0.15, 0.15] with vx, vy
-    in [-0.3, 0.3] m/s and omega in [-0.3, 0.3] rad/s. The target at x in [-0.2, 0.2],
+    Each arm in a random configuration drawn as the catcher's (link 1 between 0.5 and pi - 0.5 rad,
+    each of the n - 1 other joints within +-2 / (n - 1) rad). The beam at x in [-0.1, 0.1],
+    y in [2.4, 2.7], theta in [-0.15, 0.15] with vx, vy in [-0.3, 0.3] m/s and omega in
+    [-0.3, 0.3] rad/s. The target at x in [-0.2, 0.2],
     y in [0.6, 1.0], theta in [-0.35, 0.35]. `reset(options={"preset": i})`, `0 <= i < 1500`,
     starts evaluation preset `i`: its beam and target are the same for every pair of robots.
     A training curriculum (`env.unwrapped.set_curriculum(level)`, `TrainConfig.curriculum_steps`)

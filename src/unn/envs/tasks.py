@@ -168,9 +168,11 @@ class TaskSpec:
         return _load(self.potential) if isinstance(self.potential, str) else self.potential
 
     def preset_count(self, requested: int | None = None) -> int:
-        """``requested`` presets (all of them when None), refused beyond the task's own."""
+        """``requested`` presets (all of them when None), refused below 1 or beyond the task's own."""
         if requested is None:
             return self.n_presets
+        if requested < 1:
+            raise ValueError(f"a number of presets is at least 1, got {requested}")
         if requested > self.n_presets:
             raise ValueError(f"there are at most {self.n_presets} presets on the {self.name}, got {requested}")
         return requested

@@ -165,7 +165,7 @@ class TrainConfig:
         expected = len(self.env.robots)
         if self.agent != "baseline":
             types = self.bases.types
-            if len(types) == 1 and expected == 2:
+            if len(types) == 1 and expected > 1:
                 self.bases = replace(self.bases, types=types * 2)
             if len(self.bases.types) != expected:
                 raise ValueError(f"give one base type per robot ({expected}), got {list(types)}")

@@ -46,10 +46,11 @@ class NetworkConfig:
 def layer(n_in: int, n_out: int, gain: float = math.sqrt(2), generator: torch.Generator | None = None) -> nn.Linear:
     """A linear layer, orthogonally initialized with ``gain`` from ``generator``, zero bias.
 
-    ``generator`` None draws from torch's default generator, as torch's own initializers do; the
-    library always passes one, so that a network's weights depend on its seed alone."""
+    Without ``generator`` the weights come from a fresh, default-seeded one (loaders, which then
+    overwrite them), never from torch's global generator: building a network leaves the caller's
+    random state alone. Training always passes one, so that its weights depend on its seed alone."""
     linear = nn.utils.skip_init(nn.Linear, n_in, n_out)  # no default init: it would draw from the global generator
-    nn.init.orthogonal_(linear.weight, gain, generator=generator)
+    nn.init.orthogonal_(linear.weight, gain, generator=generator if generator is not None else torch.Generator())
     nn.init.zeros_(linear.bias)
     return linear
 
