@@ -198,6 +198,15 @@ def test_robot_counts_and_names_are_checked_by_the_entry():
         register_task(TaskSpec(**{**vars(CATCHER), "n_presets": 10}))
     with pytest.raises(ValueError, match="give 2 default robot"):
         TaskSpec(**{**vars(DOUBLE_CATCHER), "default_robots": ("arm3",)})
+    # An env id another package registered in Gymnasium is not taken over (nor removed later).
+    gym.register("test/Foreign-v0", entry_point="gymnasium.envs.classic_control:CartPoleEnv")
+    try:
+        foreign = TaskSpec(**{**vars(CATCHER), "name": "foreign", "env_id": "test/Foreign-v0"})
+        with pytest.raises(ValueError, match="env id test/Foreign-v0 is registered in Gymnasium for 'gymnasium"):
+            register_task(foreign)
+        assert "foreign" not in task_names()
+    finally:
+        gym.registry.pop("test/Foreign-v0")
 
 
 # ---------------------------------------------------------------------- a third task

@@ -32,8 +32,8 @@ JACOBIAN_TRANSPOSE_GAIN = 0.25
 
 RL_BASE_VERSION = 2
 """How a C/D output base brings the notice's instruction into [-1, 1]: 2 scales it as a whole, as the A and B
-bases do (`saturate_tensor`); 1 (files saved before session 19) clipped each entry, which turned an instruction
-beyond the range into another direction (C bases of Table III: 1494 of 2000 presets against 1751, README)."""
+bases do (`saturate_tensor`); 1 (files saved before commit 15b91e5) clipped each entry, which turned an
+instruction beyond the range into another direction (Table III's C rows in the README)."""
 
 
 def saturate_tensor(instruction: torch.Tensor) -> torch.Tensor:

@@ -15,12 +15,10 @@ state, and decide for the predicted state. Two parts:
   moves per unit of the command arriving at its motors over one control step, ``q' = q + b u`` and
   ``qdot' = d u``, fitted by least squares on the babbling log. Ideal velocity motors have
   ``b = dt x top speed`` and ``d = top speed`` (`datasheet_gains`); weak motors, friction and
-  locked joints show as smaller gains, and so does a shoulder that carries the arm (measured at the
-  default budget, delay 2: arm5's ``b`` 0.88 of the ideal and ``d`` 0.93, arm3's 0.90 and 0.96). A
-  first-order model that also weighs the observed joint speeds (``q' = q + a qdot + b u``, a
-  prototype not kept) predicted most joints better, but carried arm5's noisy shoulder speed into the
-  prediction: through it the arm3 notice kept 145 of 200 presets of arm5 delayed by 2 steps, 193
-  through the gains.
+  locked joints show as smaller gains, and so does a shoulder that carries the arm. A first-order
+  model that also weighs the observed joint speeds (``q' = q + a qdot + b u``) was tried and not
+  kept: it carries a noisy shoulder speed into the prediction (both measured in the README's
+  measurement notes).
 """
 
 from __future__ import annotations

@@ -264,6 +264,7 @@ class SelfSupervisedOutputBase(_ArmNet):
         (rad/s) (`unn.bases.prediction.fit_joint_gains`)."""
         self.inverse = AnalyticalOutputBase(arm, jacobian=self.joint_jacobian)
         self._memory = CommandsInFlight(0, n)
+        self.register_load_state_dict_pre_hook(_datasheet_gains_if_missing)
 
     @property
     def memory(self) -> CommandsInFlight:
@@ -329,10 +330,12 @@ class SelfSupervisedOutputBase(_ArmNet):
         self.fit_error["prediction_rad"] = _prediction_error(self.joint_gains.numpy(), log, latency, held)
         return self.fit_error
 
-    def _load_from_state_dict(self, state_dict: dict[str, Any], prefix: str, *args: Any, **kwargs: Any) -> None:
-        # torch's per-module loading hook. Files saved before the joint gains were fitted: the datasheet's motors.
-        state_dict.setdefault(prefix + "joint_gains", self.joint_gains.clone())
-        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+def _datasheet_gains_if_missing(
+    base: SelfSupervisedOutputBase, state_dict: dict[str, Any], prefix: str, *_: Any
+) -> None:
+    """Files saved before the joint gains were fitted load with the datasheet's motors (a load pre-hook)."""
+    state_dict.setdefault(prefix + "joint_gains", base.joint_gains.clone())
 
 
 def _response_pairs(log: MotionLog, latency: int, worlds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -163,9 +163,8 @@ class CatcherOracle:
         self.last_link = self.arm.link_lengths[-1]
         self.wrist_reach = self.arm.reach - self.last_link
         self.base = np.asarray(self.arm.base, dtype=np.float64)
-        # Candidate interception heights, from low to high in the workspace. arm6 tracks its
-        # planned poses worst near full stretch (measured: catching up to 1.1 m gives 64 % successes
-        # on 128 presets, up to 1.0 m 82 %, up to 0.95 m a little more), so six joints and more
+        # Candidate interception heights, from low to high in the workspace. Long chains track their
+        # planned poses worst near full stretch (README, measurement notes), so six joints and more
         # stop lower.
         if top_fraction is None:
             top_fraction = 0.9 if self.n < 6 else 0.75

@@ -12,9 +12,8 @@ oracles have a kinematic model and no dynamics, so each change enters that model
 | `delay`          | keeps its last k commands, still in flight, and plans from the joint state   |
 |                  | at which its new command will arrive (`ahead`)                               |
 | `torque_loss`,   | nothing: the oracles' models have no torques or masses. Planning a weak joint |
-| `friction`,      | at its torque's share of the top speed and acceleration was tried and lost:  |
-| `payload`        | arm3, joint 1 at 40 %, 66 of 100 presets (88 slowing only the planned travel |
-|                  | times) against the untold oracle's 95.                                       |
+| `friction`,      | at its torque's share of the top speed and acceleration was tried and lost   |
+| `payload`        | to the untold oracle (README, "the told oracle").                            |
 
 Without a change every method returns its input (the same array), so an untold oracle's commands
 are bit for bit those of the oracle before this model existed (tested).

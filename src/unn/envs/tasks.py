@@ -198,8 +198,11 @@ def register_task(spec: TaskSpec) -> TaskSpec:
     for other in _TASKS.values():
         if other.env_id == spec.env_id and other.name != spec.name:
             raise ValueError(f"env id {spec.env_id} is task {other.name!r}'s already")
+    gym_spec = registry.get(spec.env_id)
+    if gym_spec is not None and gym_spec.entry_point != spec.entry_point:
+        raise ValueError(f"env id {spec.env_id} is registered in Gymnasium for {gym_spec.entry_point!r} already")
     _TASKS[spec.name] = spec
-    if spec.env_id not in registry:
+    if gym_spec is None:
         register(
             spec.env_id,
             entry_point=spec.entry_point,
