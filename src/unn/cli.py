@@ -17,6 +17,7 @@ import sys
 import warnings
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from rich.console import Console
 from rich.table import Table
@@ -397,8 +398,33 @@ def cmd_reproduce(args: argparse.Namespace, console: Console) -> int:
 # ---------------------------------------------------------------------- parser
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="unn", description="Universal Notice Network: transferable robot skills.")
-    sub = parser.add_subparsers(dest="command", required=True)
+    sub = parser.add_subparsers(dest="command", required=True)  # typed Any below: argparse keeps its class private
+    for add in (
+        _demo_parser,
+        _train_parser,
+        _tune_parser,
+        _evaluate_parser,
+        _compare_parser,
+        _transfer_parser,
+        _adapt_parser,
+        _export_parser,
+        _oracle_parser,
+        _render_parser,
+        _reproduce_parser,
+    ):
+        add(sub)
+    for command in sub.choices.values():
+        command.add_argument(
+            "--threads",
+            type=_whole(1, MAX_THREADS),
+            default=1,
+            help="torch threads of this process (default 1, fastest for small networks; 2-4 speed up wide ones "
+            "on free cores; the numbers depend on it). Worker processes (--jobs, --workers) keep one each",
+        )
+    return parser
 
+
+def _demo_parser(sub: Any) -> None:
     p = sub.add_parser("demo", help="the main job: notice on arm3, oracle and baseline beside it, transfer, C bases")
     p.add_argument("--out", default="runs/demo", help="folder for the runs, tables and GIF")
     p.add_argument("--steps", type=_steps, default=3_000_000, help="training budget of the notice and the baseline")
@@ -408,6 +434,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=_whole(0, MAX_SEED), default=0)
     p.set_defaults(func=cmd_demo)
 
+
+def _train_parser(sub: Any) -> None:
     p = sub.add_parser(
         "train",
         help="train a notice, a baseline, C/D bases under a frozen notice, or a notice with C bases",
@@ -420,6 +448,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue an interrupted run from its last checkpoint")
     p.set_defaults(func=cmd_train)
 
+
+def _tune_parser(sub: Any) -> None:
     from unn.experiments.tune import TuneConfig
 
     p = sub.add_parser(
@@ -437,6 +467,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--storage", metavar="URL", help="an Optuna storage URL instead of the study folder's SQLite file")
     p.set_defaults(func=cmd_tune)
 
+
+def _evaluate_parser(sub: Any) -> None:
     p = sub.add_parser("evaluate", help="evaluate a run's agent on the presets")
     p.add_argument("run", help="run folder")
     p.add_argument("--presets", type=_positive, help=ALL_PRESETS)
@@ -444,12 +476,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--change", nargs="+", metavar="FILE", help=CHANGE_HELP)
     p.set_defaults(func=cmd_evaluate)
 
+
+def _compare_parser(sub: Any) -> None:
     p = sub.add_parser("compare", help="compare two runs' agents episode by episode (the paper's layout)")
     p.add_argument("first")
     p.add_argument("second")
     p.add_argument("--presets", type=_positive, help=ALL_PRESETS)
     p.set_defaults(func=cmd_compare)
 
+
+def _transfer_parser(sub: Any) -> None:
     p = sub.add_parser("transfer", help="evaluate a notice zero-shot on other robot(s) through A or B bases")
     p.add_argument("notice", help="notice file (notice.pt)")
     p.add_argument("--task", type=_task, default=CATCHER, metavar="TASK", help=task_help())
@@ -474,6 +510,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(func=cmd_transfer)
 
+
+def _adapt_parser(sub: Any) -> None:
     p = sub.add_parser(
         "adapt",
         help="a deployed notice on a changed robot: its drop, and the cost of each way to recover",
@@ -503,6 +541,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="also print the rows (without their curves) as JSON")
     p.set_defaults(func=cmd_adapt)
 
+
+def _export_parser(sub: Any) -> None:
     p = sub.add_parser(
         "export",
         help="write a run's deployed policy (bases + notice, or the baseline) as ONNX (not A output bases)",
@@ -512,6 +552,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--onnx", required=True, metavar="FILE", help="the ONNX file to write")
     p.set_defaults(func=cmd_export)
 
+
+def _oracle_parser(sub: Any) -> None:
     p = sub.add_parser("oracle", help="evaluate the scripted oracle (and zero/random policies) on the catcher presets")
     p.add_argument("--robots", nargs="+", default=list(PRESET_NAMES), help="preset names or .toml arm files")
     p.add_argument("--presets", type=_presets(CATCHER), default=CATCHER.n_presets, help="evaluate presets 0 .. N-1")
@@ -525,6 +567,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(func=cmd_oracle)
 
+
+def _render_parser(sub: Any) -> None:
     p = sub.add_parser("render", help="write one episode of an agent or a reference controller as a GIF")
     p.add_argument("--agent", help="run folder of a trained agent")
     p.add_argument("--task", type=_task, default=CATCHER, metavar="TASK", help=task_help())
@@ -534,6 +578,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="runs/episode.gif")
     p.set_defaults(func=cmd_render)
 
+
+def _reproduce_parser(sub: Any) -> None:
     p = sub.add_parser("reproduce", help="the paper's tables and figures as resumable jobs (experiments/*.toml)")
     p.add_argument(
         "target",
@@ -545,15 +591,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ray", metavar="ADDRESS", help="run the jobs as Ray tasks: cluster ADDRESS, 'auto', or 'local'")
     p.add_argument("--experiments", help="folder of the target .toml files (default ./experiments)")
     p.set_defaults(func=cmd_reproduce)
-    for command in sub.choices.values():
-        command.add_argument(
-            "--threads",
-            type=_whole(1, MAX_THREADS),
-            default=1,
-            help="torch threads of this process (default 1, fastest for small networks; 2-4 speed up wide ones "
-            "on free cores; the numbers depend on it). Worker processes (--jobs, --workers) keep one each",
-        )
-    return parser
 
 
 MAX_THREADS = 256
