@@ -109,6 +109,31 @@ def test_a_study_killed_mid_trial_resumes_and_writes_a_train_config(tmp_path):
     assert code == 2 and "holds a study with another config" in out and len(load_study(run).trials) == 3
 
 
+def test_an_interrupted_study_draws_the_trials_an_uninterrupted_one_draws(tmp_path, monkeypatch):
+    # A dead trial is rerun under a new number; the trials after it must not shift their random draws,
+    # or a notice's and a baseline's studies interrupted at different moments would search different points.
+    argv = ["tune", "--agent", "baseline", *TINY, "--trials", 3, "--eval-every", 0]
+    assert run_cli([*argv, "--run-dir", tmp_path / "whole"])[0] == 0
+    real, calls = tune_module.run_trial, []
+
+    def dies_in_its_second_trial(trial, *args, **kwargs):  # as a killed process: no tell, the folder lock let go
+        calls.append(1)
+        if len(calls) == 2:
+            for param in SEARCH_SPACE:  # run_trial draws them first
+                param.suggest(trial)
+            raise KeyboardInterrupt
+        return real(trial, *args, **kwargs)
+
+    monkeypatch.setattr(tune_module, "run_trial", dies_in_its_second_trial)
+    assert run_cli([*argv, "--run-dir", tmp_path / "cut"])[0] == 130
+    monkeypatch.setattr(tune_module, "run_trial", real)
+    assert run_cli([*argv, "--run-dir", tmp_path / "cut"])[0] == 0
+    whole, cut = load_study(tmp_path / "whole").trials, load_study(tmp_path / "cut").trials
+    assert [t.state for t in cut] == [TrialState.COMPLETE, TrialState.FAIL, TrialState.COMPLETE, TrialState.COMPLETE]
+    assert [t.params for t in cut if t.state != TrialState.FAIL] == [t.params for t in whole]
+    assert len({str(t.params) for t in whole}) == 3
+
+
 def test_notice_and_baseline_search_the_same_space_and_trials_run_in_parallel(tmp_path):
     notice, baseline = tmp_path / "notice", tmp_path / "baseline"
     moved = ["--transfer-robots", "arm4", "arm5"]

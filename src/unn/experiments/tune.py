@@ -132,7 +132,8 @@ class TuneConfig:
     prune_warmup_steps: int = 500_000
     """MedianPruner: env steps of a trial's first seed before it can be pruned."""
     sampler_seed: int = 0
-    """Seed of the sampler (trial k draws its parameters with seed sampler_seed + k)."""
+    """Seed of the sampler (trial k draws its parameters with seed sampler_seed + k; the rerun of a trial
+    whose process died keeps its k)."""
     transfer_robots: tuple[str, ...] = ()
     """A notice's study only: also judge each evaluation zero-shot on these robots (presets or .toml
     arm files, the robot in every slot of the task, unchanged) through A bases; the value is then the
@@ -370,8 +371,11 @@ def run_worker(run_dir: str, url: str, log: Callable[[str], None] = print) -> in
                 counted = sum(t.state in finished_states or t.state == optuna.trial.TrialState.RUNNING for t in trials)
                 if counted >= spec.tune.trials:
                     return ran
+                # A fresh trial's draw is its place among the trials that count: a failed (dead) trial's rerun
+                # takes its place, so an interrupted study draws what an uninterrupted one draws.
+                drawn = sum(t.state != optuna.trial.TrialState.FAIL for t in trials)
                 study.sampler = optuna.samplers.TPESampler(
-                    seed=spec.tune.sampler_seed + len(trials), n_startup_trials=spec.tune.random_trials
+                    seed=spec.tune.sampler_seed + drawn, n_startup_trials=spec.tune.random_trials
                 )
                 trial = study.ask()
                 folder = str(trial.user_attrs.get("folder", trial.number))  # a resumed trial keeps its folder
