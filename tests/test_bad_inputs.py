@@ -331,6 +331,12 @@ CLI_CASES = [
     ("oracle-gif-below-file", ["oracle", "--gif", "{I}/afile/x.gif"], "cannot be written: folder {I}/afile is a file"),
     ("oracle-robot-folder", ["oracle", "--robots", "{I}/folder.toml"], "is a folder, not a TOML file"),
     ("oracle-presets-0", ["oracle", "--presets", "0"], "must be a positive integer"),
+    ("oracle-presets-2001", ["oracle", "--presets", "2001"], "there are at most 2000 presets on the catcher, got 2001"),
+    (
+        "oracle-double-odd-robots",
+        ["oracle", "--task", "double-catcher", "--robots", "arm3"],
+        "give the double-catcher's robots in groups of 2, got ['arm3']",
+    ),
     ("demo-steps-inf", ["demo", "--steps", "inf"], "1 .. 1e+10, got inf"),
     ("demo-seed-negative", ["demo", "--seed", "-1"], "must be in 0 .. 4294967295"),
     ("demo-out-file", ["demo", "--steps", "8192", "--out", "{I}/afile"], "demo folder {I}/afile is a file"),

@@ -356,3 +356,11 @@ def test_threads_sets_the_processs_torch_threads_and_its_runs_repeat(tmp_path):
         torch.set_num_threads(before)
     assert json.loads((tmp_path / "a" / "train.json").read_text())["threads"] == 2
     assert (tmp_path / "a" / "metrics.csv").read_text() == (tmp_path / "b" / "metrics.csv").read_text()
+
+
+def test_oracle_of_the_double_catcher_from_the_command_line(tmp_path):
+    gif = tmp_path / "dc.gif"
+    code, out = run_cli(["oracle", "--task", "double-catcher", "--presets", 4, "--num-envs", 4, "--gif", gif])
+    assert code == 0
+    assert "double-catcher: successes on 4 presets" in out and "arm3+arm3" in out
+    assert f"wrote {gif} (oracle, arm3+arm3, preset 0" in out and Image.open(gif).n_frames > 1

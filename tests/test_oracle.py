@@ -6,6 +6,7 @@ import pytest
 import unn  # noqa: F401  (registers the envs)
 from unn.control import CatcherOracle, oracle_table
 from unn.envs import CATCHER_ID
+from unn.envs.tasks import DOUBLE_CATCHER
 from unn.evaluation import RandomPolicy, Step, ZeroPolicy, evaluate
 
 
@@ -73,6 +74,16 @@ def test_oracle_table_rows() -> None:
     row = rows[0]
     assert row["robot"] == "arm3" and row["episodes"] == 16
     assert set(row) == {"robot", "episodes", "oracle", "zero", "random", "oracle_mean_return"}
+
+
+def test_oracle_table_of_the_double_catcher_groups_its_robots_in_pairs() -> None:
+    rows = oracle_table(robots=("arm3", "arm3", "arm3", "arm4"), presets=4, num_envs=4, task=DOUBLE_CATCHER)
+    assert [row["robot"] for row in rows] == ["arm3+arm3", "arm3+arm4"] and rows[0]["episodes"] == 4
+    # The same numbers as the task's oracle evaluated directly.
+    direct = evaluate(DOUBLE_CATCHER.env_id, DOUBLE_CATCHER.make_oracle(), 4, num_envs=4, **DOUBLE_CATCHER.env_kwargs())
+    assert rows[0]["oracle"] == int(direct.success.sum()) and rows[0]["zero"] == rows[0]["random"] == 0
+    with pytest.raises(ValueError, match=r"give the double-catcher's robots in groups of 2, got \['arm3'\]"):
+        oracle_table(robots=("arm3",), presets=4, task=DOUBLE_CATCHER)
 
 
 @pytest.mark.slow

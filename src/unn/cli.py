@@ -304,15 +304,20 @@ def cmd_adapt(args: argparse.Namespace, console: Console) -> int:
 
 
 def cmd_oracle(args: argparse.Namespace, console: Console) -> int:
-    from unn.control.oracle import oracle_table
+    from unn.control import oracle_table
+    from unn.control.reference import robot_groups
 
-    for robot in args.robots:
-        CATCHER.env_kwargs([robot], [args.change] if args.change else ())  # fail early: the arm, the change
-    if args.gif:
-        check_writable_file(args.gif, "GIF file")  # before the evaluation, not after it
-    console.print(f"Evaluating the oracle, zero and random policies on {args.presets} catcher presets ...")
-    rows = oracle_table(tuple(args.robots), presets=args.presets, num_envs=args.num_envs, change=args.change)
-    title = f"catcher: successes on {args.presets} presets (ball held > 450 of 500 steps)"
+    task: TaskSpec = args.task
+    robots = args.robots or (list(PRESET_NAMES) if task is CATCHER else list(task.default_robots))
+    presets = task.preset_count(args.presets)
+    for group in robot_groups(task, robots):  # fail early: the arms, the change, the oracle
+        task.make_oracle(group, [args.change] * len(group) if args.change else ())
+    gif = f"runs/oracle/{task.name}_oracle.gif" if args.gif is None else args.gif
+    if gif:
+        check_writable_file(gif, "GIF file")  # before the evaluation, not after it
+    console.print(f"Evaluating the oracle, zero and random policies on {presets} {task.name} presets ...")
+    rows = oracle_table(robots, presets=presets, num_envs=args.num_envs, change=args.change, task=task)
+    title = f"{task.name}: successes on {presets} presets"
     columns = {"oracle": "oracle", "zero": "zero action", "random": "uniform random"}
     if args.change:
         title += f"; changed robots: {Path(args.change).name} (zero, random and the last two oracles)"
@@ -327,10 +332,11 @@ def cmd_oracle(args: argparse.Namespace, console: Console) -> int:
         cells = [f"{row[key]} ({row[key] / n:.1%})" for key in columns]
         table.add_row(row["robot"], *cells, f"{row['oracle_mean_return']:.1f}")
     console.print(table)
-    if args.gif:
-        oracle = make_policy("oracle", CATCHER, args.robots[:1])
-        out = record_episode(CATCHER.env_id, oracle, args.gif, **CATCHER.env_kwargs(args.robots[:1]))
-        console.print(f"wrote {out['path']} (oracle, {args.robots[0]}, preset 0, held {out['held']} steps)")
+    if gif:
+        first = robot_groups(task, robots)[0]
+        oracle = make_policy("oracle", task, list(first))
+        out = record_episode(task.env_id, oracle, gif, **task.env_kwargs(first))
+        console.print(f"wrote {out['path']} (oracle, {'+'.join(first)}, preset 0, held {out['held']} steps)")
     return 0
 
 
@@ -554,11 +560,17 @@ def _export_parser(sub: Any) -> None:
 
 
 def _oracle_parser(sub: Any) -> None:
-    p = sub.add_parser("oracle", help="evaluate the scripted oracle (and zero/random policies) on the catcher presets")
-    p.add_argument("--robots", nargs="+", default=list(PRESET_NAMES), help="preset names or .toml arm files")
-    p.add_argument("--presets", type=_presets(CATCHER), default=CATCHER.n_presets, help="evaluate presets 0 .. N-1")
+    p = sub.add_parser("oracle", help="evaluate a task's scripted oracle (and zero/random policies) on its presets")
+    p.add_argument("--task", type=_task, default=CATCHER, metavar="TASK", help=task_help())
+    p.add_argument(
+        "--robots",
+        nargs="+",
+        help="preset names or .toml arm files, in groups of the task's robot count (default: every preset arm "
+        "for the catcher, the task's robots otherwise)",
+    )
+    p.add_argument("--presets", type=_positive, help="evaluate presets 0 .. N-1 (default: all of the task's)")
     p.add_argument("--num-envs", type=_positive, default=64, help="episodes simulated together")
-    p.add_argument("--gif", default="runs/oracle/catcher_oracle.gif", help="write one oracle episode here ('' to skip)")
+    p.add_argument("--gif", help="write one oracle episode here ('' to skip; default runs/oracle/<task>_oracle.gif)")
     p.add_argument(
         "--change",
         metavar="FILE",

@@ -54,7 +54,6 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -488,40 +487,4 @@ class CatcherOracle:
         state["ref"] += state["ref_v"] * self.dt
 
 
-def oracle_table(
-    robots: Sequence[str] = ("arm3", "arm4", "arm5", "arm6"),
-    presets: Sequence[int] | int | None = None,
-    num_envs: int = 64,
-    change: RobotChange | str | Path | None = None,
-) -> list[dict]:
-    """Success counts of the oracle, `ZeroPolicy` and `RandomPolicy` on the catcher presets.
-
-    One row per robot: ``robot, episodes, oracle, zero, random`` (successes) and
-    ``oracle_mean_return``. ``presets`` is as in `unn.evaluation.evaluate` (all by default). With a
-    ``change`` (a `RobotChange` or a [change] file, applied to every robot) ``oracle`` is on the unchanged
-    robot, zero and random on the changed one, and the row also has ``untold`` and ``told``: the oracle
-    on the changed robot, not told of the change and told of it (issue 13's feasibility reference).
-    """
-    from unn.envs import CATCHER_ID
-    from unn.envs.tasks import CATCHER
-    from unn.evaluation import Policy, RandomPolicy, ZeroPolicy, evaluate
-
-    rows = []
-    for robot in robots:
-        changed = CATCHER.env_kwargs([robot], [change] if change is not None else ())
-        runs: list[tuple[str, Policy, dict[str, Any]]] = [("oracle", CatcherOracle(robot), {"robot": robot})]
-        if "change" in changed:
-            runs += [
-                ("untold", CatcherOracle(robot), changed),
-                ("told", CATCHER.make_oracle([robot], [change]), changed),
-            ]
-        runs += [("zero", ZeroPolicy(), changed), ("random", RandomPolicy(seed=0), changed)]
-        results = {name: evaluate(CATCHER_ID, policy, presets, num_envs=num_envs, **kw) for name, policy, kw in runs}
-        row = {"robot": robot, "episodes": int(results["oracle"].presets.size)}
-        row.update({name: int(result.success.sum()) for name, result in results.items()})
-        row["oracle_mean_return"] = float(results["oracle"].returns.mean())
-        rows.append(row)
-    return rows
-
-
-__all__ = ["CatcherOracle", "oracle_table"]
+__all__ = ["CatcherOracle"]
