@@ -102,3 +102,41 @@ def test_ppo_records_the_bound_loss_only_when_it_is_on():
         ppo = PPO(agent, env, PPOConfig(num_steps=16, bound_coef=coef), 128, seed=0)
         runs[coef] = ppo.iterate()[0]
     assert "bound_loss" not in runs[0.0] and runs[1.0]["bound_loss"] >= 0
+
+
+def test_the_bound_loss_on_samples_shrinks_the_spread_only_where_the_noise_is_not_carried_out():
+    # Entry 0 of each sample is carried out whole, entries 1 and 2 not at all (as past the arm's reach,
+    # where the arm holds still): the loss pulls their spread in, and leaves entry 0's alone.
+    agent = notice_agent()
+    x = torch.randn(256, 12)
+    generator = torch.Generator().manual_seed(3)
+    with torch.no_grad():
+        dist = agent.distribution(x)
+        draws = torch.randn(dist.mean.shape, generator=generator)
+        samples = dist.mean + dist.std * draws
+    executed = torch.cat([samples[:, :1], dist.mean[:, 1:]], -1)
+    zeros = torch.zeros(256)
+    batch = Batch(x, torch.zeros(256, 11), samples, zeros, zeros, zeros, zeros[:, None], zeros[:, None],
+                  zeros[:, None], executed, draws)  # fmt: skip
+    before = agent.notice.log_std.detach().clone()
+    config = PPOConfig(bound_coef=1.0, bound_samples=True, ent_coef=0.0, update_epochs=10, num_minibatches=1)
+    stats = ppo_update(agent, torch.optim.Adam(agent.parameters(), lr=1e-2), batch, config, torch.Generator())
+    change = agent.notice.log_std.detach() - before
+    assert stats["bound_loss"] > 0
+    # (entry 0's gradient is rounding alone, ~1e-7, which Adam's normalization still turns into tiny steps)
+    assert change[1] < -0.05 and change[2] < -0.05 and abs(float(change[0])) < 0.01
+    with pytest.raises(ValueError, match="bound_samples bounds the samples with the bound loss: give bound_coef > 0"):
+        PPOConfig(bound_samples=True)
+
+
+def test_a_rollout_keeps_each_samples_draw_and_what_was_carried_out_of_it():
+    env = gym.make_vec("unn/Catcher-v1", num_envs=4, vectorization_mode="vector_entry_point", autoreset_mode="SameStep")
+    ppo = PPO(notice_agent(), env, PPOConfig(num_steps=8, bound_coef=1.0, bound_samples=True), 64, seed=0)
+    batch, _ = ppo.collect()
+    samples = batch.actions
+    with torch.no_grad():
+        dist = ppo.agent.distribution(batch.actor_x)
+    torch.testing.assert_close(dist.mean + dist.std * batch.draws, samples, atol=1e-5, rtol=0)
+    # Carried out: the samples themselves where feasible, never more than asked past the range.
+    assert batch.executed.shape == samples.shape and torch.isfinite(batch.executed).all()
+    assert not torch.equal(batch.executed, dist.mean)

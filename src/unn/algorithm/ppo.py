@@ -69,6 +69,11 @@ class PPOConfig:
     PPO's gradient vanishes; this pulls it back (rl_games' bounds loss, with the arm's own bounds). 0: off. For a
     notice trained with its bases the Gaussian is the bases' (joint actions): the notice's instructions get no
     bound; the bases scale them into range as a whole (`ModularPolicy`)."""
+    bound_samples: bool = False
+    """The bound loss on the sampled actions instead of the mean: the squared part of each rollout sample the
+    robots do not carry out, with the sample reparameterized as mean + std x its standard normal draw, so that
+    the loss shrinks the spread too where the noise is not carried out (a notice's instruction noise past the
+    arm's reach: nothing there charges the entropy bonus for growing it). Needs ``bound_coef``."""
     smooth_coef: float = 0.0
     """Weight of the temporal smoothness loss (CAPS: Mysore et al. 2021): the squared distance between the
     Gaussian's means at consecutive states of an episode. PPO alone may settle on bang-bang outputs that flip
@@ -95,6 +100,8 @@ class PPOConfig:
                 raise ValueError(f"PPOConfig.{name} must be >= 0, got {getattr(self, name)}")
         if not 0.0 <= self.noise_correlation < 1.0:
             raise ValueError(f"PPOConfig.noise_correlation must be in [0, 1), got {self.noise_correlation}")
+        if self.bound_samples and not self.bound_coef:
+            raise ValueError("PPOConfig.bound_samples bounds the samples with the bound loss: give bound_coef > 0")
 
 
 class CorrelatedNoise:
@@ -176,7 +183,10 @@ class Batch:
     dones: torch.Tensor
     """(T, N) 1 where an episode ended."""
     executed: torch.Tensor | None = None
-    """What the robots carried out of the Gaussian's mean at each state (`PPOConfig.bound_coef`), or None."""
+    """What the robots carried out of the Gaussian's mean at each state (`PPOConfig.bound_coef`), or of its
+    sample (`PPOConfig.bound_samples`), or None."""
+    draws: torch.Tensor | None = None
+    """Each sample's standard normal draw, ``(action - mean) / std`` (`PPOConfig.bound_samples`), or None."""
 
 
 def ppo_update(
@@ -211,6 +221,7 @@ def ppo_update(
             t[order] for t in (b.actor_x, b.critic_x, b.actions, b.logprobs, b.advantages, b.returns)
         )
         executed = b.executed[order] if b.executed is not None else None
+        draws = b.draws[order] if b.draws is not None else None
         for start in range(0, size, minibatch):
             mb = slice(start, start + minibatch)
             rows = order[mb]
@@ -231,7 +242,9 @@ def ppo_update(
 
             loss = policy_loss - config.ent_coef * entropy + config.vf_coef * value_loss
             if executed is not None:
-                gap = dist.mean - executed[mb]
+                # On the sample, mean + std x draw: the same action as in the rollout, differentiable in both.
+                bounded = dist.mean if draws is None else dist.mean + dist.std * draws[mb]
+                gap = bounded - executed[mb]
                 bound_loss = gap.pow(2).sum(-1).mean()
                 loss = loss + config.bound_coef * bound_loss
                 stats.setdefault("bound_loss", []).append(bound_loss.item())
@@ -347,7 +360,8 @@ class PPO:
             # consecutive envs, so the decisions still concatenate in (step, env) order.
             steps.append(agent.sample(obs, self.generator, self.noise))
             if cfg.bound_coef:
-                executed.append(agent.executed(obs, steps[-1].dist.mean))
+                step = steps[-1]
+                executed.append(agent.executed(obs, step.action if cfg.bound_samples else step.dist.mean))
             return steps[-1].env_action
 
         # Observation statistics stay fixed during a rollout (so every stored input is normalized
@@ -405,6 +419,9 @@ class PPO:
             rewards=reward_t,
             dones=done_t,
             executed=torch.cat(executed) if executed else None,
+            draws=torch.cat([(step.action - step.dist.mean) / step.dist.std for step in steps])
+            if cfg.bound_coef and cfg.bound_samples
+            else None,
         )
         return batch, log
 
