@@ -268,3 +268,17 @@ def test_a_study_folder_that_is_a_file_or_holds_something_else_is_refused(tmp_pa
     assert main(["tune", "--run-dir", str(tmp_path / "other")]) == 2
     assert "holds no study" in " ".join(capsys.readouterr().err.split())
     assert sorted(p.name for p in (tmp_path / "other").iterdir()) == ["notes.txt"]
+
+
+def test_a_parameter_added_last_leaves_the_draws_of_the_others_alone():
+    # A study of the current space draws the same points for the earlier parameters as one of the space
+    # before `ppo.bound_samples` was added, trial for trial: its old trials are the new one's controls.
+    def draws(space, k):
+        study = optuna.create_study(sampler=optuna.samplers.TPESampler(seed=k, n_startup_trials=8))
+        trial = study.ask()
+        return {param.name: param.suggest(trial) for param in space}
+
+    assert SEARCH_SPACE[-1].name == "ppo.bound_samples"
+    for k in range(4):
+        old, new = draws(SEARCH_SPACE[:-1], k), draws(SEARCH_SPACE, k)
+        assert {name: new[name] for name in old} == old and isinstance(new["ppo.bound_samples"], bool)

@@ -63,7 +63,7 @@ class Param:
     log: bool = False
     """Sample uniformly in log space (for rates)."""
     integer: bool = False
-    choices: tuple[int, ...] = ()
+    choices: tuple[int | bool, ...] = ()
     """Categorical values (instead of a range)."""
     sets: tuple[str, ...] = ()
     """Dotted config fields the value goes to; a layer-width tuple gets it for each of its layers."""
@@ -96,10 +96,13 @@ SEARCH_SPACE: tuple[Param, ...] = (
     Param("network.log_std", -2.0, 0.0),
     Param("ppo.smooth_coef", 0.0, 2.0),
     Param("ppo.bound_coef", 0.0, 2.0),
+    # Last, so that a study's draws of the parameters above are those of a study of the space without it.
+    Param("ppo.bound_samples", choices=(False, True)),
 )
 """What `unn tune` searches, for every agent: PPO's main hyperparameters, the networks' width
-(actor and critic, every hidden layer), the trained Gaussian's initial log-std and the weights of
-the temporal smoothness loss and of the bound loss (the double-catcher's dead zone, README)."""
+(actor and critic, every hidden layer), the trained Gaussian's initial log-std, the weights of
+the temporal smoothness loss and of the bound loss (the double-catcher's dead zone, README), and
+whether the bound loss acts on the samples (the noise past the dead zone, README)."""
 
 
 def apply_params(config: TrainConfig, params: dict[str, Any], **fields: Any) -> TrainConfig:
