@@ -350,7 +350,10 @@ def test_an_unset_network_log_std_keeps_each_modules_own_default(tmp_path):
     assert set(make_bases(arm, "D", **NetworkConfig(log_std=-1.25).log_std_kwargs())[1].log_std.tolist()) == {-1.25}
 
 
-@pytest.mark.parametrize("path", sorted((Path(__file__).parents[1] / "experiments" / "tuned").glob("*.toml")))
+@pytest.mark.parametrize(
+    "path",
+    sorted(p for d in ("tuned", "pilots") for p in (Path(__file__).parents[1] / "experiments" / d).glob("*.toml")),
+)
 def test_every_committed_tuned_config_loads(path):
     # `unn train --config FILE` and the experiment files read these; a broken one must not wait for a long run.
     config = from_table(TrainConfig, read_toml(path), str(path))
