@@ -309,8 +309,8 @@ def cmd_oracle(args: argparse.Namespace, console: Console) -> int:
 
     task: TaskSpec = args.task
     robots = args.robots or (list(PRESET_NAMES) if task is CATCHER else list(task.default_robots))
-    presets = task.preset_count(args.presets)
-    for group in robot_groups(task, robots):  # fail early: the arms, the change, the oracle
+    presets, groups = task.preset_count(args.presets), robot_groups(task, robots)
+    for group in groups:  # fail early: the arms, the change, the oracle
         task.make_oracle(group, [args.change] * len(group) if args.change else ())
     gif = f"runs/oracle/{task.name}_oracle.gif" if args.gif is None else args.gif
     if gif:
@@ -333,7 +333,7 @@ def cmd_oracle(args: argparse.Namespace, console: Console) -> int:
         table.add_row(row["robot"], *cells, f"{row['oracle_mean_return']:.1f}")
     console.print(table)
     if gif:
-        first = robot_groups(task, robots)[0]
+        first = groups[0]
         oracle = make_policy("oracle", task, list(first))
         out = record_episode(task.env_id, oracle, gif, **task.env_kwargs(first))
         console.print(f"wrote {out['path']} (oracle, {'+'.join(first)}, preset 0, held {out['held']} steps)")

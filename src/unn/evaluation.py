@@ -92,8 +92,9 @@ def evaluate(
         env_id, num_envs=num_envs, vectorization_mode="vector_entry_point", autoreset_mode="Disabled", **env_kwargs
     )
     try:
-        indices = _preset_indices(presets, native_env(vec).task.n_presets, env_id)
-        return _run_presets(vec, policy, indices, num_envs, progress, watch)
+        task = native_env(vec).task
+        indices = _preset_indices(presets, task.n_presets, env_id)
+        return _run_presets(vec, task, policy, indices, num_envs, progress, watch)
     finally:
         vec.close()
 
@@ -118,13 +119,13 @@ def _preset_indices(presets: Sequence[int] | int | None, n_presets: int, env_id:
 
 def _run_presets(
     vec: Any,
+    task: BatchedTask,
     policy: Policy,
     indices: np.ndarray,
     num_envs: int,
     progress: Any,
     watch: Callable[[Step], None] | None,
 ) -> EvalResult:
-    task = native_env(vec).task
     returns = np.zeros(indices.size)
     held = np.zeros(indices.size, dtype=np.int64)
     success = np.zeros(indices.size, dtype=bool)
