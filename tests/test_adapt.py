@@ -24,6 +24,7 @@ from unn.experiments.adapt import (
     recovery_curve,
     row_entry,
     steps_to_target,
+    stopped_at,
     target_of,
 )
 from unn.experiments.run_folder import read_metrics
@@ -148,6 +149,18 @@ def test_recovery_runs_start_where_each_row_says(tmp_path):
     tuned = {"baseline": {"ppo": PPOConfig(num_steps=16, learning_rate=1e-4)}}
     again = recovery_configs(deployment, tiny(weak_motor(tmp_path)), tuned)
     assert again["baseline"].ppo.learning_rate == 1e-4 and again["scratch"].ppo.learning_rate == 3e-4
+
+
+def test_with_stop_at_target_only_the_runs_from_scratch_stop_and_at_the_rows_own_rule(tmp_path):
+    deployment, _ = deployment_of(tiny(weak_motor(tmp_path)))
+    configs = recovery_configs(deployment, tiny(weak_motor(tmp_path)))
+    # successes >= target, as steps_to_target judges a row: 0.95 x 3 = 2.85 -> 3, 0.95 x 4 = 3.8 -> 4
+    for before, stop in ((3, 3), (4, 4)):
+        stops = {k: c.stop_successes for k, c in stopped_at(configs, target_of(before)).items()}
+        assert stops == {"C": 0, "together": 0, "finetune": 0, "baseline": stop, "scratch": stop}
+        curve = [{"step": 1, "successes": stop - 1}, {"step": 2, "successes": stop}]
+        assert steps_to_target(curve, target_of(before))["step"] == 2
+    assert stopped_at(configs, None) == configs  # nothing to recover: nothing stops
 
 
 def test_a_notice_job_fine_tunes_the_notice_it_is_given(tmp_path):

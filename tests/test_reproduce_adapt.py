@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import csv
 import json
+import math
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -30,11 +32,13 @@ bases = { babble_samples = 256, babble_fit_steps = 50, init_samples = 1000, init
 """
 
 
-def target_file(folder: Path, notice: str = str(PRETRAINED), change: str = "torque_loss = { 1 = 0.6 }") -> Path:
+def target_file(
+    folder: Path, notice: str = str(PRETRAINED), change: str = "torque_loss = { 1 = 0.6 }", budget: str = BUDGET
+) -> Path:
     """A one-row adapt target in ``folder``: arm3 with the change ``change`` (its file beside the target)."""
     folder.mkdir(parents=True, exist_ok=True)
     (folder / "weak.toml").write_text(f"[change]\n{change}\n")
-    text = f'target = "tiny-adapt"\nkind = "adapt"\ntask = "catcher"\nnotice = "{notice}"\n' + BUDGET
+    text = f'target = "tiny-adapt"\nkind = "adapt"\ntask = "catcher"\nnotice = "{notice}"\n' + budget
     path = folder / "adapt.toml"
     path.write_text(text + '\n[[rows]]\nname = "arm3 weak"\nrobot = "arm3"\nchange = "weak.toml"\n')
     return path
@@ -87,6 +91,31 @@ def test_an_adapt_target_end_to_end_on_a_tiny_budget_then_resumed(tmp_path):
     assert (out / "jobs" / jobs["C"].folder / "change_0.toml").read_text() == '[change]\ntorque_loss = { "1" = 0.6 }\n'
     again = reproduce(path, "quick", out, workers=1, log=lambda m: None)
     assert again.ran == [] and sorted(again.skipped) == sorted(report.ran)
+
+
+def test_runs_from_scratch_stop_at_the_target_the_deployed_job_measures(tmp_path):
+    path = target_file(tmp_path / "def", budget=BUDGET + "stop_at_target = true\n")
+    _, jobs = planned(path)
+    _, plain = planned(target_file(tmp_path / "plain"))
+    for key in ("baseline", "scratch"):  # they wait for the deployed job, whose before sets their stop
+        assert jobs[key].spec["stop_at_target_of"] == jobs["deployed"].hash
+        assert jobs[key].deps == (jobs["deployed"].hash,)
+        assert jobs[key].hash != plain[key].hash
+    assert all(jobs[k].hash == plain[k].hash for k in ("deployed", "C", "together", "finetune"))
+    out = tmp_path / "out"
+    reproduce(path, "quick", out, workers=1, log=lambda m: None)
+    before = json.loads((out / "jobs" / jobs["deployed"].folder / "result.json").read_text())["rows"][0]["successes"]
+    for key in TRAINED:
+        config = tomllib.loads((out / "jobs" / jobs[key].folder / "run" / "config.toml").read_text())
+        assert config["stop_successes"] == (math.ceil(0.95 * before) if key in ("baseline", "scratch") else 0)
+
+
+def test_stop_at_target_is_refused_outside_adapt_targets(tmp_path):
+    text = (ROOT / "experiments" / "table1.toml").read_text()
+    text = text.replace("[presets.quick]\n", "[presets.quick]\nstop_at_target = true\n")
+    (tmp_path / "t.toml").write_text(text)
+    with pytest.raises(ValueError, match=r"\[presets.quick\]: stop_at_target is for adapt targets, not kind 'versus'"):
+        load_target(tmp_path / "t.toml", tmp_path)
 
 
 def test_adapt_jobs_are_named_by_content_not_by_where_the_files_are(tmp_path):

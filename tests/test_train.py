@@ -128,3 +128,38 @@ def test_a_callback_that_raises_leaves_a_resumable_run(tmp_path):
 def test_eval_every_needs_presets():
     with pytest.raises(ValueError, match="eval_every needs eval_presets >= 1"):
         TrainConfig(eval_every=100, eval_presets=0)
+
+
+PRETRAINED = "pretrained/catcher_arm3_A_s0.pt"  # succeeds on presets 0 .. 2 from its first evaluation
+
+
+def test_stop_successes_ends_the_run_at_the_first_evaluation_that_meets_it(tmp_path):
+    config = TrainConfig(notice_path=PRETRAINED, eval_every=512, stop_successes=2, **TINY)
+    run = tmp_path / "run"
+    result = train(config, run)
+    rows = metrics_rows(run)
+    assert result.stopped_early and result.global_step == 512
+    assert [r["step"] for r in rows] == [256.0, 512.0]
+    assert math.isnan(rows[0]["eval_successes"]) and rows[1]["eval_successes"] >= 2
+    assert json.loads((run / "train.json").read_text())["stopped_early"] is True
+    assert torch.load(run / "checkpoint.pt", weights_only=True)["ppo"]["global_step"] == 512
+
+    # Killed after its stop's checkpoint, before its end files: the resumed run stops where it was.
+    for name in ("train.json", "eval.json", "notice.pt"):
+        (run / name).unlink()
+    again = train(config, run, resume=True)
+    assert again.stopped_early and again.global_step == 512 and len(metrics_rows(run)) == 2
+
+
+def test_stop_successes_out_of_reach_trains_the_whole_budget(tmp_path):
+    result = train(TrainConfig(eval_every=512, stop_successes=1, **TINY), tmp_path / "run")  # a new notice
+    evaluated = [r["eval_successes"] for r in metrics_rows(tmp_path / "run") if not math.isnan(r["eval_successes"])]
+    assert evaluated == [0.0, 0.0, 0.0]  # at 512, 1024 and 1536 (2048 is the final evaluation's)
+    assert not result.stopped_early and result.global_step == 2048
+
+
+def test_stop_successes_needs_evaluations_during_training_and_fits_the_presets():
+    with pytest.raises(ValueError, match="stop_successes is judged by the evaluations during training"):
+        TrainConfig(stop_successes=2, eval_presets=3)
+    with pytest.raises(ValueError, match=r"stop_successes must be in 0 .. 3 \(the presets\), got 4"):
+        TrainConfig(stop_successes=4, eval_every=256, eval_presets=3)

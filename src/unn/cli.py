@@ -267,6 +267,7 @@ def cmd_adapt(args: argparse.Namespace, console: Console) -> int:
         baseline_steps=args.baseline_steps,
         scratch_steps=args.scratch_steps,
         evaluations=args.evaluations,
+        stop_at_target=args.stop_at_target,
         bases=BasesConfig(babble_samples=args.babble_samples),
         ppo=PPOConfig(num_steps=args.rollout),
         seed=args.seed,
@@ -539,6 +540,11 @@ def _adapt_parser(sub: Any) -> None:
     p.add_argument("--baseline-steps", type=_steps, default=3_000_000, help="(d) env steps of the baseline (3e6)")
     p.add_argument("--scratch-steps", type=_steps, default=3_000_000, help="(e) env steps of the new notice (3e6)")
     p.add_argument("--evaluations", type=_positive, default=20, help="evaluations during each of (b)-(e) (20)")
+    p.add_argument(
+        "--stop-at-target",
+        action="store_true",
+        help="stop (d) and (e), the runs from scratch, at their first evaluation at the target",
+    )
     p.add_argument("--rollout", type=_positive, default=64, help="PPO rollout steps per env of (b)-(e)")
     p.add_argument("--babble-samples", type=_positive, default=32_768, help="(a) S bases: babbling transitions")
     p.add_argument("--num-envs", type=_positive, default=64, help="episodes simulated together")

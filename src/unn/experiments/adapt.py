@@ -113,6 +113,9 @@ class AdaptConfig:
     """(e): PPO env steps of the notice from scratch."""
     evaluations: int = 20
     """Evaluations on the presets during each of (b)-(e), evenly spaced over its budget (plus one at its end)."""
+    stop_at_target: bool = False
+    """Stop (d) and (e), the runs from scratch, at their first evaluation at the target: what they are measured by
+    is when they get there, and they are most of the budget (`TrainConfig.stop_successes`)."""
     bases: BasesConfig = field(default_factory=BasesConfig)
     """Budgets of the S bases' babbling and fitting, and of the C bases' initialization (not the types)."""
     ppo: PPOConfig = field(default_factory=PPOConfig)
@@ -238,6 +241,15 @@ def recovery_configs(
         "baseline": job("baseline", "baseline", config.baseline_steps, BasesConfig().types),
         "scratch": job("scratch", "notice", config.scratch_steps, deployment.types),
     }
+
+
+def stopped_at(configs: Mapping[str, TrainConfig], target: float | None) -> dict[str, TrainConfig]:
+    """The recovery runs with the runs from scratch (`SCRATCH_ROLES`) stopping at their first evaluation at
+    ``target`` (`steps_to_target`'s rule: successes >= target); unchanged without a target."""
+    if target is None:
+        return dict(configs)
+    stop = math.ceil(target)
+    return {key: replace(c, stop_successes=stop) if key in SCRATCH_ROLES else c for key, c in configs.items()}
 
 
 # ---------------------------------------------------------------------- measuring the rows
@@ -387,6 +399,7 @@ def adapt(config: AdaptConfig, out: str | Path, log: Callable[[str], None] = pri
     oracle = oracle_references(env, config.presets)
     if oracle:
         log(f"oracle on the changed robot: {oracle['untold']}/{oracle['episodes']} not told, {oracle['told']} told")
+    configs = stopped_at(configs, target) if config.stop_at_target else configs
     for key in TRAINED:
         log(f"{METHODS[key]}: training {configs[key].total_steps} steps")
         train(configs[key], out / key)

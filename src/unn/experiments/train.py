@@ -24,7 +24,7 @@ import io
 import json
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Literal, get_args
@@ -145,6 +145,9 @@ class TrainConfig:
     eval_every: int = 0
     """Also evaluate on those presets every this many env steps while training (0: only at the end); the results
     go to metrics.csv and to the train() callback."""
+    stop_successes: int = 0
+    """Stop after the first evaluation during training (eval_every) that succeeds on at least this many of the
+    presets (0: train the whole budget); the run is then finished as at the end of its budget."""
     checkpoint_every: int = 10
     """PPO iterations between checkpoints."""
     curriculum_steps: int = 0
@@ -218,6 +221,10 @@ class TrainConfig:
         self.eval_every = _whole("TrainConfig.eval_every", self.eval_every, 0, None)
         if self.eval_every and not self.eval_presets:
             raise ValueError("TrainConfig.eval_every needs eval_presets >= 1: the presets to evaluate on")
+        stop = self.stop_successes
+        self.stop_successes = _whole("TrainConfig.stop_successes", stop, 0, self.eval_presets, "the presets")
+        if self.stop_successes and not self.eval_every:
+            raise ValueError("TrainConfig.stop_successes is judged by the evaluations during training: set eval_every")
         self.curriculum_steps = _whole("TrainConfig.curriculum_steps", self.curriculum_steps, 0, self.total_steps)
         if self.curriculum_steps and not self.env.spec.curriculum:
             raise ValueError(f"TrainConfig.curriculum_steps: the {self.env.task} has no curriculum")
@@ -497,7 +504,8 @@ def _train_loop(
         save_checkpoint(run_dir / CHECKPOINT, ppo, seconds())
         checkpoint["step"] = ppo.global_step
 
-    stop = False
+    # A run stopped at its target and killed before its end files stops again where it was.
+    stop = any(reached(config, row) for row in metrics.rows)
     while ppo.iteration < ppo.iterations and not stop:
         level = curriculum_level(config, ppo.global_step)
         if config.curriculum_steps:  # a function of the step alone, so a resumed run draws what it would have
@@ -525,8 +533,9 @@ def _train_loop(
             called = time.perf_counter()
             stop = bool(callback(ppo.global_step, agent, row))
             in_callback += time.perf_counter() - called
-            if stop:
-                save()  # the run ends here; its checkpoint says where
+        stop = stop or reached(config, row)
+        if stop:
+            save()  # the run ends here; its checkpoint says where
     train_seconds = seconds()
 
     save_artifacts(agent, config, run_dir)
@@ -548,6 +557,12 @@ def _train_loop(
     }
     atomic_write(run_dir / "train.json", json.dumps(done, indent=2))
     return TrainResult(run_dir, ppo.global_step, train_seconds, summary, metrics.rows, stop)
+
+
+def reached(config: TrainConfig, row: Mapping[str, float]) -> bool:
+    """Whether a metrics row's evaluation met ``config.stop_successes`` (never when that is 0)."""
+    successes = row.get("eval_successes", math.nan)
+    return bool(config.stop_successes) and math.isfinite(successes) and successes >= config.stop_successes
 
 
 def curriculum_level(config: TrainConfig, step: int) -> float:

@@ -34,7 +34,7 @@ from typing import Any
 from unn.bases.files import FIXED_TYPES
 from unn.bases.learned import RL_BASE_VERSION
 from unn.envs.tasks import get_task
-from unn.experiments.adapt import NOTICE_ROWS, AdaptConfig, Deployment, recovery_configs
+from unn.experiments.adapt import NOTICE_ROWS, SCRATCH_ROLES, AdaptConfig, Deployment, recovery_configs
 from unn.experiments.reproduce.provenance import REPO_ROOT
 from unn.experiments.reproduce.targets import Budget, PolicySpec, Row, Target
 from unn.experiments.train import Agent, EnvConfig, TrainConfig
@@ -230,6 +230,7 @@ class Planner:
             baseline_steps=budget.total_steps,
             scratch_steps=budget.total_steps,
             evaluations=budget.evaluations,
+            stop_at_target=budget.stop_at_target,
             bases=budget.bases,
             ppo=budget.ppo,
             network=budget.network,
@@ -255,7 +256,12 @@ class Planner:
             uses_notice = key in NOTICE_ROWS
             job_spec = train_job_spec(train_config, changes=tables, **(reads if uses_notice else {}))
             job_spec["config"]["env"]["change"] = []  # the runner writes the tables' files into the job folder
-            jobs[key] = self.add(Job("train", job_spec, f"adapt {name}: {key}", deps if uses_notice else ()))
+            job_deps = deps if uses_notice else ()
+            if config.stop_at_target and key in SCRATCH_ROLES:
+                # Its stop is 95 % of the successes before the change, which the deployed job measures.
+                job_spec["stop_at_target_of"] = jobs["deployed"]
+                job_deps = (*job_deps, jobs["deployed"])
+            jobs[key] = self.add(Job("train", job_spec, f"adapt {name}: {key}", job_deps))
         return jobs
 
 

@@ -307,7 +307,8 @@ def write_adapt_table(
         f"wall time (the PPO loop's, evaluations left out) to reach {share} of the successes before the change: "
         "mean ± std (ddof=1) [the mean's 95 % interval] over the seeds that reached it, how many did under "
         "'reached'. Successes and env "
-        "steps: at the end of each row's budget ((a): its babbling).",
+        "steps: at the end of each row's budget ((a): its babbling)"
+        + ("; (d) and (e) end at their first evaluation at the target." if budget.stop_at_target else "."),
         "",
         f"| changed robot | row | successes | env steps | steps to {share} | robot time (s) | wall time (s) "
         "| reached |",

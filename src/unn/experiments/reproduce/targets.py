@@ -70,6 +70,9 @@ class Budget:
     baseline and notice from scratch take total_steps, their C bases bases_steps."""
     evaluations: int = 20
     """Adapt targets: evaluations on the presets during each recovery run (steps to 95 %)."""
+    stop_at_target: bool = False
+    """Adapt targets: stop the runs from scratch, (d) and (e), at their first evaluation at 95 %
+    (`unn.experiments.adapt.AdaptConfig.stop_at_target`)."""
     num_envs: int = 64
     """Envs stepped together, in training and evaluation."""
     estimated_runtime: str = ""
@@ -521,6 +524,8 @@ def parse_target(data: dict[str, Any], path: Path) -> Target:
     except ValueError as e:
         raise ValueError(f"{where}: {e}") from None
     for key, budget in table.presets.items():
+        if budget.stop_at_target and kind != "adapt":
+            raise ValueError(f"{where} [presets.{key}]: stop_at_target is for adapt targets, not kind {kind!r}")
         # Derived from the files it names, so set after construction (not a key of the TOML file).
         object.__setattr__(budget, "tuned", _tuned_configs(budget, f"{where} [presets.{key}]", path.parent))
     return Target(
