@@ -10,8 +10,9 @@ oracle of the task plays every preset, in one run:
 * ``oracle``: its own joint-speed commands, straight to the env;
 * ``through A`` / ``through B``: the same commands turned into the bar twist they would produce,
   ``J(q) qdot``, expressed as an instruction (divided by `INSTRUCTION_SCALE`) and sent through
-  the A output base (`AnalyticalOutputBase`) or a B output base fitted to it
-  (`unn.control.routing.ThroughOutputBases`); with ``--phases hold`` only the holding phase.
+  the A output base (`AnalyticalOutputBase`) or a B output base (a network of the Jacobian fitted to
+  the model, inverted by A's solver: `unn.control.routing.ThroughOutputBases`); with ``--phases
+  hold`` only the holding phase.
 
 The oracle reacts to where the arm really is, so what survives is a lower bound of what the best
 notice could do through that base. On redundant arms (4 joints and more) the oracle's approach
@@ -31,7 +32,7 @@ import torch
 import unn  # noqa: F401  (registers the envs)
 from unn.bases.analytical import AnalyticalOutputBase
 from unn.bases.interface import OutputBase
-from unn.bases.learned import LearnedOutputBase
+from unn.bases.learned import JacobianOutputBase
 from unn.control.routing import ThroughOutputBases
 from unn.envs.tasks import CATCHER, get_task, task_names
 from unn.evaluation import evaluate
@@ -41,8 +42,8 @@ from unn.robots.spec import ArmSpec
 def output_base(kind: str, arm: ArmSpec, seed: int = 0) -> OutputBase:
     if kind == "A":
         return AnalyticalOutputBase(arm)
-    base = LearnedOutputBase(arm)
-    base.fit(seed=seed)
+    base = JacobianOutputBase(arm, generator=torch.Generator().manual_seed(seed))
+    base.fit(seed=seed)  # as make_bases fits it (BasesConfig's defaults)
     return base
 
 
@@ -56,6 +57,9 @@ def ceiling(
     out = {"oracle": evaluate(env_id, spec.make_oracle(arms), presets, num_envs=num_envs, **env_kwargs).summary()}
     for kind in kinds:
         bases = [output_base(kind, arm) for arm in arms]
+        for arm, base in zip(arms, bases, strict=True):
+            if kind == "B":  # the held-out error of its fitted Jacobian (`JacobianOutputBase.fit`)
+                print(f"  B fit on {arm.name}: |M - J| / |J| median {base.fit_error['J_relative_median']:.4f}")
         policy = ThroughOutputBases(spec.make_oracle(arms), list(arms), bases, phases)
         out[kind] = evaluate(env_id, policy, presets, num_envs=num_envs, **env_kwargs).summary()
     return out

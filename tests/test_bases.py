@@ -9,10 +9,12 @@ import pytest
 import torch
 
 from unn.bases.analytical import AnalyticalInputBase, AnalyticalOutputBase, saturate
-from unn.bases.files import BASE_TYPES, load_bases, make_bases, save_bases
+from unn.bases.files import BASE_TYPES, BasesConfig, load_bases, make_bases, save_bases
 from unn.bases.interface import FEATURES, INSTRUCTION_SCALE
 from unn.bases.learned import (
+    B_OUTPUT_VERSION,
     JACOBIAN_TRANSPOSE_GAIN,
+    JacobianOutputBase,
     LearnedInputBase,
     LearnedOutputBase,
     RLOutputBase,
@@ -36,8 +38,8 @@ def cheap_bases(arm: ArmSpec, kind: str) -> tuple:
     """Bases of type ``kind`` whose weights and statistics are not at their defaults, in well under a second."""
     if kind == "A":
         return AnalyticalInputBase(arm), AnalyticalOutputBase(arm)
-    if kind == "B":
-        forward, inverse = LearnedInputBase(arm), LearnedOutputBase(arm)
+    if kind in ("B", "B1"):  # B1: the B output base of version 1, as files saved before version 2 hold it
+        forward, inverse = LearnedInputBase(arm), (LearnedOutputBase if kind == "B1" else JacobianOutputBase)(arm)
         forward.fit(samples=1000, steps=5, seed=1)
         inverse.fit(samples=1000, steps=5, seed=2)
         return forward, inverse
@@ -197,6 +199,52 @@ def test_learned_output_base_fits_the_inverse_kinematics():
     assert np.abs(actions).max() <= 1.0
 
 
+def test_the_b_output_base_learns_the_jacobian_and_then_acts_as_the_a_base():
+    """Version 2: a network of J(q), inverted by A's solver, gives A's commands up to the fit's error."""
+    arm = preset_arm("arm3")
+    base = JacobianOutputBase(arm, generator=torch.Generator().manual_seed(0))
+    fit_error = base.fit(samples=20_000, steps=1500, seed=0)
+    assert list(fit_error) == ["J_bar_vx", "J_bar_vy", "J_bar_omega", "J_relative_median"]
+    rng = np.random.default_rng(98)
+    obs = sample_robot_obs(arm, rng, 5000)
+    learned, truth = base.joint_jacobian(obs[:, :3]), bar_jacobian(arm, obs[:, :3])
+    relative = np.linalg.norm(learned - truth, axis=(1, 2)) / np.linalg.norm(truth, axis=(1, 2))
+    # Measured (seeds 0, 1): median 0.021, 0.021; 95th percentile 0.056, 0.051.
+    assert np.median(relative) < 0.04 and np.quantile(relative, 0.95) < 0.1
+    assert fit_error["J_relative_median"] == pytest.approx(np.median(relative), rel=0.2)  # another held-out set
+    instruction = rng.uniform(-1.0, 1.0, (5000, 3)) * 10.0 ** rng.uniform(-2.0, 0.0, (5000, 1))
+    a, b = AnalyticalOutputBase(arm).joint_actions(instruction, obs), base.joint_actions(instruction, obs)
+    cosine = (a * b).sum(1) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-12)
+    # Measured: median cosine 0.9997, RMSE 0.09-0.18 per joint (version 1 at these settings: 0.24-0.40).
+    assert np.median(cosine) > 0.999 and (rmse(a, b) < 0.25).all()
+    assert np.abs(base.joint_actions(5 * instruction, obs)).max() <= 1.0
+
+
+def test_b_output_files_of_version_1_still_load_and_other_versions_are_refused(tmp_path):
+    arm = preset_arm("arm3")
+    path = save_bases(tmp_path / "b1.pt", arm, *cheap_bases(arm, "B1"))
+    assert read_torch_file(path, "bases")["output"]["version"] == 1
+    assert type(load_bases(path, arm)[2]) is LearnedOutputBase
+    payload = read_torch_file(path, "bases")
+    del payload["output"]["version"]  # as files saved before versions were written
+    atomic_torch_save(payload, tmp_path / "unversioned.pt")
+    assert type(load_bases(tmp_path / "unversioned.pt", arm)[2]) is LearnedOutputBase
+    current = save_bases(tmp_path / "b2.pt", arm, *cheap_bases(arm, "B"))
+    assert read_torch_file(current, "bases")["output"]["version"] == B_OUTPUT_VERSION == 2
+    assert type(load_bases(current, arm)[2]) is JacobianOutputBase
+    payload = read_torch_file(current, "bases")
+    payload["output"]["version"] = 3
+    atomic_torch_save(payload, tmp_path / "future.pt")
+    with pytest.raises(ValueError, match="damaged bases file: a type-B output base is of version 1 or 2, got 3"):
+        load_bases(tmp_path / "future.pt", arm)
+
+
+def test_make_bases_builds_the_current_b_output_base():
+    arm = preset_arm("arm3")
+    _, inverse = make_bases(arm, "B", config=BasesConfig(fit_steps=3, fit_samples=1000))
+    assert type(inverse) is JacobianOutputBase and inverse.version == B_OUTPUT_VERSION
+
+
 # ---------------------------------------------------------------------- types C and D
 def test_rl_output_base_kind_is_checked():
     arm = preset_arm("arm3")
@@ -292,7 +340,8 @@ def test_bases_file_round_trip(tmp_path, kind, arm_name):
                 assert torch.equal(x, y), name
             assert new.fit_error == getattr(old, "fit_error", {})
     if kind == "B":
-        assert len(forward2.fit_error) == len(FEATURES) and len(inverse2.fit_error) == arm.n_joints
+        assert len(forward2.fit_error) == len(FEATURES)
+        assert list(inverse2.fit_error) == ["J_bar_vx", "J_bar_vy", "J_bar_omega", "J_relative_median"]
 
 
 def test_loading_bases_for_another_arm_is_refused(tmp_path):

@@ -15,7 +15,7 @@ import torch
 
 from unn.bases import analytical
 from unn.bases.analytical import AnalyticalInputBase, AnalyticalOutputBase
-from unn.bases.learned import LearnedInputBase, LearnedOutputBase, RLOutputBase, saturate_tensor
+from unn.bases.learned import JacobianOutputBase, LearnedInputBase, LearnedOutputBase, RLOutputBase, saturate_tensor
 from unn.cli import main
 from unn.evaluation import evaluate
 from unn.experiments.artifacts import load_policy
@@ -253,9 +253,17 @@ def test_a_notice_with_a_output_bases_is_refused_before_the_export_s_work(tmp_pa
     assert out.err == (
         "error: the type A output base of arm3 has no ONNX form: its inverse kinematics takes an SVD per solve "
         "and holds joints at full speed one by one in a loop, and ONNX has neither; the baseline and notices "
-        "with B, C or D output bases export (A input bases do)\n"
+        "with C or D output bases (or B ones saved before B_OUTPUT_VERSION 2) export (A input bases do)\n"
     )
     assert sorted(tmp_path.rglob("*")) == before
+
+
+def test_a_learned_jacobian_is_refused_as_its_solver_is(tmp_path):
+    """A B output base of version 2 inverts its Jacobian network with A's solver: no ONNX form either."""
+    arm = preset_arm("arm3")
+    base = JacobianOutputBase(arm)
+    with pytest.raises(ValueError, match="a type B output base inverts its learned Jacobian with the A output base's"):
+        graph.torch_output_base(base)
 
 
 def test_export_needs_its_required_options(capsys):

@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from unn.algorithm.imitation import ImitationConfig
-from unn.bases.learned import RL_BASE_VERSION
+from unn.bases.learned import B_OUTPUT_VERSION, RL_BASE_VERSION
 from unn.cli import main
 from unn.config import leaf_paths
 from unn.experiments.reproduce import (
@@ -129,6 +129,25 @@ def test_runs_of_c_and_d_bases_name_their_version_and_the_others_do_not():
     assert any("rl_bases" in job.spec for job in trains) and RL_BASE_VERSION == 2
     config = TrainConfig.from_dict(next(job for job in trains if "rl_bases" in job.spec).spec["config"])
     assert config_hash(train_job_spec(config)) != config_hash({"config": train_spec(config)})
+
+
+def test_jobs_with_b_bases_name_their_version_and_the_others_do_not():
+    """B output bases changed meaning (`B_OUTPUT_VERSION` 2: a learned Jacobian): the training and transfer jobs
+    with B bases get new hashes; every other job keeps its own."""
+    planner = Planner()
+    for target in ("table2", "table3"):
+        plan_target(planner, load_target(target), "full")
+    b_jobs = []
+    for job in planner.jobs.values():
+        if job.kind == "train" and job.spec["config"]["agent"] != "baseline":
+            uses_b = "B" in job.spec["config"]["bases"]["types"]
+        elif job.kind == "transfer":
+            uses_b = "B" in job.spec["bases"]
+        else:
+            uses_b = False
+        assert job.spec.get("b_bases") == (B_OUTPUT_VERSION if uses_b else None), job.label
+        b_jobs += [job] if uses_b else []
+    assert {job.kind for job in b_jobs} == {"train", "transfer"} and B_OUTPUT_VERSION == 2
 
 
 def test_a_dependent_job_hash_follows_its_dependency(tmp_path):

@@ -10,7 +10,7 @@ from torch import nn
 
 from unn.bases.analytical import AnalyticalInputBase, AnalyticalOutputBase
 from unn.bases.interface import InputBase, OutputBase
-from unn.bases.learned import LearnedInputBase, LearnedOutputBase, RLOutputBase
+from unn.bases.learned import B_OUTPUT_VERSION, JacobianOutputBase, LearnedInputBase, LearnedOutputBase, RLOutputBase
 from unn.bases.self_supervised import (
     BabblingConfig,
     SelfSupervisedInputBase,
@@ -88,7 +88,7 @@ def make_bases(
         return forward_s, inverse_s
     generator = torch.Generator().manual_seed(seed)  # the networks' initial weights
     if kind == "B":
-        forward_b, inverse_b = LearnedInputBase(arm, generator=generator), LearnedOutputBase(arm, generator=generator)
+        forward_b, inverse_b = LearnedInputBase(arm, generator=generator), JacobianOutputBase(arm, generator=generator)
         forward_b.fit(samples=config.fit_samples, steps=config.fit_steps, seed=seed)
         inverse_b.fit(samples=config.fit_samples, steps=config.fit_steps, seed=seed + 1)
         return forward_b, inverse_b
@@ -111,7 +111,7 @@ def save_bases(path: str | Path, arm: ArmSpec, input_base: InputBase, output_bas
 def _part(base: InputBase | OutputBase) -> dict:
     state = base.state_dict() if hasattr(base, "state_dict") else None
     part = {"kind": base.kind, "state": state, "fit_error": getattr(base, "fit_error", None)}
-    if isinstance(base, RLOutputBase):
+    if isinstance(base, RLOutputBase | LearnedOutputBase | JacobianOutputBase) and base.kind != "S":
         part["version"] = base.version
     return part
 
@@ -131,7 +131,10 @@ def load_bases(path: str | Path, arm: ArmSpec | None = None) -> tuple[ArmSpec, I
         if kind_out == "A":
             output_base: OutputBase = AnalyticalOutputBase(saved)
         elif kind_out == "B":
-            output_base = LearnedOutputBase(saved)
+            version = payload["output"].get("version", 1)
+            if version not in (1, B_OUTPUT_VERSION):
+                raise TypeError(f"a type-B output base is of version 1 or {B_OUTPUT_VERSION}, got {version!r}")
+            output_base = LearnedOutputBase(saved) if version == 1 else JacobianOutputBase(saved)
         elif kind_out == "S":
             output_base = SelfSupervisedOutputBase(saved)
         else:

@@ -2,8 +2,10 @@
 
 * Type B: networks fitted by supervised learning to the analytical (type A) models, on samples
   drawn uniformly over the joint ranges and speeds: `LearnedInputBase` (two layers of 30 tanh
-  units, as in the paper) and `LearnedOutputBase`. Their fit error is measured on held-out
-  samples and saved with them.
+  units, as in the paper) and `JacobianOutputBase`, a network of the arm's Jacobian inverted as
+  the A base inverts the analytical one (`B_OUTPUT_VERSION`; files of the first B output base,
+  `LearnedOutputBase`, a network of the whole inverse, still load). Their fit error is measured on
+  held-out samples and saved with them.
 * Types C and D: `RLOutputBase`, the paper's inverse model (one layer of 64 tanh units feeding a
   Gaussian with a state-independent diagonal std of size n), trained by PPO on the task reward
   while the notice stays frozen (or, fine-tuning a robot's skill, with the notice: `ModularPolicy`).
@@ -24,7 +26,7 @@ from torch import nn
 from unn.bases.analytical import AnalyticalInputBase, AnalyticalOutputBase, saturate, smooth
 from unn.bases.interface import FEATURES, INSTRUCTION, INSTRUCTION_SCALE, check_robot_obs, split_robot_obs
 from unn.nets import GaussianNet, mlp
-from unn.robots.kinematics import wrap_angle
+from unn.robots.kinematics import bar_jacobian, wrap_angle
 from unn.robots.spec import ArmSpec
 
 JACOBIAN_TRANSPOSE_GAIN = 0.25
@@ -34,6 +36,13 @@ RL_BASE_VERSION = 2
 """How a C/D output base brings the notice's instruction into [-1, 1]: 2 scales it as a whole, as the A and B
 bases do (`saturate_tensor`); 1 (files saved before commit 15b91e5) clipped each entry, which turned an
 instruction beyond the range into another direction (Table III's C rows in the README)."""
+
+
+B_OUTPUT_VERSION = 2
+"""What a type B output base is: 2 (session 21), a network of the Jacobian fitted to the model and inverted by the
+A base's inverse kinematics (`JacobianOutputBase`); 1 (files saved before), a network of the whole inverse,
+(instruction, q) -> joint speeds (`LearnedOutputBase`). Routing the oracle's commands through them on arm3
+(README, "The output base, redesigned") kept 96.8 % and 54.6 % of its successes."""
 
 
 def saturate_tensor(instruction: torch.Tensor) -> torch.Tensor:
@@ -114,8 +123,70 @@ class LearnedInputBase(_ArmNet):
         return self.fit_error
 
 
+class JacobianOutputBase(_ArmNet):
+    """Type B output base (`B_OUTPUT_VERSION` 2): a learned Jacobian, inverted as the A base inverts the model's.
+
+    A network ``M(q)`` (joint angles -> 3 x n) gives the bar twist per unit joint command; the A output base's
+    inverse kinematics (`AnalyticalOutputBase` with ``jacobian=``: saturation in the null space, the smoothing)
+    inverts ``M(q) / top speed``. `fit` fits ``M`` to the model's Jacobian; the S output base
+    (`unn.bases.self_supervised`) fits it to the robot's measured response instead. Learning the Jacobian
+    rather than the whole inverse leaves the saturation, which a network imitates badly, to the solver.
+    """
+
+    kind = "B"
+    trainable = False
+    version = B_OUTPUT_VERSION
+    twist_scale: torch.Tensor
+
+    def __init__(
+        self, arm: ArmSpec, hidden: tuple[int, ...] = (64, 64), generator: torch.Generator | None = None
+    ) -> None:
+        super().__init__(arm)
+        n = arm.n_joints
+        self.net = mlp(n, hidden, 3 * n, generator=generator)
+        self.register_buffer("twist_scale", torch.ones(3))
+        """The size of each row of ``M`` (m/s, m/s, rad/s per unit command): the network's output units."""
+        self.inverse = AnalyticalOutputBase(arm, jacobian=self.joint_jacobian)
+
+    def unit_jacobian(self, q: torch.Tensor) -> torch.Tensor:
+        """``M(q)``: bar twist per unit joint command, ``(..., 3, n)``."""
+        n = self.arm.n_joints
+        out = self.net((q - self.obs_centre[:n]) / self.obs_half[:n]).unflatten(-1, (3, n))
+        return out * self.twist_scale[:, None]
+
+    @torch.no_grad()
+    def joint_jacobian(self, q: np.ndarray) -> np.ndarray:
+        """``M(q) / top speed``: bar twist per rad/s of commanded joint speed, the IK's Jacobian."""
+        jac = self.unit_jacobian(torch.as_tensor(q, dtype=torch.float32)).numpy().astype(np.float64)
+        return jac / self.arm.max_joint_speed
+
+    def joint_actions(self, instruction: np.ndarray, robot_obs: np.ndarray) -> np.ndarray:
+        return self.inverse.joint_actions(instruction, robot_obs)
+
+    def fit(self, samples: int = 200_000, steps: int = 4000, seed: int = 0) -> dict[str, float]:
+        """Fit ``M`` to the model's Jacobian times the top speed; returns (and keeps) the held-out RMSE of each row
+        and the median of ``|M - J| / |J|`` (Frobenius norms) over the held-out configurations."""
+        n = self.arm.n_joints
+        rng = np.random.default_rng(seed)
+        q = sample_robot_obs(self.arm, rng, samples)[:, :n]
+        jac = bar_jacobian(self.arm, q) * self.arm.max_joint_speed
+        row_size = np.sqrt((jac**2).mean(axis=(0, 2)))  # a revolute chain's rotation row is constant: not its std
+        self.twist_scale.copy_(torch.as_tensor(row_size + 1e-6, dtype=torch.float32))
+        flat, y = (lambda q: self.unit_jacobian(q).flatten(-2)), jac.reshape(samples, 3 * n)
+        regress(flat, lambda z: (z,), q, y, steps, seed, self, scale=self.twist_scale.repeat_interleave(n))
+        held = sample_robot_obs(self.arm, np.random.default_rng(seed + 10_000), 10_000)[:, :n]
+        truth = bar_jacobian(self.arm, held) * self.arm.max_joint_speed
+        with torch.no_grad():
+            error = self.unit_jacobian(torch.as_tensor(held, dtype=torch.float32)).numpy() - truth
+        self.fit_error = {f"J_{name}": float(np.sqrt((error[:, i] ** 2).mean())) for i, name in enumerate(INSTRUCTION)}
+        relative = np.linalg.norm(error, axis=(1, 2)) / np.linalg.norm(truth, axis=(1, 2))
+        self.fit_error["J_relative_median"] = float(np.median(relative))
+        return self.fit_error
+
+
 class LearnedOutputBase(_ArmNet):
-    """Type B output base: a learned inverse model, (instruction, q) -> joint velocities.
+    """Type B output base of `B_OUTPUT_VERSION` 1 (files saved before session 21; `make_bases` builds
+    `JacobianOutputBase`): a learned inverse model, (instruction, q) -> joint velocities.
 
     The network (two layers of 64 tanh units) is fitted to `AnalyticalOutputBase`'s joint actions
     before their smoothing, joint-speed saturation included, on instructions of every size from
@@ -125,6 +196,7 @@ class LearnedOutputBase(_ArmNet):
 
     kind = "B"
     trainable = False
+    version = 1
 
     def __init__(
         self, arm: ArmSpec, hidden: tuple[int, ...] = (64, 64), generator: torch.Generator | None = None
@@ -200,12 +272,14 @@ def regress(
     seed: int,
     owner: nn.Module,
     batch: int = 1024,
+    scale: torch.Tensor | None = None,
 ) -> None:
-    """Fit ``model(*split(x))`` to ``y`` (Adam, cosine-annealed, each output weighed by its spread):
-    the fitting loop of every learned base, whether its targets come from a model or from data."""
+    """Fit ``model(*split(x))`` to ``y`` (Adam, cosine-annealed, each output divided by ``scale``, by default
+    its spread): the fitting loop of every learned base, whether its targets come from a model or from data."""
     samples = len(x)
     x_t, y_t = torch.as_tensor(x, dtype=torch.float32), torch.as_tensor(y, dtype=torch.float32)
-    scale = y_t.std(0) + 1e-6  # weigh every output equally, whatever its units
+    if scale is None:
+        scale = y_t.std(0) + 1e-6  # weigh every output equally, whatever its units
     optimizer = torch.optim.Adam(owner.parameters(), lr=3e-3)
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, steps)
     generator = torch.Generator().manual_seed(seed)

@@ -33,12 +33,10 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from unn.bases.analytical import AnalyticalOutputBase
 from unn.bases.interface import FEATURES, INSTRUCTION, split_robot_obs
-from unn.bases.learned import LearnedInputBase, _ArmNet, regress, rmse
+from unn.bases.learned import JacobianOutputBase, LearnedInputBase, regress, rmse
 from unn.bases.prediction import CommandsInFlight, datasheet_gains, fit_joint_gains, predicted_joint_state
 from unn.envs.physics import PhysicsConfig
-from unn.nets import mlp
 from unn.robots.changes import RobotChange
 from unn.robots.spec import ArmSpec
 
@@ -226,16 +224,16 @@ def _pose_pairs(log: MotionLog, worlds: np.ndarray) -> tuple[np.ndarray, np.ndar
     return log.robot_obs[:, worlds].reshape(-1, 2 * n), _features(log.bar[:, worlds])[:, :4]
 
 
-class SelfSupervisedOutputBase(_ArmNet):
+class SelfSupervisedOutputBase(JacobianOutputBase):
     """Type S output base: the robot's *measured* Jacobian, inverted as A inverts the analytical one.
 
-    A network ``M(q)`` (joint angles -> 3 x n) gives the tracked bar twist per unit joint command,
-    ``twist(t + 1) ~ M(q(t)) command(t - latency)``, fitted by least squares on the babbling log: a
-    forward model of the robot's response, so reduced motor gains, friction, a payload and drifted
-    links are inside it. The A output base's inverse kinematics (`AnalyticalOutputBase` with
-    ``jacobian=``) then inverts ``M(q) / top speed``: on a redundant arm it picks the minimum-norm
-    command among those that give the twist, where regressing command on twist averaged over
-    the null space (the first S design: median cosine 0.49 with A's commands, 1 success of 200 on arm5).
+    The network ``M(q)`` of `JacobianOutputBase` (joint angles -> 3 x n) gives the tracked bar twist per unit
+    joint command, ``twist(t + 1) ~ M(q(t)) command(t - latency)``, fitted by least squares on the babbling
+    log: a forward model of the robot's response, so reduced motor gains, friction, a payload and drifted
+    links are inside it. The A output base's inverse kinematics then inverts ``M(q) / top speed``: on a
+    redundant arm it picks the minimum-norm command among those that give the twist, where regressing
+    command on twist averaged over the null space (the first S design: median cosine 0.49 with A's
+    commands, 1 success of 200 on arm5).
 
     With a measured latency ``k > 0`` the base is stateful (module docstring): ``memory`` (a
     `CommandsInFlight`) holds each world's last ``k`` commands, every `joint_actions` call is one
@@ -245,24 +243,18 @@ class SelfSupervisedOutputBase(_ArmNet):
     """
 
     kind = "S"
-    trainable = False
-    twist_scale: torch.Tensor
     latency: torch.Tensor
     joint_gains: torch.Tensor
 
     def __init__(self, arm: ArmSpec, hidden: tuple[int, ...] = (64, 64), seed: int = 0) -> None:
-        super().__init__(arm)
+        super().__init__(arm, hidden, generator=torch.Generator().manual_seed(seed))
         n = arm.n_joints
-        self.net = mlp(n, hidden, 3 * n, generator=torch.Generator().manual_seed(seed))
-        self.register_buffer("twist_scale", torch.ones(3))
-        """The spread of the tracked twist (m/s, m/s, rad/s): the network's output units."""
         self.register_buffer("latency", torch.zeros((), dtype=torch.int64))
         """The actuation delay measured in the log (control steps)."""
         gains = datasheet_gains(n, PhysicsConfig().dt, arm.max_joint_speed)
         self.register_buffer("joint_gains", torch.as_tensor(gains, dtype=torch.float64))
         """Joint motion per unit of arriving command over one control step, ``(2, n)``: angle (rad), speed
         (rad/s) (`unn.bases.prediction.fit_joint_gains`)."""
-        self.inverse = AnalyticalOutputBase(arm, jacobian=self.joint_jacobian)
         self._memory = CommandsInFlight(0, n)
         self.register_load_state_dict_pre_hook(_datasheet_gains_if_missing)
 
@@ -273,21 +265,9 @@ class SelfSupervisedOutputBase(_ArmNet):
             self._memory = CommandsInFlight(int(self.latency), self.arm.n_joints)
         return self._memory
 
-    def measured_jacobian(self, q: torch.Tensor) -> torch.Tensor:
-        """``M(q)``: bar twist per unit joint command, ``(..., 3, n)``."""
-        n = self.arm.n_joints
-        out = self.net((q - self.obs_centre[:n]) / self.obs_half[:n]).unflatten(-1, (3, n))
-        return out * self.twist_scale[:, None]
-
     def predicted_twist(self, q: torch.Tensor, command: torch.Tensor) -> torch.Tensor:
         """``M(q) command``: the twist the log says ``command`` gives at ``q``."""
-        return torch.einsum("...ij,...j->...i", self.measured_jacobian(q), command)
-
-    @torch.no_grad()
-    def joint_jacobian(self, q: np.ndarray) -> np.ndarray:
-        """``M(q) / top speed``: bar twist per rad/s of commanded joint speed, the IK's Jacobian."""
-        jac = self.measured_jacobian(torch.as_tensor(q, dtype=torch.float32)).numpy().astype(np.float64)
-        return jac / self.arm.max_joint_speed
+        return torch.einsum("...ij,...j->...i", self.unit_jacobian(q), command)
 
     def view_lags(self, n_worlds: int) -> np.ndarray:
         """How many control steps ahead `predicted_observation` looks: the measured latency, in every world

@@ -13,8 +13,9 @@ A input base through its mirror in `unn.export.torch_bases`; the type B input ba
 network's own derivative, taken by ``torch.func.jvp``, which the exporter cannot trace) by
 propagating the tangent through the network layer by layer, the same chain rule. A type A
 output base has no ONNX form (an SVD per solve and a data-dependent loop: see
-`unn.export.torch_bases`), so a notice with one is refused (`check_exportable`); the baseline
-and notices with B, C or D output bases export. ``torch.onnx.export``
+`unn.export.torch_bases`), so a notice with one is refused (`check_exportable`), as is one with a
+B output base of `B_OUTPUT_VERSION` 2 or an S one (a learned Jacobian inverted by A's solver); the
+baseline and notices with C or D output bases, or B ones of version 1, export. ``torch.onnx.export``
 (the torch.export-based exporter, torch's default since 2.9, which needs onnxscript) writes the
 graph. Before anything is written, onnxruntime runs the graph on observations of the policy's
 own rollouts and its actions must match the Python policy's within ``TOLERANCE``.
@@ -38,7 +39,7 @@ from torch.nn import functional as F
 from unn.bases.analytical import AnalyticalInputBase, AnalyticalOutputBase, default_smoothing
 from unn.bases.identity import DirectOutput, RawObservation
 from unn.bases.interface import episode_memory
-from unn.bases.learned import LearnedInputBase, LearnedOutputBase, RLOutputBase, saturate_tensor
+from unn.bases.learned import JacobianOutputBase, LearnedInputBase, LearnedOutputBase, RLOutputBase, saturate_tensor
 from unn.evaluation import Policy
 from unn.experiments.artifacts import load_policy
 from unn.experiments.train import TrainConfig
@@ -159,10 +160,17 @@ def torch_input_base(base: object) -> nn.Module:
 
 A_OUTPUT_REFUSED = (
     "has no ONNX form: its inverse kinematics takes an SVD per solve and holds joints at full speed one "
-    "by one in a loop, and ONNX has neither; the baseline and notices with B, C or D output bases export "
-    "(A input bases do)"
+    "by one in a loop, and ONNX has neither; the baseline and notices with C or D output bases (or B ones "
+    "saved before B_OUTPUT_VERSION 2) export (A input bases do)"
 )
 """Why a type A output base is refused (see `unn.export.torch_bases`)."""
+
+
+JACOBIAN_REFUSED = (
+    "inverts its learned Jacobian with the A output base's inverse kinematics, which "
+    + A_OUTPUT_REFUSED.removeprefix("has no ONNX form: its inverse kinematics ")
+)
+"""Why a B output base of version 2 (and an S one) is refused: its solver is A's."""
 
 
 STATEFUL_REFUSED = (
@@ -179,6 +187,8 @@ def check_exportable(policy: ModularPolicy, robots: list[str] | tuple[str, ...])
             raise ValueError(f"the type {base.kind} output base of {robot} {STATEFUL_REFUSED}")
         if type(base) is AnalyticalOutputBase:
             raise ValueError(f"the type A output base of {robot} {A_OUTPUT_REFUSED}")
+        if isinstance(base, JacobianOutputBase):
+            raise ValueError(f"the type {base.kind} output base of {robot} {JACOBIAN_REFUSED}")
     for input_base in policy.inputs:
         torch_input_base(input_base)
     for base in policy.outputs:
@@ -188,6 +198,8 @@ def check_exportable(policy: ModularPolicy, robots: list[str] | tuple[str, ...])
 def torch_output_base(base: object) -> nn.Module:
     if type(base) is AnalyticalOutputBase:
         raise ValueError(f"a type A output base {A_OUTPUT_REFUSED}")
+    if isinstance(base, JacobianOutputBase):
+        raise ValueError(f"a type {base.kind} output base {JACOBIAN_REFUSED}")
     if type(base) not in OUTPUT_FORMS:
         raise ValueError(f"no ONNX form for an output base of type {type(base).__name__}")
     return OUTPUT_FORMS[type(base)](base)

@@ -32,7 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from unn.bases.files import FIXED_TYPES
-from unn.bases.learned import RL_BASE_VERSION
+from unn.bases.learned import B_OUTPUT_VERSION, RL_BASE_VERSION
 from unn.envs.tasks import get_task
 from unn.experiments.adapt import NOTICE_ROWS, SCRATCH_ROLES, AdaptConfig, Deployment, recovery_configs
 from unn.experiments.reproduce.provenance import REPO_ROOT
@@ -66,7 +66,15 @@ def train_job_spec(config: TrainConfig, **fields: Any) -> dict[str, Any]:
     spec = {"config": train_spec(config), **fields}
     if config.agent != "baseline" and not set(config.bases.types) <= set(FIXED_TYPES):
         spec["rl_bases"] = RL_BASE_VERSION
+    if config.agent != "baseline":
+        spec.update(b_bases_version(config.bases.types))
     return spec
+
+
+def b_bases_version(types: Sequence[str]) -> dict[str, int]:
+    """``{"b_bases": B_OUTPUT_VERSION}`` for a job with B bases, so jobs of the first B output base are rerun;
+    nothing otherwise (the other jobs keep their hashes)."""
+    return {"b_bases": B_OUTPUT_VERSION} if "B" in types else {}
 
 
 def train_spec(config: TrainConfig) -> dict[str, Any]:
@@ -175,6 +183,7 @@ class Planner:
                     "bases": list(spec.bases or ()),  # set: a transfer's bases are not None
                     "seed": seed,
                     **presets,
+                    **b_bases_version(spec.bases or ()),
                 },
                 f"transfer {_name(spec)} s{seed}",
                 (notice,),
