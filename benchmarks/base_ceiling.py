@@ -31,6 +31,7 @@ import torch
 
 import unn  # noqa: F401  (registers the envs)
 from unn.bases.analytical import AnalyticalOutputBase
+from unn.bases.files import BasesConfig
 from unn.bases.interface import OutputBase
 from unn.bases.learned import JacobianOutputBase
 from unn.control.routing import ThroughOutputBases
@@ -39,16 +40,22 @@ from unn.evaluation import evaluate
 from unn.robots.spec import ArmSpec
 
 
-def output_base(kind: str, arm: ArmSpec, seed: int = 0) -> OutputBase:
+def output_base(kind: str, arm: ArmSpec, seed: int = 0, fit_steps: int = BasesConfig().fit_steps) -> OutputBase:
     if kind == "A":
         return AnalyticalOutputBase(arm)
     base = JacobianOutputBase(arm, generator=torch.Generator().manual_seed(seed))
-    base.fit(seed=seed)  # as make_bases fits it (BasesConfig's defaults)
+    base.fit(steps=fit_steps, seed=seed)  # as make_bases fits it
     return base
 
 
 def ceiling(
-    task: str, robots: list[str], presets: int, kinds: list[str], num_envs: int = 50, phases: str = "all"
+    task: str,
+    robots: list[str],
+    presets: int,
+    kinds: list[str],
+    num_envs: int = 50,
+    phases: str = "all",
+    fit_steps: int = BasesConfig().fit_steps,
 ) -> dict[str, dict]:
     """Summaries of the oracle and of the oracle through each base kind in ``kinds``."""
     spec = get_task(task)
@@ -56,7 +63,7 @@ def ceiling(
     env_id, env_kwargs = spec.env_id, spec.env_kwargs(arms)
     out = {"oracle": evaluate(env_id, spec.make_oracle(arms), presets, num_envs=num_envs, **env_kwargs).summary()}
     for kind in kinds:
-        bases = [output_base(kind, arm) for arm in arms]
+        bases = [output_base(kind, arm, fit_steps=fit_steps) for arm in arms]
         for arm, base in zip(arms, bases, strict=True):
             if kind == "B":  # the held-out error of its fitted Jacobian (`JacobianOutputBase.fit`)
                 print(f"  B fit on {arm.name}: |M - J| / |J| median {base.fit_error['J_relative_median']:.4f}")
@@ -73,13 +80,16 @@ def main() -> None:
     parser.add_argument("--bases", nargs="+", choices=["A", "B"], default=["A"])
     parser.add_argument("--num-envs", type=int, default=50)
     parser.add_argument("--phases", choices=["all", "hold"], default="all", help="hold: route only the holding phase")
+    parser.add_argument(
+        "--fit-steps", type=int, default=BasesConfig().fit_steps, help="B: fitting steps of the Jacobian"
+    )
     args = parser.parse_args()
     torch.set_num_threads(1)
     spec = get_task(args.task)
     robots = args.robots or list(spec.default_robots)
     presets = args.presets or spec.n_presets
     try:
-        results = ceiling(args.task, robots, presets, args.bases, args.num_envs, args.phases)
+        results = ceiling(args.task, robots, presets, args.bases, args.num_envs, args.phases, args.fit_steps)
     except ValueError as error:
         parser.error(str(error))
     oracle = results["oracle"]["successes"]

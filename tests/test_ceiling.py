@@ -14,6 +14,7 @@ import pytest
 import torch
 
 from unn.bases.analytical import AnalyticalOutputBase
+from unn.bases.learned import JacobianOutputBase
 from unn.bases.self_supervised import SelfSupervisedOutputBase
 from unn.control import CatcherOracle
 from unn.control.routing import ThroughOutputBases
@@ -30,6 +31,17 @@ def test_oracle_commands_survive_the_a_output_base(name, phases):
     routed = evaluate(CATCHER_ID, routed_policy, 100, num_envs=50, robot=arm)
     assert oracle.success.sum() >= 90  # the oracle itself: 96 of 100 on both (measured; routed: 96 and 96)
     assert routed.success.sum() >= 0.95 * oracle.success.sum()
+
+
+def test_oracle_commands_survive_the_b_output_base_on_arm3():
+    """The B contract (>= 90 %): a Jacobian fitted with the default budget, inverted by A's solver."""
+    arm = preset_arm("arm3")
+    base = JacobianOutputBase(arm, generator=torch.Generator().manual_seed(0))
+    base.fit(seed=0)
+    oracle = evaluate(CATCHER_ID, CatcherOracle(arm), 100, num_envs=50, robot=arm)
+    routed_policy = ThroughOutputBases(CatcherOracle(arm), [arm], [base])
+    routed = evaluate(CATCHER_ID, routed_policy, 100, num_envs=50, robot=arm)
+    assert routed.success.sum() >= 0.9 * oracle.success.sum()  # measured: 94 of 96 (version 1 kept 54.6 % on 400)
 
 
 def test_routing_checks_its_arguments():
