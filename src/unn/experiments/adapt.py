@@ -248,8 +248,13 @@ def stopped_at(configs: Mapping[str, TrainConfig], target: float | None) -> dict
     ``target`` (`steps_to_target`'s rule: successes >= target); unchanged without a target."""
     if target is None:
         return dict(configs)
-    stop = math.ceil(target)
+    stop = stop_successes_for(target)
     return {key: replace(c, stop_successes=stop) if key in SCRATCH_ROLES else c for key, c in configs.items()}
+
+
+def stop_successes_for(target: float) -> int:
+    """The fewest successes that reach ``target`` (`steps_to_target`'s rule, successes >= target)."""
+    return math.ceil(target)
 
 
 # ---------------------------------------------------------------------- measuring the rows

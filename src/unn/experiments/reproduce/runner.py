@@ -11,7 +11,6 @@ from __future__ import annotations
 import contextlib
 import io
 import json
-import math
 import time
 from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
@@ -93,14 +92,14 @@ def _run_train(spec: dict[str, Any], folder: Path, root: Path) -> dict[str, Any]
     if "changes" in spec:
         config["env"] = {**config["env"], "change": _change_files(spec["changes"], folder)}
     if "stop_at_target_of" in spec:  # a recovery run from scratch: stop at 95 % of the deployed policy's before
-        from unn.experiments.adapt import target_of
+        from unn.experiments.adapt import stop_successes_for, target_of
 
         deployed = _finished_result(root / f"adapt-{spec['stop_at_target_of']}", spec["stop_at_target_of"])
         if deployed is None:
             raise RuntimeError(f"adapt job {spec['stop_at_target_of']} has not finished: run it first")
         target = target_of(deployed["rows"][0]["successes"])
         if target is not None:
-            config["stop_successes"] = math.ceil(target)
+            config["stop_successes"] = stop_successes_for(target)
     run_dir = folder / "run"
     resume = run_dir.exists() and any(run_dir.iterdir())  # an interrupted run continues from its checkpoint
     result = train(TrainConfig.from_dict(config), run_dir, resume=resume)
