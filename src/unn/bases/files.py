@@ -111,8 +111,9 @@ def save_bases(path: str | Path, arm: ArmSpec, input_base: InputBase, output_bas
 def _part(base: InputBase | OutputBase) -> dict:
     state = base.state_dict() if hasattr(base, "state_dict") else None
     part = {"kind": base.kind, "state": state, "fit_error": getattr(base, "fit_error", None)}
-    if isinstance(base, RLOutputBase | LearnedOutputBase | JacobianOutputBase) and base.kind != "S":
-        part["version"] = base.version
+    version = getattr(base, "version", None)  # set by the output bases whose file layout has changed
+    if version is not None:
+        part["version"] = version
     return part
 
 

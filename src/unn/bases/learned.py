@@ -135,7 +135,7 @@ class JacobianOutputBase(_ArmNet):
 
     kind = "B"
     trainable = False
-    version = B_OUTPUT_VERSION
+    version: int | None = B_OUTPUT_VERSION
     twist_scale: torch.Tensor
 
     def __init__(

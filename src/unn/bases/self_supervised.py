@@ -243,6 +243,7 @@ class SelfSupervisedOutputBase(JacobianOutputBase):
     """
 
     kind = "S"
+    version = None  # S files have one layout; B's version (of the class it builds on) is not theirs
     latency: torch.Tensor
     joint_gains: torch.Tensor
 

@@ -534,7 +534,7 @@ def _train_loop(
             stop = bool(callback(ppo.global_step, agent, row))
             in_callback += time.perf_counter() - called
         stop = stop or reached(config, row)
-        if stop:
+        if stop and checkpoint["step"] != ppo.global_step:
             save()  # the run ends here; its checkpoint says where
     train_seconds = seconds()
 

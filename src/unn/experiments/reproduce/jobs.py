@@ -114,7 +114,13 @@ class Job:
 
     @property
     def folder(self) -> str:
-        return f"{self.kind}-{self.hash}"
+        return job_folder(self.kind, self.hash)
+
+
+def job_folder(kind: str, job_hash: str) -> str:
+    """The folder of a job under the jobs root: its kind and hash (a job that reads another's output
+    knows only that one's hash)."""
+    return f"{kind}-{job_hash}"
 
 
 def config_hash(config: Any) -> str:
@@ -343,7 +349,7 @@ def resolve_reference(reference: str, jobs_root: Path, name: str = "notice.pt") 
     """The file a spec's reference names: ``job:<hash>`` is that train job's run folder (its file ``name``;
     the folder itself for ``name=""``), ``repo:<path>`` a file of the checkout; anything else a path."""
     if reference.startswith("job:"):
-        return (jobs_root / f"train-{reference[4:]}" / "run" / name).resolve()
+        return (jobs_root / job_folder("train", reference[4:]) / "run" / name).resolve()
     if reference.startswith("repo:"):
         return REPO_ROOT / reference[5:]
     return Path(reference)

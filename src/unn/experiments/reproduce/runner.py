@@ -23,7 +23,7 @@ import numpy as np
 from unn.envs.tasks import get_task
 from unn.evaluation import EvalResult
 from unn.experiments.processes import in_worker, single_threaded
-from unn.experiments.reproduce.jobs import JOB_KINDS, Job, resolve_reference
+from unn.experiments.reproduce.jobs import JOB_KINDS, Job, job_folder, resolve_reference
 from unn.experiments.reproduce.provenance import machine
 from unn.experiments.train import TrainConfig
 from unn.files import FolderBusy, atomic_write, folder_lock
@@ -94,7 +94,7 @@ def _run_train(spec: dict[str, Any], folder: Path, root: Path) -> dict[str, Any]
     if "stop_at_target_of" in spec:  # a recovery run from scratch: stop at 95 % of the deployed policy's before
         from unn.experiments.adapt import stop_successes_for, target_of
 
-        deployed = _finished_result(root / f"adapt-{spec['stop_at_target_of']}", spec["stop_at_target_of"])
+        deployed = _finished_result(root / job_folder("adapt", spec["stop_at_target_of"]), spec["stop_at_target_of"])
         if deployed is None:
             raise RuntimeError(f"adapt job {spec['stop_at_target_of']} has not finished: run it first")
         target = target_of(deployed["rows"][0]["successes"])
@@ -150,7 +150,7 @@ def _run_evaluation(kind: str, spec: dict[str, Any], folder: Path, root: Path) -
     if kind == "evaluate":
         from unn.experiments.artifacts import load_policy
 
-        policy, config = load_policy(root / f"train-{spec['train_job']}" / "run")
+        policy, config = load_policy(root / job_folder("train", spec["train_job"]) / "run")
         env_id, env_kwargs = config.env_id, config.env_kwargs()
     else:
         task = get_task(spec["task"])
@@ -160,7 +160,7 @@ def _run_evaluation(kind: str, spec: dict[str, Any], folder: Path, root: Path) -
         if kind == "transfer":
             from unn.experiments.artifacts import transfer_policy
 
-            notice = root / f"train-{spec['notice_job']}" / "run" / "notice.pt"
+            notice = root / job_folder("train", spec["notice_job"]) / "run" / "notice.pt"
             policy = transfer_policy(notice, task.name, arms, spec["bases"], seed=spec["seed"])
         else:
             policy = task.make_oracle(arms, changes if spec.get("told") else ())
