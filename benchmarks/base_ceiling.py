@@ -1,7 +1,7 @@
 """How much of a successful policy survives being routed through an output base? The contract.
 
     python benchmarks/base_ceiling.py [--task catcher|double-catcher] [--robots arm3 ...]
-                                      [--presets N] [--bases A B]
+                                      [--presets N] [--bases A B [B,A ...]]
 
 A notice drives an arm only through its output base: it asks for a bar twist, and the base turns
 it into joint speeds. This measures what that costs a policy known to succeed. The scripted
@@ -12,7 +12,7 @@ oracle of the task plays every preset, in one run:
   ``J(q) qdot``, expressed as an instruction (divided by `INSTRUCTION_SCALE`) and sent through
   the A output base (`AnalyticalOutputBase`) or a B output base (a network of the Jacobian fitted to
   the model, inverted by A's solver: `unn.control.routing.ThroughOutputBases`); with ``--phases
-  hold`` only the holding phase.
+  hold`` only the holding phase. ``B,A`` gives each robot its own type (here B for the first).
 
 The oracle reacts to where the arm really is, so what survives is a lower bound of what the best
 notice could do through that base. On redundant arms (4 joints and more) the oracle's approach
@@ -61,15 +61,29 @@ def ceiling(
     spec = get_task(task)
     arms = spec.arms(robots)
     env_id, env_kwargs = spec.env_id, spec.env_kwargs(arms)
-    out = {"oracle": evaluate(env_id, spec.make_oracle(arms), presets, num_envs=num_envs, **env_kwargs).summary()}
+    per_robot = {kind: robot_types(kind, len(arms)) for kind in kinds}  # refuse a bad --bases before any run
+    oracle = evaluate(env_id, spec.make_oracle(arms), presets, num_envs=num_envs, **env_kwargs)
+    out = {"oracle": {**oracle.summary(), "caught": int((oracle.held > 0).sum())}}
     for kind in kinds:
-        bases = [output_base(kind, arm, fit_steps=fit_steps) for arm in arms]
-        for arm, base in zip(arms, bases, strict=True):
-            if kind == "B":  # the held-out error of its fitted Jacobian (`JacobianOutputBase.fit`)
+        types = per_robot[kind]
+        bases = [output_base(t, arm, fit_steps=fit_steps) for t, arm in zip(types, arms, strict=True)]
+        for t, arm, base in zip(types, arms, bases, strict=True):
+            if t == "B":  # the held-out error of its fitted Jacobian (`JacobianOutputBase.fit`)
                 print(f"  B fit on {arm.name}: |M - J| / |J| median {base.fit_error['J_relative_median']:.4f}")
         policy = ThroughOutputBases(spec.make_oracle(arms), list(arms), bases, phases)
-        out[kind] = evaluate(env_id, policy, presets, num_envs=num_envs, **env_kwargs).summary()
+        result = evaluate(env_id, policy, presets, num_envs=num_envs, **env_kwargs)
+        out[kind] = {**result.summary(), "caught": int((result.held > 0).sum())}
     return out
+
+
+def robot_types(kind: str, n_robots: int) -> list[str]:
+    """``A`` or ``B`` for every robot, or one type per robot (``B,A``)."""
+    types = kind.split(",")
+    if len(types) == 1:
+        types *= n_robots
+    if len(types) != n_robots or not set(types) <= {"A", "B"}:
+        raise ValueError(f"--bases {kind}: A or B, or one of them per robot ({n_robots}), comma-separated")
+    return types
 
 
 def main() -> None:
@@ -77,7 +91,7 @@ def main() -> None:
     parser.add_argument("--task", choices=task_names(), default=CATCHER.name)
     parser.add_argument("--robots", nargs="+", default=None, help="arm3 (catcher) or arm3 arm3 (double-catcher)")
     parser.add_argument("--presets", type=int, default=None, help="presets 0 .. N-1 (default: all of the task's)")
-    parser.add_argument("--bases", nargs="+", choices=["A", "B"], default=["A"])
+    parser.add_argument("--bases", nargs="+", default=["A"], help="A, B, or one per robot: B,A")
     parser.add_argument("--num-envs", type=int, default=50)
     parser.add_argument("--phases", choices=["all", "hold"], default="all", help="hold: route only the holding phase")
     parser.add_argument(
@@ -98,7 +112,8 @@ def main() -> None:
         ratio = summary["successes"] / max(oracle, 1)
         print(
             f"  {'oracle' if label == 'oracle' else 'through ' + label:10s} {summary['successes']:5d} successes "
-            f"({summary['success_rate']:6.1%}), {ratio:6.1%} of the oracle's, mean return {summary['mean_return']:8.1f}"
+            f"({summary['success_rate']:6.1%}), {ratio:6.1%} of the oracle's, "
+            f"mean return {summary['mean_return']:8.1f}, {summary['caught']} caught (held at least one step)"
         )
 
 
