@@ -40,7 +40,9 @@ from unn.evaluation import evaluate
 from unn.robots.spec import ArmSpec
 
 
-def output_base(kind: str, arm: ArmSpec, seed: int = 0, fit_steps: int = BasesConfig().fit_steps) -> OutputBase:
+def output_base(
+    kind: str, arm: ArmSpec, seed: int = 0, fit_steps: int = BasesConfig().jacobian_fit_steps
+) -> OutputBase:
     if kind == "A":
         return AnalyticalOutputBase(arm)
     base = JacobianOutputBase(arm, generator=torch.Generator().manual_seed(seed))
@@ -55,7 +57,7 @@ def ceiling(
     kinds: list[str],
     num_envs: int = 50,
     phases: str = "all",
-    fit_steps: int = BasesConfig().fit_steps,
+    fit_steps: int = BasesConfig().jacobian_fit_steps,
 ) -> dict[str, dict]:
     """Summaries of the oracle and of the oracle through each base kind in ``kinds``."""
     spec = get_task(task)
@@ -95,7 +97,7 @@ def main() -> None:
     parser.add_argument("--num-envs", type=int, default=50)
     parser.add_argument("--phases", choices=["all", "hold"], default="all", help="hold: route only the holding phase")
     parser.add_argument(
-        "--fit-steps", type=int, default=BasesConfig().fit_steps, help="B: fitting steps of the Jacobian"
+        "--fit-steps", type=int, default=BasesConfig().jacobian_fit_steps, help="B: fitting steps of the Jacobian"
     )
     args = parser.parse_args()
     torch.set_num_threads(1)

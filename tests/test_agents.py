@@ -16,7 +16,7 @@ from unn.algorithm.ppo import PPO, PPOConfig, ppo_update
 from unn.bases.analytical import AnalyticalInputBase, AnalyticalOutputBase
 from unn.bases.identity import DirectOutput, RawObservation
 from unn.bases.interface import FEATURES
-from unn.bases.learned import LearnedInputBase, LearnedOutputBase, RLOutputBase
+from unn.bases.learned import JacobianOutputBase, LearnedInputBase, LearnedOutputBase, RLOutputBase
 from unn.cli import main
 from unn.envs import CATCHER_ID, DOUBLE_CATCHER_ID
 from unn.evaluation import evaluate
@@ -45,7 +45,7 @@ def make_bases(arm: ArmSpec, kind: str, seed: int) -> tuple:
     if kind == "A":
         return AnalyticalInputBase(arm), AnalyticalOutputBase(arm)
     if kind == "B":
-        forward, inverse = LearnedInputBase(arm), LearnedOutputBase(arm)
+        forward, inverse = LearnedInputBase(arm), JacobianOutputBase(arm)
         forward.fit(samples=1000, steps=10, seed=seed)
         inverse.fit(samples=1000, steps=10, seed=seed)
         return forward, inverse
@@ -180,7 +180,7 @@ def test_trainable_parameters_are_exactly_the_learning_part(setup):
     assert trainable == expected
     # Fixed (type B) bases are not parameters of the agent at all, so PPO cannot reach them.
     for base in agent.inputs + agent.outputs:
-        if isinstance(base, (LearnedInputBase, LearnedOutputBase)):
+        if isinstance(base, (LearnedInputBase, LearnedOutputBase, JacobianOutputBase)):
             assert not {id(p) for p in base.parameters()} & {id(p) for p in agent.parameters()}
     # PPO's optimizer holds exactly those.
     ppo = PPO(agent, env, PPOConfig(num_steps=2), total_steps=100, seed=0)
@@ -219,8 +219,8 @@ def test_the_notice_runs_once_per_rollout_step_and_a_frozen_one_not_in_the_updat
 
 def test_output_bases_say_whether_they_are_trainable():
     arm = preset_arm("arm3")
-    fixed = [AnalyticalOutputBase(arm), LearnedOutputBase(arm), DirectOutput(arm)]
-    assert [b.trainable for b in fixed] == [False, False, False]
+    fixed = [AnalyticalOutputBase(arm), JacobianOutputBase(arm), LearnedOutputBase(arm), DirectOutput(arm)]
+    assert [b.trainable for b in fixed] == [False, False, False, False]
     assert [RLOutputBase(arm, kind).trainable for kind in "CD"] == [True, True]
 
 

@@ -229,19 +229,33 @@ def test_b_output_files_of_version_1_still_load_and_other_versions_are_refused(t
     del payload["output"]["version"]  # as files saved before versions were written
     atomic_torch_save(payload, tmp_path / "unversioned.pt")
     assert type(load_bases(tmp_path / "unversioned.pt", arm)[2]) is LearnedOutputBase
-    current = save_bases(tmp_path / "b2.pt", arm, *cheap_bases(arm, "B"))
-    assert read_torch_file(current, "bases")["output"]["version"] == B_OUTPUT_VERSION == 2
-    assert type(load_bases(current, arm)[2]) is JacobianOutputBase
+    current = save_bases(tmp_path / "b3.pt", arm, *cheap_bases(arm, "B"))
+    assert read_torch_file(current, "bases")["output"]["version"] == B_OUTPUT_VERSION == 3
+    loaded = load_bases(current, arm)[2]
+    assert type(loaded) is JacobianOutputBase and loaded.version == 3 and loaded.net[0].out_features == 128
     payload = read_torch_file(current, "bases")
-    payload["output"]["version"] = 3
+    payload["output"]["version"] = 4
     atomic_torch_save(payload, tmp_path / "future.pt")
-    with pytest.raises(ValueError, match="damaged bases file: a type-B output base is of version 1 or 2, got 3"):
+    with pytest.raises(ValueError, match="damaged bases file: a type-B output base is of version 1, 2, 3; got 4"):
         load_bases(tmp_path / "future.pt", arm)
+
+
+def test_b_output_files_of_version_2_load_with_their_smaller_network(tmp_path):
+    arm = preset_arm("arm3")
+    saved = JacobianOutputBase(arm, version=2)
+    saved.fit(samples=1000, steps=5, seed=2)
+    path = save_bases(tmp_path / "b2.pt", arm, AnalyticalInputBase(arm), saved)
+    loaded = load_bases(path, arm)[2]
+    assert type(loaded) is JacobianOutputBase and loaded.version == 2 and loaded.net[0].out_features == 64
+    q = np.random.default_rng(0).uniform(-1.0, 1.0, (5, arm.n_joints))
+    assert np.array_equal(loaded.joint_jacobian(q), saved.joint_jacobian(q))
+    with pytest.raises(ValueError, match="a Jacobian B output base is of version 2 or 3"):
+        JacobianOutputBase(arm, version=1)
 
 
 def test_make_bases_builds_the_current_b_output_base():
     arm = preset_arm("arm3")
-    _, inverse = make_bases(arm, "B", config=BasesConfig(fit_steps=3, fit_samples=1000))
+    _, inverse = make_bases(arm, "B", config=BasesConfig(fit_steps=3, fit_samples=1000, jacobian_fit_steps=3))
     assert type(inverse) is JacobianOutputBase and inverse.version == B_OUTPUT_VERSION
 
 

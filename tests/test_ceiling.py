@@ -19,6 +19,7 @@ from unn.bases.self_supervised import SelfSupervisedOutputBase
 from unn.control import CatcherOracle
 from unn.control.routing import ThroughOutputBases
 from unn.envs import CATCHER_ID
+from unn.envs.tasks import get_task
 from unn.evaluation import evaluate
 from unn.robots import preset_arm
 
@@ -33,15 +34,33 @@ def test_oracle_commands_survive_the_a_output_base(name, phases):
     assert routed.success.sum() >= 0.95 * oracle.success.sum()
 
 
-def test_oracle_commands_survive_the_b_output_base_on_arm3():
-    """The B contract (>= 90 %): a Jacobian fitted with the default budget, inverted by A's solver."""
-    arm = preset_arm("arm3")
-    base = JacobianOutputBase(arm, generator=torch.Generator().manual_seed(0))
+@pytest.fixture(scope="module")
+def arm3_b_output_base() -> JacobianOutputBase:
+    """A B output base of arm3 fitted with the default budget (`B_OUTPUT_VERSION` 3: 128-128, 12000 steps)."""
+    base = JacobianOutputBase(preset_arm("arm3"), generator=torch.Generator().manual_seed(0))
     base.fit(seed=0)
+    return base
+
+
+def test_oracle_commands_survive_the_b_output_base_on_arm3(arm3_b_output_base):
+    """The B contract (>= 90 %): a Jacobian fitted with the default budget, inverted by A's solver."""
+    arm = arm3_b_output_base.arm
     oracle = evaluate(CATCHER_ID, CatcherOracle(arm), 100, num_envs=50, robot=arm)
-    routed_policy = ThroughOutputBases(CatcherOracle(arm), [arm], [base])
+    routed_policy = ThroughOutputBases(CatcherOracle(arm), [arm], [arm3_b_output_base])
     routed = evaluate(CATCHER_ID, routed_policy, 100, num_envs=50, robot=arm)
-    assert routed.success.sum() >= 0.9 * oracle.success.sum()  # measured: 94 of 96 (version 1 kept 54.6 % on 400)
+    assert routed.success.sum() >= 0.9 * oracle.success.sum()  # measured: MEASURED_C (version 2: 94, version 1 54.6 % on 400)
+
+
+def test_oracle_commands_survive_b_output_bases_on_the_double_catcher(arm3_b_output_base):
+    """The B contract on the double-catcher (>= 90 %), arm3 + arm3: both arms' twists come from fitted Jacobians,
+    so the two bars must still meet the beam together (version 2, a 0.6 % error, lost 35 of 254 catches on 300)."""
+    spec = get_task("double-catcher")
+    arms = spec.arms(["arm3", "arm3"])
+    kwargs = spec.env_kwargs(arms)
+    oracle = evaluate(spec.env_id, spec.make_oracle(arms), 100, num_envs=50, **kwargs)
+    routed_policy = ThroughOutputBases(spec.make_oracle(arms), list(arms), [arm3_b_output_base] * 2)
+    routed = evaluate(spec.env_id, routed_policy, 100, num_envs=50, **kwargs)
+    assert routed.success.sum() >= 0.9 * oracle.success.sum()  # measured: MEASURED_D
 
 
 def test_routing_checks_its_arguments():

@@ -123,6 +123,7 @@ BAD_FILES = [
     ("[network]\nhidden = ['wide']\n", "network.hidden[0]: expected an integer, got 'wide'"),
     ("[network]\nlog_std = 9\n", "[network]: NetworkConfig.log_std must be in [-5, 2], got 9.0"),
     ("[bases]\nfit_steps = 0\n", "[bases]: BasesConfig.fit_steps must be in 1 .. 10,000,000, got 0"),
+    ("[bases]\njacobian_fit_steps = 0\n", "[bases]: BasesConfig.jacobian_fit_steps must be in 1 .. 10,000,000, got 0"),
     ("[bases]\ntypes = ['E']\n", "[bases]: unknown base type 'E'"),
     ("[env]\ntask = 'ping-pong'\n", "[env]: unknown task 'ping-pong'; tasks are ['catcher', 'double-catcher']"),
     ("[env]\nrobots = ['arm3', 'arm4']\n", "the catcher takes 1 robot(s), got ['arm3', 'arm4']"),

@@ -132,7 +132,7 @@ def test_runs_of_c_and_d_bases_name_their_version_and_the_others_do_not():
 
 
 def test_jobs_with_b_bases_name_their_version_and_the_others_do_not():
-    """B output bases changed meaning (`B_OUTPUT_VERSION` 2: a learned Jacobian): the training and transfer jobs
+    """B output bases changed meaning (`B_OUTPUT_VERSION` 2: a learned Jacobian; 3: a larger one): the training and transfer jobs
     with B bases get new hashes; every other job keeps its own."""
     planner = Planner()
     for target in ("table2", "table3"):
@@ -147,7 +147,7 @@ def test_jobs_with_b_bases_name_their_version_and_the_others_do_not():
             uses_b = False
         assert job.spec.get("b_bases") == (B_OUTPUT_VERSION if uses_b else None), job.label
         b_jobs += [job] if uses_b else []
-    assert {job.kind for job in b_jobs} == {"train", "transfer"} and B_OUTPUT_VERSION == 2
+    assert {job.kind for job in b_jobs} == {"train", "transfer"} and B_OUTPUT_VERSION == 3
 
 
 def test_a_dependent_job_hash_follows_its_dependency(tmp_path):

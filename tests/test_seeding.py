@@ -42,7 +42,7 @@ def test_fitting_b_bases_does_not_change_the_notice_s_initial_weights(tmp_path):
     # initial weights depended on the base type.
     agents = {}
     for kind in ("A", "B"):
-        bases = BasesConfig(types=(kind,), fit_steps=3, fit_samples=1000)
+        bases = BasesConfig(types=(kind,), fit_steps=3, fit_samples=1000, jacobian_fit_steps=3)
         config = TrainConfig(agent="notice", bases=bases, seed=5, **TINY)
         env = make_train_env(config)
         (tmp_path / kind).mkdir()
@@ -60,7 +60,7 @@ def test_training_leaves_torch_s_global_generator_and_threads_alone(tmp_path):
     torch.set_num_threads(2)  # (the conftest fixture puts 1 back afterwards)
     torch.manual_seed(123)
     before = torch.get_rng_state()
-    bases = BasesConfig(types=("B",), fit_steps=3, fit_samples=1000)
+    bases = BasesConfig(types=("B",), fit_steps=3, fit_samples=1000, jacobian_fit_steps=3)
     result = train(TrainConfig(agent="notice", bases=bases, **TINY), tmp_path / "run")
     assert result.global_step == 128
     assert torch.get_num_threads() == 2

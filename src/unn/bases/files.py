@@ -10,7 +10,7 @@ from torch import nn
 
 from unn.bases.analytical import AnalyticalInputBase, AnalyticalOutputBase
 from unn.bases.interface import InputBase, OutputBase
-from unn.bases.learned import B_OUTPUT_VERSION, JacobianOutputBase, LearnedInputBase, LearnedOutputBase, RLOutputBase
+from unn.bases.learned import JACOBIAN_HIDDEN, JacobianOutputBase, LearnedInputBase, LearnedOutputBase, RLOutputBase
 from unn.bases.self_supervised import (
     BabblingConfig,
     SelfSupervisedInputBase,
@@ -42,7 +42,8 @@ class BasesConfig:
     train the notice together with them; C or D (A or B for robots whose bases stay fixed) for agent=bases.
     The baseline has no bases."""
     fit_steps: int = 4000
-    """Type B: supervised fitting steps of each of a robot's two networks (minibatches of 1024)."""
+    """Type B: supervised fitting steps of the input base's network (minibatches of 1024), and of the output
+    base's of version 1."""
     fit_samples: int = 200_000
     """Type B: samples drawn uniformly over the joint ranges and speeds to fit on."""
     init_steps: int = 2000
@@ -53,12 +54,22 @@ class BasesConfig:
     """Type S: transitions of motor babbling on the (changed) robot to fit on (x 0.02 s of robot time)."""
     babble_fit_steps: int = 3000
     """Type S: fitting steps of each of the two networks on the babbling log."""
+    jacobian_fit_steps: int = 12_000
+    """Type B: fitting steps of the output base's Jacobian network (`B_OUTPUT_VERSION` 3; version 2 had 4000)."""
 
     def __post_init__(self) -> None:
         self.types = tuple(self.types)
         for kind in self.types:
             check_base_type(kind)
-        for name in ("fit_steps", "fit_samples", "init_steps", "init_samples", "babble_samples", "babble_fit_steps"):
+        for name in (
+            "fit_steps",
+            "fit_samples",
+            "init_steps",
+            "init_samples",
+            "babble_samples",
+            "babble_fit_steps",
+            "jacobian_fit_steps",
+        ):
             if not 1 <= getattr(self, name) <= 10_000_000:
                 raise ValueError(f"BasesConfig.{name} must be in 1 .. 10,000,000, got {getattr(self, name)}")
 
@@ -90,7 +101,7 @@ def make_bases(
     if kind == "B":
         forward_b, inverse_b = LearnedInputBase(arm, generator=generator), JacobianOutputBase(arm, generator=generator)
         forward_b.fit(samples=config.fit_samples, steps=config.fit_steps, seed=seed)
-        inverse_b.fit(samples=config.fit_samples, steps=config.fit_steps, seed=seed + 1)
+        inverse_b.fit(samples=config.fit_samples, steps=config.jacobian_fit_steps, seed=seed + 1)
         return forward_b, inverse_b
     # C and D: the forward model is known (analytical); the inverse model is retrieved by RL.
     forward = AnalyticalInputBase(arm)
@@ -133,9 +144,10 @@ def load_bases(path: str | Path, arm: ArmSpec | None = None) -> tuple[ArmSpec, I
             output_base: OutputBase = AnalyticalOutputBase(saved)
         elif kind_out == "B":
             version = payload["output"].get("version", 1)
-            if version not in (1, B_OUTPUT_VERSION):
-                raise TypeError(f"a type-B output base is of version 1 or {B_OUTPUT_VERSION}, got {version!r}")
-            output_base = LearnedOutputBase(saved) if version == 1 else JacobianOutputBase(saved)
+            if version not in (1, *JACOBIAN_HIDDEN):
+                versions = ", ".join(map(str, (1, *JACOBIAN_HIDDEN)))
+                raise TypeError(f"a type-B output base is of version {versions}; got {version!r}")
+            output_base = LearnedOutputBase(saved) if version == 1 else JacobianOutputBase(saved, version=version)
         elif kind_out == "S":
             output_base = SelfSupervisedOutputBase(saved)
         else:

@@ -38,11 +38,17 @@ bases do (`saturate_tensor`); 1 (files saved before commit 15b91e5) clipped each
 instruction beyond the range into another direction (Table III's C rows in the README)."""
 
 
-B_OUTPUT_VERSION = 2
-"""What a type B output base is: 2 (session 21), a network of the Jacobian fitted to the model and inverted by the
-A base's inverse kinematics (`JacobianOutputBase`); 1 (files saved before), a network of the whole inverse,
-(instruction, q) -> joint speeds (`LearnedOutputBase`). Routing the oracle's commands through them on arm3
-(README, "The output base, redesigned") kept 96.8 % and 54.6 % of its successes."""
+B_OUTPUT_VERSION = 3
+"""What a type B output base is: 2 and 3, a network of the Jacobian fitted to the model and inverted by the A
+base's inverse kinematics (`JacobianOutputBase`), of 64-64 units (2, session 21) or 128-128 (3, session 22:
+`JACOBIAN_HIDDEN`, fitted for `BasesConfig.jacobian_fit_steps`); 1 (files saved before session 21), a network
+of the whole inverse, (instruction, q) -> joint speeds (`LearnedOutputBase`). Routing the oracle's commands
+through them (README, "The output base, redesigned"): on the double-catcher's arm3 + arm3 3 keeps 100 % of
+its successes, 2 86.2 %; on the catcher's arm3 2 keeps 98.1 %, 1 54.6 %."""
+
+JACOBIAN_HIDDEN = {2: (64, 64), 3: (128, 128)}
+"""The Jacobian network's hidden layers, per `B_OUTPUT_VERSION`: version 2's held-out error (0.6 % median)
+still missed the double-catcher's catches, version 3's (0.16 %) does not."""
 
 
 def saturate_tensor(instruction: torch.Tensor) -> torch.Tensor:
@@ -124,25 +130,35 @@ class LearnedInputBase(_ArmNet):
 
 
 class JacobianOutputBase(_ArmNet):
-    """Type B output base (`B_OUTPUT_VERSION` 2): a learned Jacobian, inverted as the A base inverts the model's.
+    """Type B output base (`B_OUTPUT_VERSION` 2 and 3): a learned Jacobian, inverted as the A base inverts the model's.
 
     A network ``M(q)`` (joint angles -> 3 x n) gives the bar twist per unit joint command; the A output base's
     inverse kinematics (`AnalyticalOutputBase` with ``jacobian=``: saturation in the null space, the smoothing)
     inverts ``M(q) / top speed``. `fit` fits ``M`` to the model's Jacobian; the S output base
     (`unn.bases.self_supervised`) fits it to the robot's measured response instead. Learning the Jacobian
     rather than the whole inverse leaves the saturation, which a network imitates badly, to the solver.
+    ``version`` picks the network's size (`JACOBIAN_HIDDEN`) unless ``hidden`` is given; a base that is not a
+    B one (S) has None.
     """
 
     kind = "B"
     trainable = False
-    version: int | None = B_OUTPUT_VERSION
     twist_scale: torch.Tensor
 
     def __init__(
-        self, arm: ArmSpec, hidden: tuple[int, ...] = (64, 64), generator: torch.Generator | None = None
+        self,
+        arm: ArmSpec,
+        hidden: tuple[int, ...] | None = None,
+        generator: torch.Generator | None = None,
+        version: int | None = B_OUTPUT_VERSION,
     ) -> None:
         super().__init__(arm)
+        if version is not None and version not in JACOBIAN_HIDDEN:
+            raise ValueError(f"a Jacobian B output base is of version {' or '.join(map(str, JACOBIAN_HIDDEN))}")
+        self.version = version
+        """The `B_OUTPUT_VERSION` written into its file (None: none is)."""
         n = arm.n_joints
+        hidden = hidden or JACOBIAN_HIDDEN[version or B_OUTPUT_VERSION]
         self.net = mlp(n, hidden, 3 * n, generator=generator)
         self.register_buffer("twist_scale", torch.ones(3))
         """The size of each row of ``M`` (m/s, m/s, rad/s per unit command): the network's output units."""
@@ -163,7 +179,7 @@ class JacobianOutputBase(_ArmNet):
     def joint_actions(self, instruction: np.ndarray, robot_obs: np.ndarray) -> np.ndarray:
         return self.inverse.joint_actions(instruction, robot_obs)
 
-    def fit(self, samples: int = 200_000, steps: int = 4000, seed: int = 0) -> dict[str, float]:
+    def fit(self, samples: int = 200_000, steps: int = 12_000, seed: int = 0) -> dict[str, float]:
         """Fit ``M`` to the model's Jacobian times the top speed; returns (and keeps) the held-out RMSE of each row
         and the median of ``|M - J| / |J|`` (Frobenius norms) over the held-out configurations."""
         n = self.arm.n_joints

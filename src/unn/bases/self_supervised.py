@@ -243,12 +243,12 @@ class SelfSupervisedOutputBase(JacobianOutputBase):
     """
 
     kind = "S"
-    version = None  # S files have one layout; B's version (of the class it builds on) is not theirs
     latency: torch.Tensor
     joint_gains: torch.Tensor
 
     def __init__(self, arm: ArmSpec, hidden: tuple[int, ...] = (64, 64), seed: int = 0) -> None:
-        super().__init__(arm, hidden, generator=torch.Generator().manual_seed(seed))
+        # S files have one layout: the version of the B base it builds on is not theirs
+        super().__init__(arm, hidden, generator=torch.Generator().manual_seed(seed), version=None)
         n = arm.n_joints
         self.register_buffer("latency", torch.zeros((), dtype=torch.int64))
         """The actuation delay measured in the log (control steps)."""

@@ -14,7 +14,7 @@ network's own derivative, taken by ``torch.func.jvp``, which the exporter cannot
 propagating the tangent through the network layer by layer, the same chain rule. A type A
 output base has no ONNX form (an SVD per solve and a data-dependent loop: see
 `unn.export.torch_bases`), so a notice with one is refused (`check_exportable`), as is one with a
-B output base of `B_OUTPUT_VERSION` 2 or an S one (a learned Jacobian inverted by A's solver); the
+B output base of `B_OUTPUT_VERSION` 2 or 3 or an S one (a learned Jacobian inverted by A's solver); the
 baseline and notices with C or D output bases, or B ones of version 1, export. ``torch.onnx.export``
 (the torch.export-based exporter, torch's default since 2.9, which needs onnxscript) writes the
 graph. Before anything is written, onnxruntime runs the graph on observations of the policy's
@@ -170,7 +170,7 @@ JACOBIAN_REFUSED = (
     "inverts its learned Jacobian with the A output base's inverse kinematics, which "
     + A_OUTPUT_REFUSED.removeprefix("has no ONNX form: its inverse kinematics ")
 )
-"""Why a B output base of version 2 (and an S one) is refused: its solver is A's."""
+"""Why a B output base of version 2 or 3 (and an S one) is refused: its solver is A's."""
 
 
 STATEFUL_REFUSED = (
