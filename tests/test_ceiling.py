@@ -48,7 +48,8 @@ def test_oracle_commands_survive_the_b_output_base_on_arm3(arm3_b_output_base):
     oracle = evaluate(CATCHER_ID, CatcherOracle(arm), 100, num_envs=50, robot=arm)
     routed_policy = ThroughOutputBases(CatcherOracle(arm), [arm], [arm3_b_output_base])
     routed = evaluate(CATCHER_ID, routed_policy, 100, num_envs=50, robot=arm)
-    assert routed.success.sum() >= 0.9 * oracle.success.sum()  # measured: MEASURED_C (version 2: 94, version 1 54.6 % on 400)
+    # measured: 96 of 96 (version 2: 94; version 1: 54.6 % on 400)
+    assert routed.success.sum() >= 0.9 * oracle.success.sum()
 
 
 def test_oracle_commands_survive_b_output_bases_on_the_double_catcher(arm3_b_output_base):
@@ -60,7 +61,7 @@ def test_oracle_commands_survive_b_output_bases_on_the_double_catcher(arm3_b_out
     oracle = evaluate(spec.env_id, spec.make_oracle(arms), 100, num_envs=50, **kwargs)
     routed_policy = ThroughOutputBases(spec.make_oracle(arms), list(arms), [arm3_b_output_base] * 2)
     routed = evaluate(spec.env_id, routed_policy, 100, num_envs=50, **kwargs)
-    assert routed.success.sum() >= 0.9 * oracle.success.sum()  # measured: MEASURED_D
+    assert routed.success.sum() >= 0.9 * oracle.success.sum()  # measured: 84 of 86 (300 presets: 254 of 254)
 
 
 def test_routing_checks_its_arguments():

@@ -132,8 +132,8 @@ def test_runs_of_c_and_d_bases_name_their_version_and_the_others_do_not():
 
 
 def test_jobs_with_b_bases_name_their_version_and_the_others_do_not():
-    """B output bases changed meaning (`B_OUTPUT_VERSION` 2: a learned Jacobian; 3: a larger one): the training and transfer jobs
-    with B bases get new hashes; every other job keeps its own."""
+    """B output bases changed meaning (`B_OUTPUT_VERSION` 2: a learned Jacobian; 3: a larger one): the training
+    and transfer jobs with B bases get new hashes; every other job keeps its own."""
     planner = Planner()
     for target in ("table2", "table3"):
         plan_target(planner, load_target(target), "full")
