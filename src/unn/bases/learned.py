@@ -154,7 +154,8 @@ class JacobianOutputBase(_ArmNet):
     ) -> None:
         super().__init__(arm)
         if version is not None and version not in JACOBIAN_HIDDEN:
-            raise ValueError(f"a Jacobian B output base is of version {' or '.join(map(str, JACOBIAN_HIDDEN))}")
+            versions = " or ".join(map(str, JACOBIAN_HIDDEN))
+            raise ValueError(f"a Jacobian B output base is of version {versions}; got {version!r}")
         self.version = version
         """The `B_OUTPUT_VERSION` written into its file (None: none is)."""
         n = arm.n_joints
