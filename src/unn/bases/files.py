@@ -82,7 +82,7 @@ def make_bases(
     log_std: float = -0.5,
     change: RobotChange | None = None,
 ) -> tuple[InputBase, OutputBase]:
-    """New bases of type ``kind`` for ``arm``; B and S are fitted and C initialized here (takes seconds).
+    """New bases of type ``kind`` for ``arm``; B and S are fitted and C initialized here (B: about a minute of CPU).
 
     ``config`` sets the fitting budgets; ``log_std`` is a C/D output base's initial log-std. Everything
     random here (initial weights, samples, minibatches) comes from generators seeded with ``seed``. S bases
