@@ -36,7 +36,7 @@ from unn.bases.interface import OutputBase
 from unn.bases.learned import JacobianOutputBase
 from unn.control.routing import ThroughOutputBases
 from unn.envs.tasks import CATCHER, get_task, task_names
-from unn.evaluation import evaluate
+from unn.evaluation import EvalResult, evaluate
 from unn.robots.spec import ArmSpec
 
 
@@ -64,8 +64,7 @@ def ceiling(
     arms = spec.arms(robots)
     env_id, env_kwargs = spec.env_id, spec.env_kwargs(arms)
     per_robot = {kind: robot_types(kind, len(arms)) for kind in kinds}  # refuse a bad --bases before any run
-    oracle = evaluate(env_id, spec.make_oracle(arms), presets, num_envs=num_envs, **env_kwargs)
-    out = {"oracle": {**oracle.summary(), "caught": int((oracle.held > 0).sum())}}
+    out = {"oracle": _summary(evaluate(env_id, spec.make_oracle(arms), presets, num_envs=num_envs, **env_kwargs))}
     for kind in kinds:
         types = per_robot[kind]
         bases = [output_base(t, arm, fit_steps=fit_steps) for t, arm in zip(types, arms, strict=True)]
@@ -73,9 +72,13 @@ def ceiling(
             if t == "B":  # the held-out error of its fitted Jacobian (`JacobianOutputBase.fit`)
                 print(f"  B fit on {arm.name}: |M - J| / |J| median {base.fit_error['J_relative_median']:.4f}")
         policy = ThroughOutputBases(spec.make_oracle(arms), list(arms), bases, phases)
-        result = evaluate(env_id, policy, presets, num_envs=num_envs, **env_kwargs)
-        out[kind] = {**result.summary(), "caught": int((result.held > 0).sum())}
+        out[kind] = _summary(evaluate(env_id, policy, presets, num_envs=num_envs, **env_kwargs))
     return out
+
+
+def _summary(result: EvalResult) -> dict:
+    """`EvalResult.summary` and how many episodes caught at all (held at least one step)."""
+    return {**result.summary(), "caught": int((result.held > 0).sum())}
 
 
 def robot_types(kind: str, n_robots: int) -> list[str]:
