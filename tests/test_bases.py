@@ -236,7 +236,8 @@ def test_b_output_files_of_version_1_still_load_and_other_versions_are_refused(t
     payload = read_torch_file(current, "bases")
     payload["output"]["version"] = 4
     atomic_torch_save(payload, tmp_path / "future.pt")
-    with pytest.raises(ValueError, match="damaged bases file: a type-B output base is of version 1, 2, 3; got 4"):
+    refused = r"future.pt is a damaged bases file: a Jacobian B .* 2 or 3 \(version 1 is LearnedOutputBase\); got 4"
+    with pytest.raises(ValueError, match=refused):
         load_bases(tmp_path / "future.pt", arm)
 
 

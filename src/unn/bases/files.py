@@ -10,7 +10,7 @@ from torch import nn
 
 from unn.bases.analytical import AnalyticalInputBase, AnalyticalOutputBase
 from unn.bases.interface import InputBase, OutputBase
-from unn.bases.learned import JACOBIAN_HIDDEN, JacobianOutputBase, LearnedInputBase, LearnedOutputBase, RLOutputBase
+from unn.bases.learned import JacobianOutputBase, LearnedInputBase, RLOutputBase, b_output_base
 from unn.bases.self_supervised import (
     BabblingConfig,
     SelfSupervisedInputBase,
@@ -133,8 +133,11 @@ def load_bases(path: str | Path, arm: ArmSpec | None = None) -> tuple[ArmSpec, I
     payload = read_torch_file(path, "bases", BASE_FORMAT)
     try:
         saved = arm_from_dict({k: v for k, v in payload["arm"].items() if k != "name"}, payload["arm"]["name"])
-        if arm is not None and saved != arm:
-            raise ValueError(f"bases {path} were made for arm {saved.name!r}, not {arm.name!r}: {saved} != {arm}")
+    except (KeyError, TypeError, ValueError) as e:
+        raise ValueError(f"{path} is a damaged bases file: {e}") from None
+    if arm is not None and saved != arm:
+        raise ValueError(f"bases {path} were made for arm {saved.name!r}, not {arm.name!r}: {saved} != {arm}")
+    try:
         kind_in, kind_out = payload["input"]["kind"], payload["output"]["kind"]
         inputs = {"A": AnalyticalInputBase, "B": LearnedInputBase, "S": SelfSupervisedInputBase}
         if kind_in not in inputs:
@@ -143,11 +146,7 @@ def load_bases(path: str | Path, arm: ArmSpec | None = None) -> tuple[ArmSpec, I
         if kind_out == "A":
             output_base: OutputBase = AnalyticalOutputBase(saved)
         elif kind_out == "B":
-            version = payload["output"].get("version", 1)
-            if version not in (1, *JACOBIAN_HIDDEN):
-                versions = ", ".join(map(str, (1, *JACOBIAN_HIDDEN)))
-                raise TypeError(f"a type-B output base is of version {versions}; got {version!r}")
-            output_base = LearnedOutputBase(saved) if version == 1 else JacobianOutputBase(saved, version=version)
+            output_base = b_output_base(saved, payload["output"].get("version", 1))
         elif kind_out == "S":
             output_base = SelfSupervisedOutputBase(saved)
         else:
@@ -159,6 +158,6 @@ def load_bases(path: str | Path, arm: ArmSpec | None = None) -> tuple[ArmSpec, I
                 base.load_state_dict(part["state"])
                 # torch types Module.__setattr__ for tensors and modules; other values are plain attributes
                 base.fit_error = part["fit_error"] or {}  # type: ignore[assignment]
-    except (KeyError, TypeError, RuntimeError) as e:
+    except (KeyError, TypeError, ValueError, RuntimeError) as e:  # ValueError: a version no base has
         raise ValueError(f"{path} is a damaged bases file: {e}") from None
     return saved, input_base, output_base

@@ -155,7 +155,9 @@ class JacobianOutputBase(_ArmNet):
         super().__init__(arm)
         if version is not None and version not in JACOBIAN_HIDDEN:
             versions = " or ".join(map(str, JACOBIAN_HIDDEN))
-            raise ValueError(f"a Jacobian B output base is of version {versions}; got {version!r}")
+            raise ValueError(
+                f"a Jacobian B output base is of version {versions} (version 1 is LearnedOutputBase); got {version!r}"
+            )
         self.version = version
         """The `B_OUTPUT_VERSION` written into its file (None: none is)."""
         n = arm.n_joints
@@ -199,6 +201,11 @@ class JacobianOutputBase(_ArmNet):
         relative = np.linalg.norm(error, axis=(1, 2)) / np.linalg.norm(truth, axis=(1, 2))
         self.fit_error["J_relative_median"] = float(np.median(relative))
         return self.fit_error
+
+
+def b_output_base(arm: ArmSpec, version: int = B_OUTPUT_VERSION) -> JacobianOutputBase | LearnedOutputBase:
+    """An untrained type-B output base of a file's version: 1 the learned inverse, later ones the learned Jacobian."""
+    return LearnedOutputBase(arm) if version == 1 else JacobianOutputBase(arm, version=version)
 
 
 class LearnedOutputBase(_ArmNet):
