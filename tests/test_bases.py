@@ -178,6 +178,25 @@ def test_learned_input_base_fits_the_forward_kinematics():
         assert fit_error[name] == pytest.approx(fitted[k], rel=0.25), name
 
 
+@pytest.mark.parametrize("preset", ["arm3", "arm6"])
+def test_learned_input_base_twist_is_jvp_bit_for_bit_and_the_pose_derivative(preset):
+    arm = preset_arm(preset)
+    base = LearnedInputBase(arm, generator=torch.Generator().manual_seed(3))
+    base.fit(samples=2000, steps=200, seed=0)
+    n = arm.n_joints
+    obs = torch.as_tensor(sample_robot_obs(arm, np.random.default_rng(5), 257), dtype=torch.float32)
+    q, qdot = obs[:, :n], obs[:, n:]
+    with torch.no_grad():
+        pose, rate = base.pose_and_rate(q, qdot)
+        jvp_pose, jvp_rate = torch.func.jvp(base.pose, (q,), (qdot,))
+        assert torch.equal(pose, jvp_pose) and torch.equal(rate, jvp_rate)
+        # And a derivative: the pose a small time step ahead along qdot, in float64 (central difference).
+        base64, h = base.double(), 1e-6
+        q64, qdot64 = q.double(), qdot.double()
+        numeric = (base64.pose(q64 + h * qdot64) - base64.pose(q64 - h * qdot64)) / (2 * h)
+    np.testing.assert_allclose(rate.double().numpy(), numeric.numpy(), rtol=1e-4, atol=1e-4)
+
+
 def test_learned_output_base_fits_the_inverse_kinematics():
     arm = preset_arm("arm3")
     rng = np.random.default_rng(98)

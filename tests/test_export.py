@@ -113,20 +113,6 @@ def test_a_type_a_output_base_has_no_onnx_form():
         graph.torch_output_base(AnalyticalOutputBase(arm))
 
 
-def test_learned_input_base_twist_without_jvp_equals_jvp(rng):
-    arm = preset_arm("arm4")
-    torch.manual_seed(0)
-    base = LearnedInputBase(arm)
-    base.fit(samples=2000, steps=300, seed=0)
-    obs = robot_observations(arm, rng, 1000)
-    with torch.no_grad():
-        features = graph._LearnedInput(base)(torch.as_tensor(obs)).numpy()
-    expected = base.features(obs)
-    np.testing.assert_array_equal(features[:, :4], expected[:, :4])  # the pose: the same operations
-    # The twist: the same chain rule in another order of float32 operations (measured: 5e-7 relative).
-    np.testing.assert_allclose(features[:, 4:], expected[:, 4:], rtol=2e-6, atol=2e-6)
-
-
 # ------------------------------------------------------------- exported graphs vs the Python policy
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory) -> Path:

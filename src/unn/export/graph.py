@@ -9,9 +9,8 @@ action, float32 in [-1, 1]. The numbers follow the Python pipeline's dtypes: the
 float64, the networks in float32.
 
 Every part is a torch module of ONNX-exportable operations: the networks as they are; the type
-A input base through its mirror in `unn.export.torch_bases`; the type B input base's twist (the
-network's own derivative, taken by ``torch.func.jvp``, which the exporter cannot trace) by
-propagating the tangent through the network layer by layer, the same chain rule. A type A
+A input base through its mirror in `unn.export.torch_bases`; the type B input base as it is (its twist, the
+network's own derivative, is the tangent carried through the network layer by layer). A type A
 output base has no ONNX form (an SVD per solve and a data-dependent loop: see
 `unn.export.torch_bases`), so a notice with one is refused (`check_exportable`), as is one with a
 B output base of `B_OUTPUT_VERSION` 2 or 3 or an S one (a learned Jacobian inverted by A's solver); the
@@ -34,7 +33,6 @@ import gymnasium as gym
 import numpy as np
 import torch
 from torch import nn
-from torch.nn import functional as F
 
 from unn.bases.analytical import AnalyticalInputBase, AnalyticalOutputBase, default_smoothing
 from unn.bases.identity import DirectOutput, RawObservation
@@ -66,29 +64,15 @@ def _require_onnx() -> None:
 
 # ---------------------------------------------------------------------- torch forms of the learned bases
 class _LearnedInput(nn.Module):
-    """`LearnedInputBase` without ``torch.func.jvp``: the bar twist as the tangent of the pose
-    network, carried through each layer (linear: ``W t``; tanh: ``(1 - y^2) t``)."""
+    """`LearnedInputBase.features` in torch: its twist is already the tangent carried layer by layer
+    (`LearnedInputBase.pose_and_rate`), which the exporter traces, unlike ``torch.func.jvp``."""
 
     def __init__(self, base: LearnedInputBase) -> None:
         super().__init__()
         self.base = base
 
     def forward(self, robot_obs: torch.Tensor) -> torch.Tensor:
-        b, n = self.base, self.base.arm.n_joints
-        x = (robot_obs[..., :n] - b.obs_centre[:n]) / b.obs_half[:n]
-        t = robot_obs[..., n:] / b.obs_half[:n]
-        for module in b.net:
-            if isinstance(module, nn.Linear):
-                x, t = F.linear(x, module.weight, module.bias), F.linear(t, module.weight)
-            elif isinstance(module, nn.Tanh):
-                x = torch.tanh(x)
-                t = t * (1 - x * x)
-            else:
-                raise ValueError(f"cannot export a B input base with a {type(module).__name__} layer")
-        pose, rate = x * b.out_scale, t * b.out_scale
-        cos, sin = pose[..., 2], pose[..., 3]
-        omega = (cos * rate[..., 3] - sin * rate[..., 2]) / (cos**2 + sin**2).clamp_min(1e-6)
-        return torch.cat([pose, rate[..., :2], omega[..., None]], dim=-1).to(torch.float64)
+        return self.base(robot_obs).to(torch.float64)
 
 
 class _LearnedOutput(nn.Module):
