@@ -28,6 +28,26 @@ def microseconds(call, calls: int) -> float:
     return (time.perf_counter() - start) / calls * 1e6
 
 
+def measure(robot: str, batch: int, calls: int, rounds: int) -> None:
+    arm = preset_arm(robot)
+    base = LearnedInputBase(arm, generator=torch.Generator().manual_seed(0))
+    n = arm.n_joints
+    obs = torch.as_tensor(sample_robot_obs(arm, np.random.default_rng(0), batch), dtype=torch.float32)
+    q, qdot = obs[:, :n], obs[:, n:]
+    with torch.no_grad():
+        ours, jvp = (lambda: base.pose_and_rate(q, qdot)), (lambda: torch.func.jvp(base.pose, (q,), (qdot,)))
+        same = all(torch.equal(a, b) for a, b in zip(ours(), jvp(), strict=True))
+        times: dict[str, list[float]] = {"tangent": [], "jvp": []}
+        for r in range(rounds):
+            for name, call in [("tangent", ours), ("jvp", jvp)][:: 1 if r % 2 == 0 else -1]:
+                times[name].append(microseconds(call, calls))
+    tangent, reference = statistics.median(times["tangent"]), statistics.median(times["jvp"])
+    print(
+        f"{robot}: tangent {tangent:.0f} us, torch.func.jvp {reference:.0f} us per call of {batch} "
+        f"worlds: {reference / tangent:.1f}x; bit for bit the same: {same}"
+    )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--robots", nargs="+", default=["arm3", "arm6"])
@@ -37,24 +57,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     for robot in args.robots:
-        arm = preset_arm(robot)
-        base = LearnedInputBase(arm, generator=torch.Generator().manual_seed(0))
-        n = arm.n_joints
-        obs = torch.as_tensor(sample_robot_obs(arm, np.random.default_rng(0), args.batch), dtype=torch.float32)
-        q, qdot = obs[:, :n], obs[:, n:]
-        with torch.no_grad():
-            ours, jvp = (lambda: base.pose_and_rate(q, qdot)), (lambda: torch.func.jvp(base.pose, (q,), (qdot,)))
-            same = all(torch.equal(a, b) for a, b in zip(ours(), jvp()))
-            times: dict[str, list[float]] = {"tangent": [], "jvp": []}
-            for r in range(args.rounds):
-                order = [("tangent", ours), ("jvp", jvp)][:: 1 if r % 2 == 0 else -1]
-                for name, call in order:
-                    times[name].append(microseconds(call, args.calls))
-        tangent, reference = statistics.median(times["tangent"]), statistics.median(times["jvp"])
-        print(
-            f"{robot}: tangent {tangent:.0f} us, torch.func.jvp {reference:.0f} us per call of {args.batch} "
-            f"worlds: {reference / tangent:.1f}x; bit for bit the same: {same}"
-        )
+        measure(robot, args.batch, args.calls, args.rounds)
 
 
 if __name__ == "__main__":

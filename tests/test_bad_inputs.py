@@ -8,6 +8,7 @@ or simulation, so each takes milliseconds; a few also run as real subprocesses.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import shutil
@@ -83,6 +84,7 @@ def inputs(tmp_path_factory) -> Path:
     )
     notice = catcher_notice().save(root / "notice.pt")
     double_notice().save(root / "double_notice.pt")
+    Notice(dataclasses.replace(catcher_notice().signature, task_id="me/Other-v0")).save(root / "other_env.pt")
     flip_tensor_bytes(notice, root / "flipped.pt")
     data = notice.read_bytes()
     (root / "truncated.pt").write_bytes(data[: len(data) // 2])
@@ -309,6 +311,12 @@ CLI_CASES = [
         ["transfer", "{I}/notice.pt", "--bases", "C"],
         "zero-shot transfer uses bases of type A, B or S",
     ),
+    (  # without --task: the notice's own (the double-catcher's two robots)
+        "transfer-three-bases-task-of-the-notice",
+        ["transfer", "{I}/double_notice.pt", "--bases", "A", "A", "B"],
+        "2 robot(s), bases ['A', 'A', 'B']",
+    ),
+    ("transfer-env-of-no-task", ["transfer", "{I}/other_env.pt"], "no registered task has the env 'me/Other-v0'"),
     ("transfer-flipped", ["transfer", "{I}/flipped.pt"], "flipped.pt is a damaged notice file"),
     ("transfer-nan", ["transfer", "{I}/nan_notice.pt"], "holds NaN or infinite values"),
     ("transfer-truncated", ["transfer", "{I}/truncated.pt"], "is not a readable notice file"),

@@ -36,7 +36,7 @@ def test_a_pretrained_notice_transfers_from_the_cli(capsys):
 
 def test_the_pretrained_double_catcher_notice_transfers_from_the_cli(capsys):
     notice = str(next(p for p in PRETRAINED if p.stem.startswith("double_catcher")))
-    argv = ["transfer", notice, "--task", "double-catcher", "--robot", "arm3", "arm4", "--presets", "2"]
+    argv = ["transfer", notice, "--robot", "arm3", "arm4", "--presets", "2"]  # the task: the notice's own
     assert main(argv) == 0
     assert "/2 successes" in capsys.readouterr().out.replace("\n", " ")
 

@@ -214,17 +214,18 @@ def cmd_compare(args: argparse.Namespace, console: Console) -> int:
 
 
 def cmd_transfer(args: argparse.Namespace, console: Console) -> int:
-    from unn.experiments.artifacts import load_policy, transfer_policy
+    from unn.experiments.artifacts import check_online, load_policy, notice_task, transfer_policy
 
-    task = args.task
+    if args.predict and not args.online:
+        raise ValueError("--predict is a setting of the online bases: give --online too")
+    check_online(args.bases, args.online, args.predict or "auto")
+    task = args.task or notice_task(args.notice)
     robots = args.robot or list(task.default_robots)
     arms = task.arms(robots)
     presets = task.preset_count(args.presets)
     bases = args.bases * len(arms) if len(args.bases) == 1 else args.bases
     if len(bases) != len(arms):
         raise ValueError(f"give one base type (or one for all) per robot: {len(arms)} robot(s), bases {args.bases}")
-    if args.predict and not args.online:
-        raise ValueError("--predict is a setting of the online bases: give --online too")
     kwargs = task.env_kwargs(arms, args.change or ())  # the change files, checked before the notice is read
     policy = transfer_policy(
         args.notice,
@@ -254,13 +255,14 @@ def cmd_adapt(args: argparse.Namespace, console: Console) -> int:
     from unn.algorithm.ppo import PPOConfig
     from unn.bases.files import BasesConfig
     from unn.experiments.adapt import FEASIBLE, TARGET, AdaptConfig, adapt
+    from unn.experiments.artifacts import notice_task
 
     out = args.out or f"runs/adapt_{Path(args.run).stem}_{'-'.join(Path(c).stem for c in args.change)}"
     config = AdaptConfig(
         run=args.run,
         change=tuple(args.change),
         robots=tuple(args.robot or ()),
-        task=args.task.name,
+        task=(args.task or (notice_task(args.run) if Path(args.run).is_file() else CATCHER)).name,
         presets=args.presets,
         c_steps=args.c_steps,
         finetune_steps=args.finetune_steps,
@@ -495,7 +497,7 @@ def _compare_parser(sub: Any) -> None:
 def _transfer_parser(sub: Any) -> None:
     p = sub.add_parser("transfer", help="evaluate a notice zero-shot on other robot(s) through A or B bases")
     p.add_argument("notice", help="notice file (notice.pt)")
-    p.add_argument("--task", type=_task, default=CATCHER, metavar="TASK", help=task_help())
+    p.add_argument("--task", type=_task, metavar="TASK", help=task_help("the notice's own"))
     p.add_argument("--robot", nargs="+", help="target robot(s) (default: the task's)")
     p.add_argument(
         "--bases", nargs="+", default=["A"], help="A, B, S (fitted from babbling on the robot) or a bases .pt file"
@@ -533,7 +535,7 @@ def _adapt_parser(sub: Any) -> None:
     p.add_argument("run", help="run folder of a trained notice, or a notice file (then --robot; A bases deployed)")
     p.add_argument("--change", nargs="+", required=True, metavar="FILE", help=CHANGE_HELP)
     p.add_argument("--robot", nargs="+", help="robot(s) a notice file is deployed on")
-    p.add_argument("--task", type=_task, default=CATCHER, metavar="TASK", help="task of a notice file: " + task_help())
+    p.add_argument("--task", type=_task, metavar="TASK", help="task of a notice file: " + task_help("the notice's own"))
     p.add_argument("--presets", type=_positive, default=200, help="evaluate on presets 0 .. N-1 (default 200)")
     p.add_argument("--c-steps", type=_steps, default=200_000, help="(b) env steps of the C bases' PPO (default 2e5)")
     p.add_argument("--finetune-steps", type=_steps, default=200_000, help="(c), (c') env steps of fine-tuning (2e5)")
@@ -693,9 +695,9 @@ def _task_name(text: str) -> str:
 ALL_PRESETS = "evaluate on presets 0 .. N-1 (default: all of the task's)"
 
 
-def task_help() -> str:
+def task_help(default: str = CATCHER.name) -> str:
     """The ``--task`` help: the tasks registered when the parser is built."""
-    return f"a task of the registry (unn.envs.tasks): {', '.join(task_names())} (default: {CATCHER.name})"
+    return f"a task of the registry (unn.envs.tasks): {', '.join(task_names())} (default: {default})"
 
 
 TRAIN_TYPES = {

@@ -227,6 +227,14 @@ def get_task(name: str) -> TaskSpec:
         raise ValueError(f"unknown task {name!r}; tasks are {task_names()}") from None
 
 
+def task_of_env(env_id: str) -> TaskSpec:
+    """The registered task whose env is ``env_id`` (a notice's `NoticeSignature.task_id`)."""
+    for spec in _TASKS.values():
+        if spec.env_id == env_id:
+            return spec
+    raise ValueError(f"no registered task has the env {env_id!r}; tasks are {task_names()}")
+
+
 def task_names() -> list[str]:
     """The registered tasks' names, sorted."""
     return sorted(_TASKS)

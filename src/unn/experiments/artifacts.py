@@ -10,7 +10,7 @@ import gymnasium as gym
 from unn.bases.analytical import AnalyticalOutputBase
 from unn.bases.files import FIXED_TYPES, BasesConfig, load_bases, make_bases
 from unn.bases.online import PREDICT, OnlineOutputBase
-from unn.envs.tasks import Change, Robot, get_task
+from unn.envs.tasks import Change, Robot, TaskSpec, get_task, task_of_env
 from unn.experiments.run_folder import CONFIG, LEGACY_CONFIG, read_run_config
 from unn.experiments.train import BASELINE_FORMATS, TrainConfig, observation_size, signature_for
 from unn.files import read_torch_file
@@ -53,6 +53,19 @@ def load_policy(run_dir: str | Path) -> tuple[ModularPolicy, TrainConfig]:
     return ModularPolicy(notice, inputs, outputs), config
 
 
+def check_online(bases: Sequence[str], online: bool, predict: str) -> None:
+    """`transfer_policy`'s ``online`` and ``predict`` against the base types, before any file is read."""
+    if online and any(kind != "A" for kind in bases):
+        raise ValueError(f"online adaptation wraps A output bases; got bases {list(bases)}")
+    if predict not in PREDICT:
+        raise ValueError(f"predict must be one of {', '.join(PREDICT)}; got {predict!r}")
+
+
+def notice_task(path: str | Path) -> TaskSpec:
+    """The task a notice file was trained on (its signature's env), so that a user need not name it."""
+    return task_of_env(Notice.load(path).signature.task_id)
+
+
 def transfer_policy(
     notice: str | Path | Notice,
     task: str,
@@ -70,10 +83,7 @@ def transfer_policy(
     memory is taken as fitting it. ``online``: the A output bases learn each joint's response while
     they run, and their actuation delay (`unn.bases.online.OnlineOutputBase`; ``predict``: who is given
     the state predicted across it, `unn.bases.online.PREDICT`); other base types are then refused."""
-    if online and any(kind != "A" for kind in bases):
-        raise ValueError(f"online adaptation wraps A output bases; got bases {list(bases)}")
-    if predict not in PREDICT:
-        raise ValueError(f"predict must be one of {', '.join(PREDICT)}; got {predict!r}")
+    check_online(bases, online, predict)
     spec = get_task(task)
     arms = spec.arms(robots)
     robot_changes = spec.robot_changes(changes, arms)  # bad change files fail before the notice is read
