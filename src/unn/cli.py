@@ -226,7 +226,7 @@ def cmd_transfer(args: argparse.Namespace, console: Console) -> int:
     bases = args.bases * len(arms) if len(args.bases) == 1 else args.bases
     if len(bases) != len(arms):
         raise ValueError(f"give one base type (or one for all) per robot: {len(arms)} robot(s), bases {args.bases}")
-    kwargs = task.env_kwargs(arms, args.change or ())  # the change files, checked before the notice is read
+    kwargs = task.env_kwargs(arms, args.change or ())  # the change files, checked before any base is made
     policy = transfer_policy(
         args.notice,
         task.name,

@@ -110,7 +110,7 @@ class LearnedInputBase(_ArmNet):
 
     def pose_and_rate(self, q: torch.Tensor, qdot: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """`pose` and its derivative along ``qdot``, the tangent carried through each layer (linear: ``W t``,
-        tanh: ``(1 - y^2) t``): bit for bit ``torch.func.jvp(self.pose, (q,), (qdot,))``, 20x faster on a
+        tanh: ``(1 - y^2) t``): bit for bit ``torch.func.jvp(self.pose, (q,), (qdot,))``, ~25x faster on a
         batch of 64, and traceable by the ONNX exporter."""
         n = self.arm.n_joints
         x, t = (q - self.obs_centre[:n]) / self.obs_half[:n], qdot / self.obs_half[:n]
