@@ -27,6 +27,7 @@ from unn.experiments.adapt import (
     stopped_at,
     target_of,
 )
+from unn.experiments.artifacts import transfer_policy
 from unn.experiments.run_folder import read_metrics
 from unn.experiments.train import EnvConfig, TrainConfig, signature_for, train
 from unn.policy.notice import Notice
@@ -189,6 +190,17 @@ def test_a_change_writes_back_to_an_equal_change_file(tmp_path):
     path.write_text(change.to_toml())
     assert load_change(path) == change
     assert path.read_text().startswith('[change]\ntorque_loss = { "1" = 0.6 }\n')
+
+
+def test_a_notice_file_is_deployed_on_its_own_task_unless_told(tmp_path):
+    double = ROOT / "pretrained" / "double_catcher_arm3_arm3_A_bound_s1.pt"
+    deployment, policy = deployment_of(tiny(weak_motor(tmp_path), run=str(double), robots=("arm3", "arm4")))
+    assert (deployment.task, deployment.robots, deployment.types) == ("double-catcher", ("arm3", "arm4"), ("A", "A"))
+    assert len(policy.outputs) == 2
+    with pytest.raises(ValueError, match="does not fit this task/robot"):
+        deployment_of(tiny(weak_motor(tmp_path), run=str(double), robots=("arm3",), task="catcher"))
+    with pytest.raises(ValueError, match=r"notice \(in memory\) does not fit"):  # one in memory is checked too
+        transfer_policy(Notice.load(double), "catcher", ["arm3"], ["A"])
 
 
 # ---------------------------------------------------------------------- bad input, nothing written

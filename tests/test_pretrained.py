@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 
 from unn.cli import main
+from unn.envs.tasks import get_task
 from unn.policy.notice import Notice
 
 PRETRAINED = sorted((Path(__file__).parent.parent / "pretrained").glob("*.pt"))
@@ -49,23 +50,33 @@ FULL_ROWS = [
 ]
 
 
+def _robots(cells):
+    return [robot.strip() for robot in cells[2].split("+")]
+
+
 def test_the_results_full_notices_are_listed():
-    # Table I's notices: arm3..arm6 x seeds 0-4
-    listed = {(cells[2].strip(), int(cells[4])) for cells in FULL_ROWS}
-    assert listed == {(f"arm{n}", seed) for n in range(3, 7) for seed in range(5)}
+    # Table I's notices: arm3..arm6 x seeds 0-4; Table IV's: arm3 + arm3 x seeds 0-4
+    listed = {(cells[1].strip(), tuple(_robots(cells)), int(cells[4])) for cells in FULL_ROWS}
+    catcher = {("catcher", (f"arm{n}",), seed) for n in range(3, 7) for seed in range(5)}
+    assert listed == catcher | {("double-catcher", ("arm3", "arm3"), seed) for seed in range(5)}
 
 
-@pytest.mark.parametrize("cells", FULL_ROWS, ids=lambda cells: f"{cells[2].strip()}_s{cells[4].strip()}")
+@pytest.mark.parametrize(
+    "cells", FULL_ROWS, ids=lambda cells: f"{cells[1].strip()}_{'_'.join(_robots(cells))}_s{cells[4].strip()}"
+)
 def test_a_results_full_notice_row_matches_its_jobs(cells):
     path = ROOT / cells[0].strip().strip("`")
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         notice = Notice.load(path)
-    assert notice.signature.task_id == "unn/Catcher-v1"
+    task = get_task(cells[1].strip())
+    assert notice.signature.task_id == task.env_id
     train_dir = path.parent.parent
     train_job = json.loads((train_dir / "job.json").read_text())
     config = train_job["spec"]["config"]
-    assert (config["agent"], config["env"]["robots"], config["seed"]) == ("notice", [cells[2].strip()], int(cells[4]))
+    listed = ("notice", task.name, _robots(cells), cells[3].strip().split("/"), int(cells[4]))
+    found = (config["agent"], config["env"]["task"], config["env"]["robots"], config["bases"]["types"], config["seed"])
+    assert found == listed
     evaluations = [
         json.loads((d / "result.json").read_text())["eval"]["successes"]
         for d in train_dir.parent.glob("evaluate-*")

@@ -214,12 +214,15 @@ def cmd_compare(args: argparse.Namespace, console: Console) -> int:
 
 
 def cmd_transfer(args: argparse.Namespace, console: Console) -> int:
-    from unn.experiments.artifacts import check_online, load_policy, notice_task, transfer_policy
+    from unn.envs.tasks import task_of_env
+    from unn.experiments.artifacts import check_online, load_policy, transfer_policy
+    from unn.policy.notice import Notice
 
     if args.predict and not args.online:
         raise ValueError("--predict is a setting of the online bases: give --online too")
     check_online(args.bases, args.online, args.predict or "auto")
-    task = args.task or notice_task(args.notice)
+    notice = args.notice if args.task else Notice.load(args.notice)  # read once; checked by transfer_policy
+    task = args.task or task_of_env(notice.signature.task_id)
     robots = args.robot or list(task.default_robots)
     arms = task.arms(robots)
     presets = task.preset_count(args.presets)
@@ -228,7 +231,7 @@ def cmd_transfer(args: argparse.Namespace, console: Console) -> int:
         raise ValueError(f"give one base type (or one for all) per robot: {len(arms)} robot(s), bases {args.bases}")
     kwargs = task.env_kwargs(arms, args.change or ())  # the change files, checked before any base is made
     policy = transfer_policy(
-        args.notice,
+        notice,
         task.name,
         arms,
         bases,
@@ -255,14 +258,13 @@ def cmd_adapt(args: argparse.Namespace, console: Console) -> int:
     from unn.algorithm.ppo import PPOConfig
     from unn.bases.files import BasesConfig
     from unn.experiments.adapt import FEASIBLE, TARGET, AdaptConfig, adapt
-    from unn.experiments.artifacts import notice_task
 
     out = args.out or f"runs/adapt_{Path(args.run).stem}_{'-'.join(Path(c).stem for c in args.change)}"
     config = AdaptConfig(
         run=args.run,
         change=tuple(args.change),
         robots=tuple(args.robot or ()),
-        task=(args.task or (notice_task(args.run) if Path(args.run).is_file() else CATCHER)).name,
+        task=args.task.name if args.task else None,
         presets=args.presets,
         c_steps=args.c_steps,
         finetune_steps=args.finetune_steps,

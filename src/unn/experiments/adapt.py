@@ -51,7 +51,7 @@ from unn.algorithm.ppo import PPOConfig
 from unn.bases.files import FIXED_TYPES, BasesConfig, make_bases, save_bases
 from unn.config import from_table
 from unn.envs.physics import PhysicsConfig
-from unn.envs.tasks import CATCHER
+from unn.envs.tasks import task_of_env
 from unn.evaluation import Policy, evaluate
 from unn.experiments import figures
 from unn.experiments.artifacts import load_policy, run_config, transfer_policy
@@ -60,6 +60,7 @@ from unn.experiments.train import Agent, EnvConfig, TrainConfig, train
 from unn.files import atomic_write
 from unn.nets import NetworkConfig
 from unn.policy.agents import ModularPolicy
+from unn.policy.notice import Notice
 from unn.robots.spec import resolve_arm
 
 RESULT, FIGURE = "adapt.json", "recovery"
@@ -99,8 +100,8 @@ class AdaptConfig:
     """The [change] TOML file of each robot ('none' for an unchanged one)."""
     robots: tuple[str, ...] = ()
     """The robots, for a notice file (a run folder names its own)."""
-    task: str = CATCHER.name
-    """The task, for a notice file."""
+    task: str | None = None
+    """The task, for a notice file; None: the notice's own (its signature's env)."""
     presets: int = 200
     """Evaluate on presets 0 .. N-1, the same for every row and every evaluation during training."""
     c_steps: int = 200_000
@@ -200,7 +201,9 @@ def deployment_of(config: AdaptConfig) -> tuple[Deployment, ModularPolicy]:
         raise ValueError(f"{path} is a notice file: give the robot(s) it is deployed on (--robot)")
     types = ("A",) * len(config.robots)
     policy = transfer_policy(path, config.task, config.robots, types, seed=config.seed)
-    return Deployment(str(path), config.task, config.robots, types), policy
+    assert isinstance(policy.notice, Notice)  # transfer_policy plugs in the notice it read
+    task = config.task or task_of_env(policy.notice.signature.task_id).name
+    return Deployment(str(path), task, config.robots, types), policy
 
 
 def recovery_configs(

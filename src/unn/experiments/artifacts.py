@@ -68,7 +68,7 @@ def notice_task(path: str | Path) -> TaskSpec:
 
 def transfer_policy(
     notice: str | Path | Notice,
-    task: str,
+    task: str | None,
     robots: Sequence[Robot],
     bases: Sequence[str],
     seed: int = 0,
@@ -78,17 +78,24 @@ def transfer_policy(
     predict: str = "auto",
 ) -> ModularPolicy:
     """A notice (a file, or one in memory) plugged zero-shot into other robots through new bases of
-    type A, B or S (or saved bases files). S bases babble on each robot as ``changes``
-    (`TaskSpec.robot_changes`) make it. A file is checked against the task's signature; a notice in
-    memory is taken as fitting it. ``online``: the A output bases learn each joint's response while
+    type A, B or S (or saved bases files), checked against the task's signature. ``task`` None: the
+    notice's own (its signature's env). S bases babble on each robot as ``changes``
+    (`TaskSpec.robot_changes`) make it. ``online``: the A output bases learn each joint's response while
     they run, and their actuation delay (`unn.bases.online.OnlineOutputBase`; ``predict``: who is given
     the state predicted across it, `unn.bases.online.PREDICT`); other base types are then refused."""
     check_online(bases, online, predict)
-    spec = get_task(task)
+    name = "" if isinstance(notice, Notice) else str(notice)
+    if task is None:  # the file is read once, and checked below
+        notice = notice if isinstance(notice, Notice) else Notice.load(notice)
+        spec = task_of_env(notice.signature.task_id)
+    else:
+        spec = get_task(task)
     arms = spec.arms(robots)
-    robot_changes = spec.robot_changes(changes, arms)  # bad change files fail before the notice is read
-    if not isinstance(notice, Notice):
-        expected = signature_for(_env(spec.env_id, spec.env_kwargs(arms)), spec.env_id)
+    robot_changes = spec.robot_changes(changes, arms)  # bad change files fail before a named task's notice is read
+    expected = signature_for(_env(spec.env_id, spec.env_kwargs(arms)), spec.env_id)
+    if isinstance(notice, Notice):
+        notice.check_fits(expected, name)
+    else:
         notice = Notice.load(notice, expected=expected)
     inputs, outputs = [], []
     for k, (arm, kind, change) in enumerate(zip(arms, bases, robot_changes, strict=True)):

@@ -153,7 +153,10 @@ class Notice(PolicyNetwork):
         except (KeyError, TypeError, RuntimeError) as e:
             raise ValueError(f"{path} is a damaged notice file: {e}") from None
         if expected is not None:
-            diff = signature.differences(expected)
-            if diff:
-                raise ValueError(f"notice {path} does not fit this task/robot: " + "; ".join(diff))
+            notice.check_fits(expected, str(path))
         return notice
+
+    def check_fits(self, expected: NoticeSignature, name: str = "") -> None:
+        """Refuse a notice whose interface differs from ``expected`` (``name``: its file, for the message)."""
+        if diff := self.signature.differences(expected):
+            raise ValueError(f"notice {name or '(in memory)'} does not fit this task/robot: " + "; ".join(diff))
