@@ -494,6 +494,14 @@ def test_a_job_finished_meanwhile_is_not_run_again(tmp_path, monkeypatch):
     assert runner.run_job("oracle", spec, "abc", str(tmp_path)) == first and calls == []
 
 
+def test_a_checkout_that_moved_while_work_ran_is_recorded():
+    unmoved: dict = {}
+    provenance.note_moved_checkout(unmoved, provenance.git_commit())
+    moved: dict = {"git_commit": "0" * 40}
+    provenance.note_moved_checkout(moved, "0" * 40)  # started at another commit than the one checked out now
+    assert unmoved == {} and moved == {"git_commit": "0" * 40, "git_commit_at_end": provenance.git_commit()}
+
+
 def test_git_dirty_looks_at_the_code_not_at_results(tmp_path):
     import shutil
     import subprocess

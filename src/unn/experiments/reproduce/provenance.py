@@ -74,6 +74,12 @@ def _cpu_model() -> str:
     return platform.processor() or platform.machine() or "unknown"
 
 
+def note_moved_checkout(entry: dict[str, Any], commit: str) -> None:
+    """``entry["git_commit_at_end"]``, when the checkout moved from ``commit`` while the work ran."""
+    if (end_commit := git_commit()) != commit:
+        entry["git_commit_at_end"] = end_commit
+
+
 def run_entry(command: str, preset: str, commit: str, dirty: bool | None) -> dict[str, Any]:
     """What one reproduction ran: the command, the code it started with (``commit``, ``dirty``), and
     whether the checkout moved or changed while its jobs ran."""
@@ -87,9 +93,7 @@ def run_entry(command: str, preset: str, commit: str, dirty: bool | None) -> dic
         "torch": package_version("torch"),
         "unn": package_version("unn"),
     }
-    end_commit = git_commit()
-    if end_commit != commit:
-        entry["git_commit_at_end"] = end_commit  # the checkout moved while the jobs ran
+    note_moved_checkout(entry, commit)
     if git_dirty() and not dirty:
         entry["git_dirty_at_end"] = True  # code changed while the jobs ran
     return entry

@@ -24,7 +24,7 @@ from unn.envs.tasks import get_task
 from unn.evaluation import EvalResult
 from unn.experiments.processes import in_worker, single_threaded
 from unn.experiments.reproduce.jobs import JOB_KINDS, Job, job_folder, resolve_reference
-from unn.experiments.reproduce.provenance import git_commit, machine
+from unn.experiments.reproduce.provenance import machine, note_moved_checkout
 from unn.experiments.train import TrainConfig
 from unn.files import FolderBusy, atomic_write, folder_lock
 
@@ -48,9 +48,7 @@ def run_job(kind: str, spec: dict[str, Any], job_hash: str, jobs_root: str) -> d
         start, ran_on = time.perf_counter(), machine()  # the commit the job starts from
         run = {"train": _run_train, "adapt": _run_adapt}.get(kind)
         output = run(spec, folder, root) if run else _run_evaluation(kind, spec, folder, root)
-        end_commit = git_commit()
-        if end_commit != ran_on["git_commit"]:
-            ran_on["git_commit_at_end"] = end_commit  # the checkout moved while it ran
+        note_moved_checkout(ran_on, ran_on["git_commit"])
         result = {"hash": job_hash, "kind": kind, "seconds": time.perf_counter() - start, "ran_on": ran_on, **output}
         atomic_write(folder / "result.json", json.dumps(result, indent=2))
     return result
