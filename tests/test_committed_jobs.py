@@ -5,6 +5,7 @@ stale and must go."""
 from __future__ import annotations
 
 import json
+import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -14,7 +15,24 @@ from unn.experiments.reproduce import TARGETS, Job, Planner, load_target, plan_t
 from unn.experiments.reproduce.tables import write_outputs
 
 JOBS = Path(__file__).parents[1] / "results" / "full" / "jobs"
-FOLDERS = sorted(JOBS.iterdir()) if JOBS.is_dir() else []
+
+
+def committed_files() -> list[Path]:
+    """The files of the job folders that git tracks: a reproduction running in this checkout meanwhile adds
+    unfinished folders, locks and checkpoints that are not committed."""
+    if not JOBS.is_dir():
+        return []
+    try:
+        listed = subprocess.run(
+            ["git", "ls-files", "-z", "."], cwd=JOBS, capture_output=True, check=True, text=True
+        ).stdout
+    except (OSError, subprocess.CalledProcessError):  # not a git checkout (an unpacked archive): all of them
+        return sorted(p for p in JOBS.rglob("*") if p.is_file())
+    return sorted(JOBS / name for name in listed.split("\0") if name)
+
+
+FILES = committed_files()
+FOLDERS = sorted({JOBS / f.relative_to(JOBS).parts[0] for f in FILES})
 PROVENANCE = {"command": "unn reproduce (test)", "git_commit": "-", "finished": "-"}
 
 
@@ -26,8 +44,9 @@ def test_every_committed_job_is_named_by_its_spec_and_finished():
         result = json.loads((folder / "result.json").read_text())
         assert folder.name == f"{job['kind']}-{job['hash']}"
         assert Job(job["kind"], job["spec"]).hash == job["hash"] == result["hash"], folder.name
-        assert not any(p.name in ("checkpoint.pt", ".lock") or p.suffix == ".tmp" for p in folder.rglob("*"))
-        assert not list(folder.rglob("tensorboard")), folder.name
+        files = [f.relative_to(folder) for f in FILES if f.is_relative_to(folder)]
+        assert not [f for f in files if f.name in ("checkpoint.pt", ".lock") or f.suffix == ".tmp"], folder.name
+        assert not [f for f in files if "tensorboard" in f.parts], folder.name
         if job["kind"] == "train":
             config, done = job["spec"]["config"], json.loads((folder / "run" / "train.json").read_text())
             batch = config["env"]["num_envs"] * config["ppo"]["num_steps"]
@@ -54,7 +73,8 @@ def test_a_committed_targets_numbers_are_what_its_committed_jobs_give(name, tmp_
     # code: its CSV (every number it shows) must be the committed one, byte for byte.
     planner = Planner()
     plan = plan_target(planner, load_target(name), "full")
-    missing = [h for h, job in planner.jobs.items() if not (JOBS / job.folder / "result.json").is_file()]
+    committed = {f.name for f in FOLDERS}
+    missing = [h for h, job in planner.jobs.items() if job.folder not in committed]
     if missing:
         pytest.skip(f"{name}: {len(missing)} of its {len(planner.jobs)} jobs are not committed yet")
     _, files = write_outputs(plan, planner.jobs, JOBS, tmp_path, PROVENANCE)
