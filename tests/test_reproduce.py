@@ -319,6 +319,20 @@ def test_a_failed_job_is_reported_and_its_dependents_not_run(tmp_path, monkeypat
         reproduce(write(tmp_path, text), out=tmp_path / "out", workers=1, log=lambda _: None)
 
 
+def test_ready_jobs_deepest_first_so_each_training_is_evaluated_before_the_next_starts(tmp_path, monkeypatch):
+    started = []
+    monkeypatch.setattr(runner, "run_job", lambda kind, spec, h, root: started.append(h) or {"hash": h})
+    planner = Planner()
+    plan_target(planner, load_target(write(tmp_path, TABLE)), "quick")
+    jobs = planner.jobs  # 3 seeds x (baseline, notice) x (train, evaluate) + the oracle
+    runner.execute(jobs, tmp_path / "jobs", workers=1, log=lambda _: None)
+    assert sorted(started) == sorted(jobs)
+    for i, h in enumerate(started):
+        if jobs[h].deps:  # an evaluation runs right after the training it reads
+            assert jobs[h].kind == "evaluate" and jobs[h].deps == (started[i - 1],)
+    assert runner._depths(jobs) == {h: 1 if job.deps else 0 for h, job in jobs.items()}
+
+
 def test_ray_without_ray_installed_is_a_clear_error(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)  # makes `import ray` raise ImportError
     with pytest.raises(ValueError, match=r"--ray needs the optional Ray dependency: pip install 'unn\[ray\]'"):

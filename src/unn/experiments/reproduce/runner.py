@@ -200,7 +200,12 @@ def execute(
     ray_address: str | None = None,
     log: Callable[[str], None] = print,
 ) -> tuple[list[str], list[str]]:
-    """Run the jobs not done yet, each after its dependencies; returns (ran, skipped) hashes."""
+    """Run the jobs not done yet, each after its dependencies; returns (ran, skipped) hashes.
+
+    Of the jobs ready to start, those deepest in the graph go first (an evaluation before the next
+    training), and locally no more start than there are workers: a run cut short leaves finished
+    cells of the table, not a row of trainings with none of them evaluated.
+    """
     jobs_root.mkdir(parents=True, exist_ok=True)
     skipped = [h for h, job in jobs.items() if is_done(jobs_root, job)]
     pending = {h: job for h, job in jobs.items() if h not in skipped}
@@ -212,11 +217,15 @@ def execute(
     if not pending:
         return ran, skipped
     backend = _RayBackend(ray_address, workers) if ray_address else _LocalBackend(workers)
+    depth = _depths(jobs)
     total = len(pending)
     try:
         running: dict[Any, str] = {}
         while pending or running:
-            for h in [h for h, job in pending.items() if all(d in done for d in job.deps)]:
+            ready = [h for h, job in pending.items() if all(d in done for d in job.deps)]
+            ready.sort(key=lambda h: -depth[h])  # stable: the plan's order within a depth
+            free = len(ready) if backend.capacity is None else max(0, backend.capacity - len(running))
+            for h in ready[:free]:
                 job = pending.pop(h)
                 running[backend.submit(job, jobs_root)] = h
             for h in [h for h, job in pending.items() if any(d in failed for d in job.deps)]:
@@ -242,12 +251,30 @@ def execute(
     return ran, skipped
 
 
+def _depths(jobs: dict[str, Job]) -> dict[str, int]:
+    """Per job, the longest chain of dependencies below it (0: it reads no other job)."""
+    depth: dict[str, int] = {}
+    for start in jobs:
+        stack = [start]
+        while stack:  # depth-first, without recursion: a chain can be long
+            h = stack[-1]
+            below = [d for d in jobs[h].deps if d in jobs and d not in depth]
+            if below:
+                stack += below
+                continue
+            depth[h] = 1 + max((depth[d] for d in jobs[h].deps if d in jobs), default=-1)
+            stack.pop()
+    return depth
+
+
 class _LocalBackend:
     """Jobs in this process (workers=1) or in a pool of fresh ``spawn`` processes."""
 
     def __init__(self, workers: int) -> None:
         if workers < 1:
             raise ValueError(f"workers must be at least 1, got {workers}")
+        self.capacity: int | None = workers
+        """Jobs handed over at once: the pool's size (a job queued behind the others would start late)."""
         # spawn, not fork: a forked copy of a process that already ran torch can deadlock.
         self.pool = (
             ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=single_threaded)
@@ -286,6 +313,7 @@ class _RayBackend:
     """
 
     def __init__(self, address: str, workers: int) -> None:
+        self.capacity: int | None = None  # every ready job at once: the cluster's scheduler spreads them
         self.ray = connect_ray(address, workers)
         self.remote = self.ray.remote(num_cpus=1, max_retries=0)(in_worker)
 
