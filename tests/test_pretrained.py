@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 
 from unn.cli import main
+from unn.experiments.reproduce import TARGETS, Planner, load_target, plan_target
 from unn.envs.tasks import get_task
 from unn.policy.notice import Notice
 
@@ -55,10 +56,23 @@ def _robots(cells):
 
 
 def test_the_results_full_notices_are_listed():
-    # Table I's notices: arm3..arm6 x seeds 0-4; Table IV's: arm3 + arm3 x seeds 0-4
-    listed = {(cells[1].strip(), tuple(_robots(cells)), int(cells[4])) for cells in FULL_ROWS}
-    catcher = {("catcher", (f"arm{n}",), seed) for n in range(3, 7) for seed in range(5)}
-    assert listed == catcher | {("double-catcher", ("arm3", "arm3"), seed) for seed in range(5)}
+    # Every notice a paper target trains from scratch (Table I's, II's, III's native ones, IV's) is listed
+    # once its job has finished, and nothing else is.
+    planner = Planner()
+    for name in TARGETS:
+        if name != "adapt":  # its notices are the pretrained files above
+            plan_target(planner, load_target(name), "full")
+    trained = {
+        job.folder
+        for job in planner.jobs.values()
+        if job.kind == "train"
+        and job.spec["config"]["agent"] == "notice"
+        and not job.spec["config"].get("notice_path")
+        and (ROOT / "results" / "full" / "jobs" / job.folder / "result.json").is_file()
+    }
+    listed = [cells[0].strip().strip("`").split("/")[3] for cells in FULL_ROWS]
+    assert sorted(listed) == sorted(trained)
+    assert len(trained) >= 43  # Table I's 20, Table III's 15 native, Table IV's 5, Table II's first 3
 
 
 @pytest.mark.parametrize(
@@ -80,7 +94,8 @@ def test_a_results_full_notice_row_matches_its_jobs(cells):
     evaluations = [
         json.loads((d / "result.json").read_text())["eval"]["successes"]
         for d in train_dir.parent.glob("evaluate-*")
-        if json.loads((d / "job.json").read_text())["spec"]["train_job"] == train_job["hash"]
+        if (d / "result.json").is_file()  # not one running in this checkout
+        and json.loads((d / "job.json").read_text())["spec"].get("train_job") == train_job["hash"]
     ]
     assert evaluations == [int(cells[5])]
     commit, cpu = (part.strip() for part in cells[6].split(","))
