@@ -9,8 +9,8 @@ from pathlib import Path
 import pytest
 
 from unn.cli import main
-from unn.experiments.reproduce import TARGETS, Planner, load_target, plan_target
 from unn.envs.tasks import get_task
+from unn.experiments.reproduce import TARGETS, Planner, load_target, plan_target
 from unn.policy.notice import Notice
 
 PRETRAINED = sorted((Path(__file__).parent.parent / "pretrained").glob("*.pt"))

@@ -22,6 +22,7 @@ from unn.experiments.reproduce import (
     Planner,
     config_hash,
     load_target,
+    pending,
     plan_target,
     provenance,
     reproduce,
@@ -331,6 +332,22 @@ def test_ready_jobs_deepest_first_so_each_training_is_evaluated_before_the_next_
         if jobs[h].deps:  # an evaluation runs right after the training it reads
             assert jobs[h].kind == "evaluate" and jobs[h].deps == (started[i - 1],)
     assert runner._depths(jobs) == {h: 1 if job.deps else 0 for h, job in jobs.items()}
+
+
+def test_a_dry_run_lists_the_jobs_to_run_and_writes_nothing(tmp_path, capsys):
+    path, out = write(tmp_path, TABLE), tmp_path / "out"
+    assert main(["reproduce", str(path), "--out", str(out), "--dry-run"]) == 0
+    text = capsys.readouterr().out
+    assert "13 job(s)" in text and "0 finished, 13 to run (6 train, 6 evaluate, 1 oracle)" in text
+    assert "baseline arm3 s0 (train-" in text and not out.exists()
+    jobs, todo = pending(path, out=out)
+    oracle = next(job for job in todo if job.kind == "oracle")
+    (out / "jobs" / oracle.folder).mkdir(parents=True)
+    (out / "jobs" / oracle.folder / "result.json").write_text(json.dumps({"hash": oracle.hash}))  # as if it ran
+    assert main(["reproduce", str(path), "--out", str(out), "--dry-run"]) == 0
+    assert "1 finished, 12 to run (6 train, 6 evaluate)" in capsys.readouterr().out
+    rest = [job.hash for job in pending(path, out=out)[1]]
+    assert len(jobs) == 13 and rest == [job.hash for job in todo if job is not oracle]
 
 
 def test_ray_without_ray_installed_is_a_clear_error(tmp_path, monkeypatch):

@@ -389,8 +389,9 @@ def cmd_demo(args: argparse.Namespace, console: Console) -> int:
 
 def cmd_reproduce(args: argparse.Namespace, console: Console) -> int:
     import shlex
+    from collections import Counter
 
-    from unn.experiments.reproduce import JobFailed, reproduce
+    from unn.experiments.reproduce import JobFailed, pending, reproduce
 
     # The exact command line for the provenance file (None when called as a function: rebuilt there).
     command = shlex.join(["unn", *sys.argv[1:]]) if sys.argv[1:2] == ["reproduce"] else None
@@ -398,6 +399,17 @@ def cmd_reproduce(args: argparse.Namespace, console: Console) -> int:
     def log(message: str) -> None:
         console.print(message, markup=False, highlight=False, soft_wrap=True)  # labels hold brackets
 
+    if args.dry_run:
+        jobs, todo = pending(args.target, args.preset, args.out, args.experiments)
+        kinds = Counter(job.kind for job in todo)
+        log(
+            f"{args.target} ({args.preset}): {len(jobs)} job(s) in {args.out or f'results/{args.preset}'}, "
+            f"{len(jobs) - len(todo)} finished, {len(todo)} to run"
+            + (f" ({', '.join(f'{n} {kind}' for kind, n in kinds.items())})" if todo else "")
+        )
+        for job in todo:
+            log(f"  {job.label} ({job.folder})")
+        return 0
     try:
         reproduce(args.target, args.preset, args.out, args.workers, args.ray, command, args.experiments, log)
     except JobFailed as e:
@@ -612,6 +624,9 @@ def _reproduce_parser(sub: Any) -> None:
     p.add_argument("--workers", type=_positive, default=2, help="local worker processes (1: run in this process)")
     p.add_argument("--ray", metavar="ADDRESS", help="run the jobs as Ray tasks: cluster ADDRESS, 'auto', or 'local'")
     p.add_argument("--experiments", help="folder of the target .toml files (default ./experiments)")
+    p.add_argument(
+        "--dry-run", action="store_true", help="list the jobs not finished in --out yet; run and write nothing"
+    )
     p.set_defaults(func=cmd_reproduce)
 
 

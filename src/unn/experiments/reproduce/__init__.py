@@ -23,8 +23,9 @@ Runtimes on the 2-core reference machine (shared, load average 3-5), ``--workers
 min, table4 5 min, each figure about 1 min. The quick budgets are smoke tests of the pipeline,
 far too short to learn the task (expect zero successes). Full (estimated from ~7k env-steps/s
 per catcher worker, ~2.3k per double-catcher worker, ~2 min per 2000-preset evaluation):
-table1 2 h, table2 2 h (1 h after table1), table3 1.5 h, table4 3 h, fig5 45 min (nothing after
-table1), fig6 45 min (25 min after table1), fig8 2 h (nothing after table4); ``all`` about 7 h.
+table1 2 h, table2 2 h (1 h after table1), table3 1.5 h, fig5 45 min (nothing after table1), fig6
+45 min (25 min after table1); measured with the tuned files: table4 2.2 h (4.3 worker-hours), fig8
+1.4 h (nothing after table4). ``--dry-run`` lists what is left to run in ``--out``.
 ``adapt``: quick 5.4 min of CPU (18 min of wall time at load average 8-10); full not run,
 estimated 8-10 h.
 """
@@ -41,7 +42,7 @@ from typing import Any
 
 from unn.experiments.reproduce.jobs import Job, Plan, Planner, config_hash, plan_target, with_dependencies
 from unn.experiments.reproduce.provenance import git_commit, git_dirty, run_entry, write_provenance
-from unn.experiments.reproduce.runner import JobFailed, execute
+from unn.experiments.reproduce.runner import JobFailed, execute, is_done
 from unn.experiments.reproduce.tables import write_outputs
 from unn.experiments.reproduce.targets import PAPER_TARGETS, PRESETS, TARGETS, Budget, Target, load_target
 
@@ -69,14 +70,9 @@ def reproduce(
     log: Callable[[str], None] = print,
 ) -> RunReport:
     """Plan, run (skipping finished jobs) and report one target, ``all``, or a TOML file's target."""
-    if preset not in PRESETS:
-        raise ValueError(f"unknown preset {preset!r}; presets are {list(PRESETS)}")
-    names = PAPER_TARGETS if target == "all" else (target,)
-    targets = [load_target(name, directory) for name in names]
+    plans, planner = plan_targets(target, preset, directory)
     out = Path(out or f"results/{preset}")
-    planner = Planner()
-    plans = [plan_target(planner, t, preset) for t in targets]
-    log(f"{', '.join(t.name for t in targets)} ({preset}): {len(planner.jobs)} job(s) -> {out}")
+    log(f"{', '.join(p.target.name for p in plans)} ({preset}): {len(planner.jobs)} job(s) -> {out}")
     jobs_root = out / "jobs"
     commit, dirty = git_commit(), git_dirty()  # the code the jobs start with
     ran, skipped = execute(planner.jobs, jobs_root, workers, ray_address, log)
@@ -91,6 +87,25 @@ def reproduce(
     report.files.append(write_provenance(out, provenance))
     log(f"ran {len(ran)} job(s), skipped {len(skipped)}; wrote {', '.join(str(f) for f in report.files)}")
     return report
+
+
+def plan_targets(target: str | Path, preset: str, directory: str | Path | None = None) -> tuple[list[Plan], Planner]:
+    """The plans of one target, ``all``, or a TOML file's target, and the planner holding their jobs."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; presets are {list(PRESETS)}")
+    names = PAPER_TARGETS if target == "all" else (target,)
+    planner = Planner()
+    plans = [plan_target(planner, load_target(name, directory), preset) for name in names]
+    return plans, planner
+
+
+def pending(
+    target: str | Path, preset: str = "quick", out: str | Path | None = None, directory: str | Path | None = None
+) -> tuple[dict[str, Job], list[Job]]:
+    """Every job of a target and those not finished in ``out`` yet (in the plan's order); reads, writes nothing."""
+    _, planner = plan_targets(target, preset, directory)
+    jobs_root = Path(out or f"results/{preset}") / "jobs"
+    return planner.jobs, [job for job in planner.jobs.values() if not is_done(jobs_root, job)]
 
 
 def _target_entry(plan: Plan, jobs: dict[str, Job], files: list[Path], out: Path) -> dict[str, Any]:
@@ -123,6 +138,8 @@ __all__ = [
     "Target",
     "config_hash",
     "load_target",
+    "pending",
     "plan_target",
+    "plan_targets",
     "reproduce",
 ]
