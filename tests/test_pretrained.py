@@ -11,6 +11,7 @@ import pytest
 from unn.cli import main
 from unn.envs.tasks import get_task
 from unn.experiments.reproduce import TARGETS, Planner, load_target, plan_target
+from unn.experiments.reproduce.runner import is_done
 from unn.policy.notice import Notice
 
 PRETRAINED = sorted((Path(__file__).parent.parent / "pretrained").glob("*.pt"))
@@ -68,7 +69,7 @@ def test_the_results_full_notices_are_listed():
         if job.kind == "train"
         and job.spec["config"]["agent"] == "notice"
         and not job.spec["config"].get("notice_path")
-        and (ROOT / "results" / "full" / "jobs" / job.folder / "result.json").is_file()
+        and is_done(ROOT / "results" / "full" / "jobs", job)
     }
     listed = [cells[0].strip().strip("`").split("/")[3] for cells in FULL_ROWS]
     assert sorted(listed) == sorted(trained)

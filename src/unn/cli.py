@@ -391,7 +391,7 @@ def cmd_reproduce(args: argparse.Namespace, console: Console) -> int:
     import shlex
     from collections import Counter
 
-    from unn.experiments.reproduce import JobFailed, pending, reproduce
+    from unn.experiments.reproduce import JobFailed, out_folder, pending, reproduce
 
     # The exact command line for the provenance file (None when called as a function: rebuilt there).
     command = shlex.join(["unn", *sys.argv[1:]]) if sys.argv[1:2] == ["reproduce"] else None
@@ -403,7 +403,7 @@ def cmd_reproduce(args: argparse.Namespace, console: Console) -> int:
         jobs, todo = pending(args.target, args.preset, args.out, args.experiments)
         kinds = Counter(job.kind for job in todo)
         log(
-            f"{args.target} ({args.preset}): {len(jobs)} job(s) in {args.out or f'results/{args.preset}'}, "
+            f"{args.target} ({args.preset}): {len(jobs)} job(s) in {out_folder(args.out, args.preset)}, "
             f"{len(jobs) - len(todo)} finished, {len(todo)} to run"
             + (f" ({', '.join(f'{n} {kind}' for kind, n in kinds.items())})" if todo else "")
         )

@@ -71,7 +71,7 @@ def reproduce(
 ) -> RunReport:
     """Plan, run (skipping finished jobs) and report one target, ``all``, or a TOML file's target."""
     plans, planner = plan_targets(target, preset, directory)
-    out = Path(out or f"results/{preset}")
+    out = out_folder(out, preset)
     log(f"{', '.join(p.target.name for p in plans)} ({preset}): {len(planner.jobs)} job(s) -> {out}")
     jobs_root = out / "jobs"
     commit, dirty = git_commit(), git_dirty()  # the code the jobs start with
@@ -89,6 +89,11 @@ def reproduce(
     return report
 
 
+def out_folder(out: str | Path | None, preset: str) -> Path:
+    """The output folder: ``out``, or ``results/<preset>`` by default."""
+    return Path(out or f"results/{preset}")
+
+
 def plan_targets(target: str | Path, preset: str, directory: str | Path | None = None) -> tuple[list[Plan], Planner]:
     """The plans of one target, ``all``, or a TOML file's target, and the planner holding their jobs."""
     if preset not in PRESETS:
@@ -104,7 +109,7 @@ def pending(
 ) -> tuple[dict[str, Job], list[Job]]:
     """Every job of a target and those not finished in ``out`` yet (in the plan's order); reads, writes nothing."""
     _, planner = plan_targets(target, preset, directory)
-    jobs_root = Path(out or f"results/{preset}") / "jobs"
+    jobs_root = out_folder(out, preset) / "jobs"
     return planner.jobs, [job for job in planner.jobs.values() if not is_done(jobs_root, job)]
 
 
@@ -138,6 +143,7 @@ __all__ = [
     "Target",
     "config_hash",
     "load_target",
+    "out_folder",
     "pending",
     "plan_target",
     "plan_targets",
