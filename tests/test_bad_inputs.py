@@ -348,6 +348,12 @@ CLI_CASES = [
     ("demo-steps-inf", ["demo", "--steps", "inf"], "1 .. 1e+10, got inf"),
     ("demo-seed-negative", ["demo", "--seed", "-1"], "must be in 0 .. 4294967295"),
     ("demo-out-file", ["demo", "--steps", "8192", "--out", "{I}/afile"], "demo folder {I}/afile is a file"),
+    # reproduce
+    ("reproduce-target", ["reproduce", "table9", "--dry-run"], "unknown target 'table9'; targets are ['table1'"),
+    ("reproduce-workers-0", ["reproduce", "table1", "--workers", "0"], "must be a positive integer, got 0"),
+    ("reproduce-experiments", ["reproduce", "table1", "--experiments", "{I}/nowhere"], "has no definition file"),
+    ("reproduce-nothing-finished", ["reproduce", "table1", "--finished"], "no row has all its jobs finished in"),
+    ("reproduce-finished-dry-run", ["reproduce", "table1", "--finished", "--dry-run"], "not allowed with argument"),
     ("no-command", [], "the following arguments are required: command"),
 ]
 

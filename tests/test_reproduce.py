@@ -350,6 +350,15 @@ def test_a_dry_run_lists_the_jobs_to_run_and_writes_nothing(tmp_path, capsys):
     assert len(jobs) == 13 and rest == [job.hash for job in todo if job is not oracle]
 
 
+def test_tables_of_finished_rows_with_none_finished_is_refused_and_writes_nothing(tmp_path, capsys):
+    path, out = write(tmp_path, TABLE), tmp_path / "out"
+    assert main(["reproduce", str(path), "--out", str(out), "--finished"]) == 2
+    assert "no row has all its jobs finished in" in capsys.readouterr().err and not out.exists()
+    with pytest.raises(SystemExit):  # one or the other
+        main(["reproduce", str(path), "--out", str(out), "--finished", "--dry-run"])
+    assert not out.exists()
+
+
 def test_ray_without_ray_installed_is_a_clear_error(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)  # makes `import ray` raise ImportError
     with pytest.raises(ValueError, match=r"--ray needs the optional Ray dependency: pip install 'unn\[ray\]'"):
@@ -402,6 +411,17 @@ def test_table_end_to_end_in_a_process_pool_then_resumed(tmp_path):
     assert json.loads((run / "result.json").read_text())["global_step"] == 256
     assert read_csv(out / "tiny-table1.csv") == rows
     assert main(["reproduce", str(path), "--out", str(out), "--workers", "1"]) == 0
+
+    # A second row, not run: --finished writes the first row's table, says it is partial, and runs nothing.
+    two_rows = write(tmp_path, TABLE + '[[rows]]\nname = "4 joints"\nrobot = "arm4"\n', "two_rows.toml")
+    before = sorted(p.name for p in (out / "jobs").iterdir())
+    assert main(["reproduce", str(two_rows), "--out", str(out), "--finished"]) == 0
+    assert sorted(p.name for p in (out / "jobs").iterdir()) == before
+    assert read_csv(out / "tiny-table1.csv") == rows
+    assert "(partial: the 1 of 2 rows whose jobs have finished)" in (out / "tiny-table1.md").read_text()
+    entry = json.loads((out / "provenance.json").read_text())["tiny-table1"]
+    assert entry["finished_rows"] == ["3 joints"] and entry["command"].endswith("--finished")
+    assert len(entry["jobs"]) == 13
 
 
 @pytest.mark.slow

@@ -391,7 +391,7 @@ def cmd_reproduce(args: argparse.Namespace, console: Console) -> int:
     import shlex
     from collections import Counter
 
-    from unn.experiments.reproduce import JobFailed, out_folder, pending, reproduce
+    from unn.experiments.reproduce import JobFailed, out_folder, pending, report_finished, reproduce
 
     # The exact command line for the provenance file (None when called as a function: rebuilt there).
     command = shlex.join(["unn", *sys.argv[1:]]) if sys.argv[1:2] == ["reproduce"] else None
@@ -409,6 +409,9 @@ def cmd_reproduce(args: argparse.Namespace, console: Console) -> int:
         )
         for job in todo:
             log(f"  {job.label} ({job.folder})")
+        return 0
+    if args.finished:
+        report_finished(args.target, args.preset, args.out, command, args.experiments, log)
         return 0
     try:
         reproduce(args.target, args.preset, args.out, args.workers, args.ray, command, args.experiments, log)
@@ -624,8 +627,14 @@ def _reproduce_parser(sub: Any) -> None:
     p.add_argument("--workers", type=_positive, default=2, help="local worker processes (1: run in this process)")
     p.add_argument("--ray", metavar="ADDRESS", help="run the jobs as Ray tasks: cluster ADDRESS, 'auto', or 'local'")
     p.add_argument("--experiments", help="folder of the target .toml files (default ./experiments)")
-    p.add_argument(
+    only = p.add_mutually_exclusive_group()
+    only.add_argument(
         "--dry-run", action="store_true", help="list the jobs not finished in --out yet; run and write nothing"
+    )
+    only.add_argument(
+        "--finished",
+        action="store_true",
+        help="write the tables from the rows whose jobs have all finished in --out; run nothing",
     )
     p.set_defaults(func=cmd_reproduce)
 

@@ -14,9 +14,10 @@ experiment is a code constant. One module per job:
 
 Output, in ``--out`` (default ``results/<preset>/``): ``<target>.md`` and ``<target>.csv`` (mean
 ± std over seeds, ddof=1), ``<target>.json`` (per-seed values), ``<fig>.png`` and ``<fig>.csv``
-(the curves plotted), ``provenance.json`` and ``jobs/``. Targets run into the same ``--out``
-share their common jobs (fig5's runs are table1's, fig8's are table4's, table2 reuses table1's
-baselines).
+(the curves plotted), ``provenance.json`` and ``jobs/``. ``--finished`` (`report_finished`) writes them
+from the rows whose jobs have all finished, running nothing: a long reproduction's tables row by row.
+Targets run into the same ``--out`` share their common jobs (fig5's runs are table1's, fig8's are
+table4's, table2 reuses table1's baselines).
 
 Runtimes on the 2-core reference machine (shared, load average 3-5), ``--workers 2``. Quick
 (measured): ``all`` 15 min; table1 2 min, table2 7 min (fitting B bases dominates), table3 4
@@ -36,7 +37,7 @@ import hashlib
 import json
 import shlex
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -87,6 +88,72 @@ def reproduce(
     report.files.append(write_provenance(out, provenance))
     log(f"ran {len(ran)} job(s), skipped {len(skipped)}; wrote {', '.join(str(f) for f in report.files)}")
     return report
+
+
+def report_finished(
+    target: str | Path,
+    preset: str = "quick",
+    out: str | Path | None = None,
+    command: str | None = None,
+    directory: str | Path | None = None,
+    log: Callable[[str], None] = print,
+) -> RunReport:
+    """Write a target's tables from the rows whose jobs have all finished in ``out``, and run nothing: the
+    tables of a reproduction that takes several sittings, row by row. A row with any job unfinished is left
+    out whole; a table that leaves rows out says so in its title and in ``provenance.json``."""
+    plans, planner = plan_targets(target, preset, directory)
+    out = out_folder(out, preset)
+    jobs_root = out / "jobs"
+    parts = [(plan, part) for plan in plans if (part := finished_part(plan, planner.jobs, jobs_root)) is not None]
+    if not parts:  # checked before anything is written
+        raise ValueError(f"{target} ({preset}): no row has all its jobs finished in {out}; nothing written")
+    command = command or shlex.join(
+        ["unn", "reproduce", str(target), "--preset", preset, "--out", str(out), "--finished"]
+    )
+    provenance = run_entry(command, preset, git_commit(), git_dirty())
+    report = RunReport(out)
+    for plan, part in parts:
+        rows, files = write_outputs(part, planner.jobs, jobs_root, out, provenance)
+        report.tables[part.target.name] = rows
+        report.files += files
+        entry = _target_entry(part, planner.jobs, files, out)
+        if len(part.target.rows) < len(plan.target.rows):
+            entry["finished_rows"] = [row.name for row in part.target.rows]
+        provenance.setdefault("targets", {})[part.target.name] = entry
+        log(f"{part.target.name}: {len(part.target.rows)} of {len(plan.target.rows)} row(s) finished")
+    report.files.append(write_provenance(out, provenance))
+    log(f"wrote {', '.join(str(f) for f in report.files)}")
+    return report
+
+
+def finished_part(plan: Plan, jobs: dict[str, Job], jobs_root: Path) -> Plan | None:
+    """The plan cut to its rows whose jobs (and what they read) have all finished in ``jobs_root``, the title
+    saying how many it keeps when not all; None when no row has finished."""
+    done = {
+        row.name
+        for row in plan.target.rows
+        if all(is_done(jobs_root, jobs[h]) for h in _row_jobs(plan, row.name, jobs))
+    }
+    if not done:
+        return None
+    rows = tuple(row for row in plan.target.rows if row.name in done)
+    title = plan.target.title
+    if len(rows) < len(plan.target.rows):
+        title += f" (partial: the {len(rows)} of {len(plan.target.rows)} rows whose jobs have finished)"
+    return replace(
+        plan,
+        target=replace(plan.target, rows=rows, title=title),
+        cells={key: h for key, h in plan.cells.items() if key[0] in done},
+        oracle={name: h for name, h in plan.oracle.items() if name in done},
+        told_oracle={name: h for name, h in plan.told_oracle.items() if name in done},
+    )
+
+
+def _row_jobs(plan: Plan, row: str, jobs: dict[str, Job]) -> set[str]:
+    """One row's jobs and, transitively, those they read."""
+    own = [h for key, h in plan.cells.items() if key[0] == row]
+    own += [found[row] for found in (plan.oracle, plan.told_oracle) if row in found]
+    return with_dependencies(own, jobs)
 
 
 def out_folder(out: str | Path | None, preset: str) -> Path:
@@ -147,5 +214,6 @@ __all__ = [
     "pending",
     "plan_target",
     "plan_targets",
+    "report_finished",
     "reproduce",
 ]
