@@ -21,6 +21,7 @@ from unn.experiments.reproduce import (
     JobFailed,
     Planner,
     config_hash,
+    finished_part,
     load_target,
     pending,
     plan_target,
@@ -350,6 +351,32 @@ def test_a_dry_run_lists_the_jobs_to_run_and_writes_nothing(tmp_path, capsys):
     assert len(jobs) == 13 and rest == [job.hash for job in todo if job is not oracle]
 
 
+def test_a_row_is_finished_only_when_every_job_it_reads_is(tmp_path):
+    two_rows = load_target(write(tmp_path, TABLE + '[[rows]]\nname = "4 joints"\nrobot = "arm4"\n'))
+    planner = Planner()
+    plan = plan_target(planner, two_rows, "quick")
+    jobs_root = tmp_path / "jobs"
+
+    def finish(h: str) -> None:
+        (jobs_root / planner.jobs[h].folder).mkdir(parents=True)
+        (jobs_root / planner.jobs[h].folder / "result.json").write_text(json.dumps({"hash": h}))
+
+    first = {h for key, h in plan.cells.items() if key[0] == "3 joints"}
+    for h in first:  # the evaluations, not yet the trainings they read
+        finish(h)
+    assert finished_part(plan, planner.jobs, jobs_root) is None
+    for h in first:
+        for d in planner.jobs[h].deps:
+            finish(d)
+    assert finished_part(plan, planner.jobs, jobs_root) is None  # the oracle is missing
+    finish(plan.oracle["3 joints"])
+    part = finished_part(plan, planner.jobs, jobs_root)
+    assert [row.name for row in part.target.rows] == ["3 joints"] and set(part.oracle) == {"3 joints"}
+    assert set(part.cells.values()) == first and part.target.title.endswith(
+        "(partial: the 1 of 2 rows whose jobs have finished)"
+    )
+
+
 def test_tables_of_finished_rows_with_none_finished_is_refused_and_writes_nothing(tmp_path, capsys):
     path, out = write(tmp_path, TABLE), tmp_path / "out"
     assert main(["reproduce", str(path), "--out", str(out), "--finished"]) == 2
@@ -418,7 +445,7 @@ def test_table_end_to_end_in_a_process_pool_then_resumed(tmp_path):
     assert main(["reproduce", str(two_rows), "--out", str(out), "--finished"]) == 0
     assert sorted(p.name for p in (out / "jobs").iterdir()) == before
     assert read_csv(out / "tiny-table1.csv") == rows
-    assert "(partial: the 1 of 2 rows whose jobs have finished)" in (out / "tiny-table1.md").read_text()
+    assert "\n(partial: the 1 of 2 rows whose jobs have finished)" in (out / "tiny-table1.md").read_text()
     entry = json.loads((out / "provenance.json").read_text())["tiny-table1"]
     assert entry["finished_rows"] == ["3 joints"] and entry["command"].endswith("--finished")
     assert len(entry["jobs"]) == 13

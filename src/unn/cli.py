@@ -634,7 +634,7 @@ def _reproduce_parser(sub: Any) -> None:
     only.add_argument(
         "--finished",
         action="store_true",
-        help="write the tables from the rows whose jobs have all finished in --out; run nothing",
+        help="write the tables from the rows whose jobs have all finished in --out; run nothing (no --workers, --ray)",
     )
     p.set_defaults(func=cmd_reproduce)
 

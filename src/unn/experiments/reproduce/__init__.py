@@ -100,13 +100,17 @@ def report_finished(
 ) -> RunReport:
     """Write a target's tables from the rows whose jobs have all finished in ``out``, and run nothing: the
     tables of a reproduction that takes several sittings, row by row. A row with any job unfinished is left
-    out whole; a table that leaves rows out says so in its title and in ``provenance.json``."""
+    out whole; a table that leaves rows out says so in its title and in ``provenance.json`` (whose budget and
+    definition are still the whole file's)."""
     plans, planner = plan_targets(target, preset, directory)
     out = out_folder(out, preset)
     jobs_root = out / "jobs"
-    parts = [(plan, part) for plan in plans if (part := finished_part(plan, planner.jobs, jobs_root)) is not None]
-    if not parts:  # checked before anything is written
+    cut = {plan.target.name: finished_part(plan, planner.jobs, jobs_root) for plan in plans}
+    if not any(cut.values()):  # checked before anything is written
         raise ValueError(f"{target} ({preset}): no row has all its jobs finished in {out}; nothing written")
+    parts = [(plan, part) for plan in plans if (part := cut[plan.target.name]) is not None]
+    for plan in (plan for plan in plans if cut[plan.target.name] is None):
+        log(f"{plan.target.name}: 0 of {len(plan.target.rows)} row(s) finished, not written")
     command = command or shlex.join(
         ["unn", "reproduce", str(target), "--preset", preset, "--out", str(out), "--finished"]
     )
@@ -139,7 +143,8 @@ def finished_part(plan: Plan, jobs: dict[str, Job], jobs_root: Path) -> Plan | N
     rows = tuple(row for row in plan.target.rows if row.name in done)
     title = plan.target.title
     if len(rows) < len(plan.target.rows):
-        title += f" (partial: the {len(rows)} of {len(plan.target.rows)} rows whose jobs have finished)"
+        # on a line of its own: a figure's title is one line wide
+        title += f"\n(partial: the {len(rows)} of {len(plan.target.rows)} rows whose jobs have finished)"
     return replace(
         plan,
         target=replace(plan.target, rows=rows, title=title),
@@ -209,6 +214,7 @@ __all__ = [
     "RunReport",
     "Target",
     "config_hash",
+    "finished_part",
     "load_target",
     "out_folder",
     "pending",
