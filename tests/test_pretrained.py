@@ -73,7 +73,7 @@ def test_the_results_full_notices_are_listed():
     }
     listed = [cells[0].strip().strip("`").split("/")[3] for cells in FULL_ROWS]
     assert sorted(listed) == sorted(trained)
-    assert len(trained) >= 43  # Table I's 20, Table III's 15 native, Table IV's 5, Table II's first 3
+    assert len(trained) == 60  # Table I's 20, Table II's 20, Table III's 15 native, Table IV's 5
 
 
 @pytest.mark.parametrize(
