@@ -24,9 +24,9 @@ Runtimes on the 2-core reference machine (shared, load average 3-5), ``--workers
 min, table4 5 min, each figure about 1 min. The quick budgets are smoke tests of the pipeline,
 far too short to learn the task (expect zero successes). Full (estimated from ~7k env-steps/s
 per catcher worker, ~2.3k per double-catcher worker, ~2 min per 2000-preset evaluation):
-table1 2 h, table2 2 h (1 h after table1), table3 1.5 h, fig5 45 min (nothing after table1), fig6
-45 min (25 min after table1); measured with the tuned files: table4 2.2 h (4.3 worker-hours), fig8
-1.4 h (nothing after table4). ``--dry-run`` lists what is left to run in ``--out``.
+table1 2 h, table3 1.5 h, fig5 45 min (nothing after table1), fig6 45 min (25 min after table1);
+measured with the tuned files: table2 4 h after table1 (7.8 worker-hours of its own), table4 2.2 h
+(4.3 worker-hours), fig8 1.4 h (nothing after table4). ``--dry-run`` lists what is left to run in ``--out``.
 ``adapt``: quick 5.4 min of CPU (18 min of wall time at load average 8-10); full not run,
 estimated 8-10 h.
 """
