@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from unn.experiments.reproduce import TARGETS, Job, Planner, load_target, plan_target
+from unn.experiments.reproduce import TARGETS, Job, Planner, cut_to_rows, load_target, plan_target, row_jobs
 from unn.experiments.reproduce.tables import write_outputs
 
 JOBS = Path(__file__).parents[1] / "results" / "full" / "jobs"
@@ -71,12 +71,17 @@ def test_every_committed_job_is_planned_by_a_target_at_the_full_preset():
 def test_a_committed_targets_numbers_are_what_its_committed_jobs_give(name, tmp_path):
     # Every table or figure of results/full whose jobs are all committed is recomputed from them by this
     # code: its CSV (every number it shows) must be the committed one, byte for byte.
+    # A partial table (`unn reproduce --finished`) is recomputed from the rows its provenance names.
     planner = Planner()
     plan = plan_target(planner, load_target(name), "full")
+    provenance = json.loads((JOBS.parent / "provenance.json").read_text()).get(name, {})
+    if "finished_rows" in provenance:
+        plan = cut_to_rows(plan, provenance["finished_rows"])
+    needed = set().union(*(row_jobs(plan, row.name, planner.jobs) for row in plan.target.rows))
     committed = {f.name for f in FOLDERS}
-    missing = [h for h, job in planner.jobs.items() if job.folder not in committed]
+    missing = [h for h in needed if planner.jobs[h].folder not in committed]
     if missing:
-        pytest.skip(f"{name}: {len(missing)} of its {len(planner.jobs)} jobs are not committed yet")
+        pytest.skip(f"{name}: {len(missing)} of its {len(needed)} jobs are not committed yet")
     _, files = write_outputs(plan, planner.jobs, JOBS, tmp_path, PROVENANCE)
     (csv,) = [f for f in files if f.suffix == ".csv" and not f.stem.endswith("_recovery")]
     assert csv.read_text() == (JOBS.parent / csv.name).read_text()

@@ -131,16 +131,17 @@ def report_finished(
 
 
 def finished_part(plan: Plan, jobs: dict[str, Job], jobs_root: Path) -> Plan | None:
-    """The plan cut to its rows whose jobs (and what they read) have all finished in ``jobs_root``, the title
-    saying how many it keeps when not all; None when no row has finished."""
-    done = {
-        row.name
-        for row in plan.target.rows
-        if all(is_done(jobs_root, jobs[h]) for h in _row_jobs(plan, row.name, jobs))
-    }
-    if not done:
-        return None
-    rows = tuple(row for row in plan.target.rows if row.name in done)
+    """The plan cut to its rows whose jobs (and what they read) have all finished in ``jobs_root``; None
+    when no row has finished."""
+    done = [
+        row.name for row in plan.target.rows if all(is_done(jobs_root, jobs[h]) for h in row_jobs(plan, row.name, jobs))
+    ]
+    return cut_to_rows(plan, done) if done else None
+
+
+def cut_to_rows(plan: Plan, names: list[str]) -> Plan:
+    """The plan with only the named rows, its title saying how many it keeps when not all."""
+    rows = tuple(row for row in plan.target.rows if row.name in names)
     title = plan.target.title
     if len(rows) < len(plan.target.rows):
         # on a line of its own: a figure's title is one line wide
@@ -148,13 +149,13 @@ def finished_part(plan: Plan, jobs: dict[str, Job], jobs_root: Path) -> Plan | N
     return replace(
         plan,
         target=replace(plan.target, rows=rows, title=title),
-        cells={key: h for key, h in plan.cells.items() if key[0] in done},
-        oracle={name: h for name, h in plan.oracle.items() if name in done},
-        told_oracle={name: h for name, h in plan.told_oracle.items() if name in done},
+        cells={key: h for key, h in plan.cells.items() if key[0] in names},
+        oracle={name: h for name, h in plan.oracle.items() if name in names},
+        told_oracle={name: h for name, h in plan.told_oracle.items() if name in names},
     )
 
 
-def _row_jobs(plan: Plan, row: str, jobs: dict[str, Job]) -> set[str]:
+def row_jobs(plan: Plan, row: str, jobs: dict[str, Job]) -> set[str]:
     """One row's jobs and, transitively, those they read."""
     own = [h for key, h in plan.cells.items() if key[0] == row]
     own += [found[row] for found in (plan.oracle, plan.told_oracle) if row in found]
@@ -214,6 +215,7 @@ __all__ = [
     "RunReport",
     "Target",
     "config_hash",
+    "cut_to_rows",
     "finished_part",
     "load_target",
     "out_folder",
@@ -222,4 +224,5 @@ __all__ = [
     "plan_targets",
     "report_finished",
     "reproduce",
+    "row_jobs",
 ]
