@@ -50,7 +50,12 @@ def test_every_committed_job_is_named_by_its_spec_and_finished():
         if job["kind"] == "train":
             config, done = job["spec"]["config"], json.loads((folder / "run" / "train.json").read_text())
             batch = config["env"]["num_envs"] * config["ppo"]["num_steps"]
-            assert done["steps"] == result["global_step"] == config["total_steps"] // batch * batch, folder.name
+            full = config["total_steps"] // batch * batch
+            if done.get("stopped_early"):  # only a run told to stop at a target (issue 13's (d) and (e))
+                assert "stop_at_target_of" in job["spec"], folder.name
+                assert done["steps"] == result["global_step"] < full and done["steps"] % batch == 0, folder.name
+            else:
+                assert done["steps"] == result["global_step"] == full, folder.name
         elif (folder / "eval.npz").is_file():
             with np.load(folder / "eval.npz") as data:
                 assert int(data["success"].sum()) == result["eval"]["successes"]
