@@ -79,13 +79,7 @@ def reproduce(
     ran, skipped = execute(planner.jobs, jobs_root, workers, ray_address, log)
     report = RunReport(out, ran, skipped)
     command = command or shlex.join(["unn", "reproduce", str(target), "--preset", preset, "--out", str(out)])
-    provenance = run_entry(command, preset, commit, dirty)
-    for plan in plans:
-        rows, files = write_outputs(plan, planner.jobs, jobs_root, out, provenance)
-        report.tables[plan.target.name] = rows
-        report.files += files
-        provenance.setdefault("targets", {})[plan.target.name] = _target_entry(plan, planner.jobs, files, out)
-    report.files.append(write_provenance(out, provenance))
+    _write_tables([(plan, plan) for plan in plans], planner.jobs, report, run_entry(command, preset, commit, dirty))
     log(f"ran {len(ran)} job(s), skipped {len(skipped)}; wrote {', '.join(str(f) for f in report.files)}")
     return report
 
@@ -105,29 +99,36 @@ def report_finished(
     plans, planner = plan_targets(target, preset, directory)
     out = out_folder(out, preset)
     jobs_root = out / "jobs"
-    cut = {plan.target.name: finished_part(plan, planner.jobs, jobs_root) for plan in plans}
-    if not any(cut.values()):  # checked before anything is written
+    parts = [(plan, finished_part(plan, planner.jobs, jobs_root)) for plan in plans]
+    if all(part is None for _, part in parts):  # checked before anything is written
         raise ValueError(f"{target} ({preset}): no row has all its jobs finished in {out}; nothing written")
-    parts = [(plan, part) for plan in plans if (part := cut[plan.target.name]) is not None]
-    for plan in (plan for plan in plans if cut[plan.target.name] is None):
-        log(f"{plan.target.name}: 0 of {len(plan.target.rows)} row(s) finished, not written")
+    for plan, part in parts:
+        done = len(part.target.rows) if part else 0
+        log(
+            f"{plan.target.name}: {done} of {len(plan.target.rows)} row(s) finished" + ("" if part else ", not written")
+        )
     command = command or shlex.join(
         ["unn", "reproduce", str(target), "--preset", preset, "--out", str(out), "--finished"]
     )
-    provenance = run_entry(command, preset, git_commit(), git_dirty())
     report = RunReport(out)
-    for plan, part in parts:
-        rows, files = write_outputs(part, planner.jobs, jobs_root, out, provenance)
-        report.tables[part.target.name] = rows
-        report.files += files
-        entry = _target_entry(part, planner.jobs, files, out)
-        if len(part.target.rows) < len(plan.target.rows):
-            entry["finished_rows"] = [row.name for row in part.target.rows]
-        provenance.setdefault("targets", {})[part.target.name] = entry
-        log(f"{part.target.name}: {len(part.target.rows)} of {len(plan.target.rows)} row(s) finished")
-    report.files.append(write_provenance(out, provenance))
+    written = [(plan, part) for plan, part in parts if part is not None]
+    _write_tables(written, planner.jobs, report, run_entry(command, preset, git_commit(), git_dirty()))
     log(f"wrote {', '.join(str(f) for f in report.files)}")
     return report
+
+
+def _write_tables(parts: list[tuple[Plan, Plan]], jobs: dict[str, Job], report: RunReport, provenance: dict) -> None:
+    """Each (whole plan, the part of it to report)'s outputs in ``report.out``, then ``provenance.json``; a part
+    with fewer rows than its plan names them (``finished_rows``)."""
+    for whole, part in parts:
+        rows, files = write_outputs(part, jobs, report.out / "jobs", report.out, provenance)
+        report.tables[part.target.name] = rows
+        report.files += files
+        entry = _target_entry(part, jobs, files, report.out)
+        if len(part.target.rows) < len(whole.target.rows):
+            entry["finished_rows"] = [row.name for row in part.target.rows]
+        provenance.setdefault("targets", {})[part.target.name] = entry
+    report.files.append(write_provenance(report.out, provenance))
 
 
 def finished_part(plan: Plan, jobs: dict[str, Job], jobs_root: Path) -> Plan | None:
