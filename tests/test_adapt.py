@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import gymnasium as gym
@@ -142,6 +143,14 @@ def test_recovery_runs_start_where_each_row_says(tmp_path):
         "scratch": ("notice", None, ("A",)),
     }
     assert configs["baseline"].agent == "baseline" and configs["baseline"].notice_path is None
+    # (b) and (c) start from a fit to the deployed A output base; the rest build no C base.
+    assert {k: c.bases.c_init for k, c in configs.items()} == {
+        "C": "A", "together": "A", "finetune": "forward_model", "baseline": "forward_model", "scratch": "forward_model"
+    }  # fmt: skip
+    paper = recovery_configs(deployment, replace(tiny(weak_motor(tmp_path)), c_init="forward_model"))
+    assert paper["C"].bases.c_init == paper["together"].bases.c_init == "forward_model"
+    with pytest.raises(ValueError, match=r"AdaptConfig.c_init must be one of \['forward_model', 'A'\], got 'S'"):
+        replace(tiny(weak_motor(tmp_path)), c_init="S")
     for config in configs.values():  # on the changed robot, evaluated twice on the same 4 presets
         assert config.env.change == (str(tmp_path / "weak.toml"),) and (config.eval_every, config.eval_presets) == (
             64,

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from unn.bases.analytical import AnalyticalInputBase, AnalyticalOutputBase, saturate
-from unn.bases.files import BASE_TYPES, BasesConfig, load_bases, make_bases, save_bases
+from unn.bases.files import BASE_TYPES, C_INITS, BasesConfig, load_bases, make_bases, save_bases
 from unn.bases.interface import FEATURES, INSTRUCTION_SCALE
 from unn.bases.learned import (
     B_OUTPUT_VERSION,
@@ -287,6 +287,52 @@ def test_rl_output_base_kind_is_checked():
             RLOutputBase(arm, kind)
     with pytest.raises(ValueError, match="unknown base type 'E'"):
         make_bases(arm, "E")
+
+
+class _LinearOutputBase:
+    """A known output base to imitate: joint actions = W @ instruction, clipped to [-1, 1]."""
+
+    kind = "A"
+    trainable = False
+    weights = np.array([[0.5, -0.3, 0.2], [0.1, 0.4, -0.6], [-0.2, 0.2, 0.3]])
+
+    def joint_actions(self, instruction: np.ndarray, robot_obs: np.ndarray) -> np.ndarray:
+        return np.clip(instruction @ self.weights.T, -1.0, 1.0)
+
+
+def test_c_initialization_from_an_output_base_imitates_it():
+    arm = preset_arm("arm3")
+    known = _LinearOutputBase()
+    base = RLOutputBase(arm, "C", generator=torch.Generator().manual_seed(0))
+    fit = base.initialize_from_output_base(known, samples=20_000, steps=500, seed=0)
+    rng = np.random.default_rng(7)
+    obs, instruction = sample_robot_obs(arm, rng, 4000), rng.uniform(-1.0, 1.0, (4000, 3))
+    target = known.joint_actions(instruction, obs)
+    # A linear map of the instruction is within the net's reach: measured 0.009 on the fit, 0.006-0.011 held out.
+    assert fit < 0.03 and rmse(base.joint_actions(instruction, obs), target).max() < 0.03
+    # The arm's own A output base is harder (saturated IK): measured 0.41 on the fit against a spread of 0.86.
+    a_base = AnalyticalOutputBase(arm)
+    again = RLOutputBase(arm, "C", generator=torch.Generator().manual_seed(0))
+    fit_a = again.initialize_from_output_base(a_base, samples=20_000, steps=500, seed=0)
+    spread = float(a_base.joint_actions(instruction, obs).std())
+    assert fit_a < 0.7 * spread, (fit_a, spread)
+
+
+def test_make_bases_starts_c_from_what_bases_config_c_init_names():
+    arm = preset_arm("arm3")
+    budget = {"init_samples": 2000, "init_steps": 50}
+    obs = sample_robot_obs(arm, np.random.default_rng(1), 500)
+    u = np.random.default_rng(2).uniform(-1.0, 1.0, (500, 3))
+    actions = {}
+    for c_init in C_INITS:
+        _, inverse = make_bases(arm, "C", seed=3, config=BasesConfig(c_init=c_init, **budget))
+        _, same = make_bases(arm, "C", seed=3, config=BasesConfig(c_init=c_init, **budget))
+        actions[c_init] = inverse.joint_actions(u, obs)
+        np.testing.assert_array_equal(actions[c_init], same.joint_actions(u, obs))  # seeded
+    a_actions = AnalyticalOutputBase(arm).joint_actions(u, obs)
+    assert rmse(actions["A"], a_actions).mean() < rmse(actions["forward_model"], a_actions).mean()
+    with pytest.raises(ValueError, match=r"BasesConfig.c_init must be one of \['forward_model', 'A'\], got 'B'"):
+        BasesConfig(c_init="B")
 
 
 def test_c_initialization_fits_a_jacobian_transpose_controller():

@@ -15,6 +15,7 @@ from unn.control.oracle import CatcherOracle
 from unn.evaluation import evaluate
 from unn.experiments.adapt import METHODS, TRAINED
 from unn.experiments.reproduce import Planner, load_target, plan_target, reproduce
+from unn.experiments.reproduce.jobs import ADAPT_BASES_FIELDS
 from unn.robots.changes import RobotChange
 
 ROOT = Path(__file__).parents[1]
@@ -169,3 +170,11 @@ def test_a_missing_notice_file_is_refused_before_anything_is_written(tmp_path):
     with pytest.raises(ValueError, match="the notice of seed 0, .*none_s0.pt, does not exist"):
         reproduce(path, "quick", tmp_path / "out", workers=1, log=lambda m: None)
     assert not (tmp_path / "out").exists()
+
+
+def test_a_field_added_to_bases_config_leaves_the_deployed_jobs_hash_alone(tmp_path):
+    # The deployed job's spec holds the [bases] fields of the first adapt jobs; a later one (c_init) only when set,
+    # so the committed results/full adapt jobs keep their folders. (b) and (c) name their C initialization.
+    _, jobs = planned(target_file(tmp_path / "def"))
+    assert set(jobs["deployed"].spec["bases"]) == ADAPT_BASES_FIELDS
+    assert [jobs[k].spec["config"]["bases"].get("c_init") for k in TRAINED] == ["A", "A", None, None, None]

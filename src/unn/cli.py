@@ -23,6 +23,7 @@ from rich.console import Console
 from rich.table import Table
 from rich.text import Text
 
+from unn.bases.files import C_INITS
 from unn.bases.online import PREDICT
 from unn.config import add_options, from_table, merge, option_values
 from unn.envs.tasks import CATCHER, TaskSpec, get_task, task_names
@@ -272,6 +273,7 @@ def cmd_adapt(args: argparse.Namespace, console: Console) -> int:
         scratch_steps=args.scratch_steps,
         evaluations=args.evaluations,
         stop_at_target=args.stop_at_target,
+        c_init=args.c_init,
         bases=BasesConfig(babble_samples=args.babble_samples),
         ppo=PPOConfig(num_steps=args.rollout),
         seed=args.seed,
@@ -566,6 +568,12 @@ def _adapt_parser(sub: Any) -> None:
     )
     p.add_argument("--rollout", type=_positive, default=64, help="PPO rollout steps per env of (b)-(e)")
     p.add_argument("--babble-samples", type=_positive, default=32_768, help="(a) S bases: babbling transitions")
+    p.add_argument(
+        "--c-init",
+        choices=C_INITS,
+        default="A",
+        help="(b), (c): C output bases start from a fit to the A output base (A, default) or the paper's forward_model",
+    )
     p.add_argument("--num-envs", type=_positive, default=64, help="episodes simulated together")
     p.add_argument("--seed", type=_whole(0, MAX_SEED), default=0)
     p.add_argument("--out", help="output folder (default runs/adapt_<run>_<change>)")

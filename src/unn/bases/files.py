@@ -25,6 +25,8 @@ BASE_FORMAT = "unn-bases/1"
 BASE_TYPES = ("A", "B", "C", "D", "S")
 FIXED_TYPES = ("A", "B", "S")
 """Base types that stay fixed while a notice is trained or transferred (C and D are trained by RL)."""
+C_INITS = ("forward_model", "A")
+"""What a C output base's mean may be initialized to (`BasesConfig.c_init`)."""
 
 
 def check_base_type(kind: str) -> str:
@@ -50,6 +52,10 @@ class BasesConfig:
     """Type C: fitting steps of the output base's initialization (a Jacobian-transpose controller)."""
     init_samples: int = 100_000
     """Type C: samples of that initialization."""
+    c_init: str = "forward_model"
+    """Type C: what the output base's mean is first fitted to (`C_INITS`): "forward_model", the paper's
+    recipe, a Jacobian-transpose controller of the forward model alone; "A", the arm's A output base, so a
+    deployed robot's C bases start from what it runs (`unn.experiments.adapt`'s (b) and (c))."""
     babble_samples: int = 32_768
     """Type S: transitions of motor babbling on the (changed) robot to fit on (x 0.02 s of robot time)."""
     babble_fit_steps: int = 3000
@@ -61,6 +67,8 @@ class BasesConfig:
         self.types = tuple(self.types)
         for kind in self.types:
             check_base_type(kind)
+        if self.c_init not in C_INITS:
+            raise ValueError(f"BasesConfig.c_init must be one of {list(C_INITS)}, got {self.c_init!r}")
         for name in (
             "fit_steps",
             "fit_samples",
@@ -106,10 +114,11 @@ def make_bases(
     # C and D: the forward model is known (analytical); the inverse model is retrieved by RL.
     forward = AnalyticalInputBase(arm)
     inverse = RLOutputBase(arm, kind, log_std=log_std, generator=generator)
-    if kind == "C":
-        inverse.initialize_from_forward_model(
-            forward.features, samples=config.init_samples, steps=config.init_steps, seed=seed
-        )
+    budget = {"samples": config.init_samples, "steps": config.init_steps, "seed": seed}
+    if kind == "C" and config.c_init == "A":
+        inverse.initialize_from_output_base(AnalyticalOutputBase(arm), **budget)
+    elif kind == "C":
+        inverse.initialize_from_forward_model(forward.features, **budget)
     return forward, inverse
 
 

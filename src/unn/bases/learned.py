@@ -11,7 +11,8 @@
   while the notice stays frozen (or, fine-tuning a robot's skill, with the notice: `ModularPolicy`).
   Our reading of the paper: the forward model is known, the inverse model is recovered. **C**
   starts from an initialization built from the forward model alone (its mean is fitted to a
-  Jacobian-transpose controller, qdot = k J(q)^T v, with J the forward model's Jacobian); **D**
+  Jacobian-transpose controller, qdot = k J(q)^T v, with J the forward model's Jacobian), or, to
+  adapt a deployed robot (`unn.experiments.adapt`), from a fit to its deployed A output base; **D**
   starts from random weights.
 """
 
@@ -25,7 +26,14 @@ from torch import nn
 from torch.nn import functional as F
 
 from unn.bases.analytical import AnalyticalInputBase, AnalyticalOutputBase, saturate, smooth
-from unn.bases.interface import FEATURES, INSTRUCTION, INSTRUCTION_SCALE, check_robot_obs, split_robot_obs
+from unn.bases.interface import (
+    FEATURES,
+    INSTRUCTION,
+    INSTRUCTION_SCALE,
+    OutputBase,
+    check_robot_obs,
+    split_robot_obs,
+)
 from unn.nets import GaussianNet, mlp
 from unn.robots.kinematics import bar_jacobian, wrap_angle
 from unn.robots.spec import ArmSpec
@@ -411,6 +419,26 @@ class RLOutputBase(GaussianNet):
         # k = 1/4 s/m^2: the instruction range is 8 m/s, and with k = 1 nearly every target saturated.
         twist = instruction * np.asarray(INSTRUCTION_SCALE) * JACOBIAN_TRANSPOSE_GAIN
         target = np.clip(np.einsum("bij,bi->bj", jac, twist) / self.arm.max_joint_speed, -1.0, 1.0)
+        return self._fit_mean(instruction, robot_obs, target, steps, seed)
+
+    def initialize_from_output_base(
+        self, base: OutputBase, samples: int = 100_000, steps: int = 2000, seed: int = 0
+    ) -> float:
+        """Type C warm-started from a deployed output base: fit the mean to ``base``'s joint actions.
+
+        Samples as `initialize_from_forward_model`'s (uniform over the joint ranges, speeds and
+        instructions); primes the input statistics on them. Returns the fit RMSE (joint action units).
+        """
+        rng = np.random.default_rng(seed)
+        robot_obs = sample_robot_obs(self.arm, rng, samples)
+        instruction = rng.uniform(-1.0, 1.0, (samples, len(INSTRUCTION)))
+        return self._fit_mean(instruction, robot_obs, base.joint_actions(instruction, robot_obs), steps, seed)
+
+    def _fit_mean(
+        self, instruction: np.ndarray, robot_obs: np.ndarray, target: np.ndarray, steps: int, seed: int
+    ) -> float:
+        """Adam on the mean's squared error to ``target`` (minibatches of 1024), after priming the input
+        statistics on the samples; the RMSE over all of them."""
         x = self.inputs(instruction, robot_obs)
         self.norm.update(x)
         x = self.norm(x)
@@ -418,7 +446,7 @@ class RLOutputBase(GaussianNet):
         optimizer = torch.optim.Adam(self.net.parameters(), lr=3e-3)
         generator = torch.Generator().manual_seed(seed)
         for _ in range(steps):
-            idx = torch.randint(0, samples, (1024,), generator=generator)
+            idx = torch.randint(0, len(x), (1024,), generator=generator)
             loss = ((self.net(x[idx]) - y[idx]) ** 2).mean()
             optimizer.zero_grad()
             loss.backward()

@@ -11,9 +11,10 @@ then recovers by each of these, on the changed robot:
 * (a) ``S``: the notice, frozen, through self-supervised bases fitted on babbling of the changed
   robot (no task reward, no model; `unn.bases.self_supervised`);
 * (b) ``C``: the notice, frozen, through C output bases trained by PPO on the task reward
-  (``agent = "bases"``; the input bases stay the model's A);
+  (``agent = "bases"``; the input bases stay the model's A), first fitted to the deployed A output
+  base (`AdaptConfig.c_init`);
 * (c) ``together``: the notice and C output bases fine-tuned together by PPO, the notice from its
-  trained weights, the bases initialized from the forward model (``agent = "notice"`` with
+  trained weights, the bases initialized as (b)'s (``agent = "notice"`` with
   ``notice_path`` and C bases: the Gaussian on the bases' joint actions, the gradient through them
   into the notice; `unn.policy.agents.ModularPolicy`);
 * (c') ``finetune``: the notice alone fine-tuned by PPO through the deployed (fixed) bases, from its
@@ -48,7 +49,7 @@ from pathlib import Path
 from typing import Any
 
 from unn.algorithm.ppo import PPOConfig
-from unn.bases.files import FIXED_TYPES, BasesConfig, make_bases, save_bases
+from unn.bases.files import C_INITS, FIXED_TYPES, BasesConfig, make_bases, save_bases
 from unn.config import from_table
 from unn.envs.physics import PhysicsConfig
 from unn.envs.tasks import task_of_env
@@ -117,6 +118,10 @@ class AdaptConfig:
     stop_at_target: bool = False
     """Stop (d) and (e), the runs from scratch, at their first evaluation at the target: what they are measured by
     is when they get there, and they are most of the budget (`TrainConfig.stop_successes`)."""
+    c_init: str = "A"
+    """What the C output bases of (b) and (c) start from (`BasesConfig.c_init`): "A", a fit to the deployed
+    robot's A output base (what the deployed policy runs, or the model its B or S bases approximate), so they
+    start near the drop rather than at none; "forward_model", the paper's C recipe, which starts at no success."""
     bases: BasesConfig = field(default_factory=BasesConfig)
     """Budgets of the S bases' babbling and fitting, and of the C bases' initialization (not the types)."""
     ppo: PPOConfig = field(default_factory=PPOConfig)
@@ -133,6 +138,8 @@ class AdaptConfig:
                 raise ValueError(f"AdaptConfig.{name} must be a whole number >= 1, got {value!r}")
         if not self.change:
             raise ValueError("AdaptConfig.change: give the [change] file of each robot")
+        if self.c_init not in C_INITS:
+            raise ValueError(f"AdaptConfig.c_init must be one of {list(C_INITS)}, got {self.c_init!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -222,6 +229,9 @@ def recovery_configs(
 
     def job(key: str, agent: Agent, steps: int, types: tuple[str, ...], notice: str | None = None) -> TrainConfig:
         sections = {**own, **(hyperparameters or {}).get(SCRATCH_ROLES.get(key, ""), {})}
+        bases = replace(sections["bases"], types=types)
+        if "C" in types:
+            bases = replace(bases, c_init=config.c_init)
         every = max(1, steps // config.evaluations)
         return TrainConfig(
             agent=agent,
@@ -233,7 +243,7 @@ def recovery_configs(
             env=env,
             ppo=sections["ppo"],
             network=sections["network"],
-            bases=replace(sections["bases"], types=types),
+            bases=bases,
         )
 
     c_bases = ("C",) * len(deployment.robots)

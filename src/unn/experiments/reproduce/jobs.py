@@ -31,7 +31,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from unn.bases.files import FIXED_TYPES
+from unn.bases.files import FIXED_TYPES, BasesConfig
 from unn.bases.learned import B_OUTPUT_VERSION, RL_BASE_VERSION
 from unn.envs.tasks import get_task
 from unn.experiments.adapt import NOTICE_ROWS, SCRATCH_ROLES, AdaptConfig, Deployment, recovery_configs
@@ -58,6 +58,13 @@ FIRST_FIELDS = frozenset(
 """The train-config fields of the first results/full jobs (commit ed33fc7), recorded once. A field added since
 is left out of a train job's spec while at its default, so a job that does not use it keeps the hash it had
 before the field existed and its finished folder is reused."""
+ADAPT_BASES_FIELDS = frozenset(
+    {
+        "babble_fit_steps", "babble_samples", "fit_samples", "fit_steps", "init_samples", "init_steps",
+        "jacobian_fit_steps", "types",
+    }
+)  # fmt: skip
+"""The [bases] fields in the spec of the first results/full adapt jobs (session 26), kept as `FIRST_FIELDS`."""
 
 
 def train_job_spec(config: TrainConfig, **fields: Any) -> dict[str, Any]:
@@ -80,18 +87,18 @@ def b_bases_version(types: Sequence[str]) -> dict[str, int]:
 def train_spec(config: TrainConfig) -> dict[str, Any]:
     """A train config as a job spec (JSON values): every field, but those added after `FIRST_FIELDS` only
     where they are set (a section left empty goes too)."""
-    return _later_set(config.to_dict(), TrainConfig().to_dict(), "")
+    return _later_set(config.to_dict(), TrainConfig().to_dict(), "", FIRST_FIELDS)
 
 
-def _later_set(data: dict[str, Any], default: dict[str, Any], prefix: str) -> dict[str, Any]:
+def _later_set(data: dict[str, Any], default: dict[str, Any], prefix: str, first: frozenset[str]) -> dict[str, Any]:
     kept: dict[str, Any] = {}
     for name, value in data.items():
         path = prefix + name
-        if path in FIRST_FIELDS:
+        if path in first:
             kept[name] = value
         elif isinstance(value, dict):  # a section: kept if it has a field of the first jobs or one set
-            table = _later_set(value, default[name], path + ".")
-            if table or any(f.startswith(path + ".") for f in FIRST_FIELDS):
+            table = _later_set(value, default[name], path + ".", first)
+            if table or any(f.startswith(path + ".") for f in first):
                 kept[name] = table
         elif value != default[name]:
             kept[name] = value
@@ -262,7 +269,7 @@ class Planner:
             "presets": budget.eval_presets,
             "num_envs": budget.num_envs,
             "seed": seed,
-            "bases": asdict(budget.bases),
+            "bases": _later_set(asdict(budget.bases), asdict(BasesConfig()), "", ADAPT_BASES_FIELDS),
             "changes": tables,
             **reads,
         }
