@@ -155,6 +155,21 @@ def test_training_is_deterministic_for_a_seed():
         assert torch.equal(x, y), name
 
 
+def test_critic_warmup_trains_the_critic_alone_for_its_env_steps():
+    batch = 32 * 32  # num_envs x num_steps: one iteration
+    untrained, _ = _train_notice(-1, seed=3, iterations=0)
+    for warmup, frozen in ((2 * batch, True), (batch, False)):
+        agent, ppo = _train_notice(-1, seed=3, config=PPOConfig(num_steps=32, critic_warmup=warmup), iterations=2)
+        assert ppo.global_step == 2 * batch
+        start, now = untrained.notice.state_dict(), agent.notice.state_dict()
+        # The notice's weights move only once the warm-up's env steps are behind; the critic's from the first update.
+        moved = [name for name in start if "norm" not in name and not torch.equal(start[name], now[name])]
+        assert (moved == []) is frozen, moved
+        assert not torch.equal(untrained.critic.state_dict()["net.0.weight"], agent.critic.state_dict()["net.0.weight"])
+    with pytest.raises(ValueError, match="PPOConfig.critic_warmup must be a whole number of env steps >= 0, got -1"):
+        PPOConfig(critic_warmup=-1)
+
+
 @pytest.mark.slow
 def test_notice_learns_to_beat_random():
     agent, _ = _train_notice(300_000, seed=0)

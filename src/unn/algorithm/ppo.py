@@ -84,6 +84,10 @@ class PPOConfig:
     ``k * (gamma * phi(s') - phi(s))`` with the task's potential phi (`TaskSpec.potential`; phi = 0 after a
     termination), which leaves the optimal policies unchanged. Training only: episode returns, evaluations and
     metrics are the task's reward. 0: none."""
+    critic_warmup: int = 0
+    """Env steps at the start during which only the critic learns (the policy's losses are left out). A run that
+    starts from a trained policy with a new critic (fine-tuning a notice, C bases fitted to a deployed base)
+    otherwise takes its first policy steps on that critic's noise. 0: none."""
 
     def __post_init__(self) -> None:
         for name in ("num_steps", "num_minibatches", "update_epochs"):
@@ -98,6 +102,10 @@ class PPOConfig:
         for name in ("ent_coef", "vf_coef", "bound_coef", "smooth_coef", "shaping"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"PPOConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if not (isinstance(self.critic_warmup, int) and self.critic_warmup >= 0):
+            raise ValueError(
+                f"PPOConfig.critic_warmup must be a whole number of env steps >= 0, got {self.critic_warmup!r}"
+            )
         if not 0.0 <= self.noise_correlation < 1.0:
             raise ValueError(f"PPOConfig.noise_correlation must be in [0, 1), got {self.noise_correlation}")
         if self.bound_samples and not self.bound_coef:
@@ -196,9 +204,11 @@ def ppo_update(
     config: PPOConfig,
     generator: torch.Generator,
     cloning: tuple[KeptCloning, float] | None = None,
+    policy: bool = True,
 ) -> dict[str, float]:
     """Several epochs of clipped-surrogate minibatch updates on one batch; returns diagnostics.
-    ``cloning``: a kept cloning loss and its weight, added to every minibatch's loss (`KeptCloning`)."""
+    ``cloning``: a kept cloning loss and its weight, added to every minibatch's loss (`KeptCloning`).
+    ``policy`` False: the value loss alone (`PPOConfig.critic_warmup`); the policy's losses are still reported."""
     critic = _critic(agent)
     size = b.actions.shape[0]
     # Row i's next state in its episode is row i + num_envs (rows are (step, env) flattened), unless it ended.
@@ -240,13 +250,15 @@ def ppo_update(
             # Value: plain regression on the GAE returns.
             value_loss = 0.5 * ((critic(critic_x[mb]) - returns[mb]) ** 2).mean()
 
-            loss = policy_loss - config.ent_coef * entropy + config.vf_coef * value_loss
+            loss = config.vf_coef * value_loss
+            if policy:  # the sum in this order, as before the warm-up existed: the same bits, the same runs
+                loss = policy_loss - config.ent_coef * entropy + loss
             if executed is not None:
                 # On the sample, mean + std x draw: the same action as in the rollout, differentiable in both.
                 bounded = dist.mean if draws is None else dist.mean + dist.std * draws[mb]
                 gap = bounded - executed[mb]
                 bound_loss = gap.pow(2).sum(-1).mean()
-                loss = loss + config.bound_coef * bound_loss
+                loss = loss + config.bound_coef * bound_loss * policy
                 stats.setdefault("bound_loss", []).append(bound_loss.item())
             paired = has_next[rows] if config.smooth_coef else None
             if paired is not None and paired.any():
@@ -254,9 +266,9 @@ def ppo_update(
                 now = dist.mean[paired]
                 step_change = now - agent.distribution(b.actor_x[pairs + num_envs]).mean
                 smooth_loss = step_change.pow(2).sum(-1).mean()
-                loss = loss + config.smooth_coef * smooth_loss
+                loss = loss + config.smooth_coef * smooth_loss * policy
                 stats.setdefault("smooth_loss", []).append(smooth_loss.item())
-            if cloning is not None:
+            if cloning is not None and policy:
                 kept, weight = cloning
                 cloning_loss = kept.loss(agent, minibatch, generator)
                 loss = loss + weight * cloning_loss
@@ -452,7 +464,8 @@ class PPO:
         batch, log = self.collect()
         weight = self.cloning.weight_at(self.global_step - self.batch_size) if self.cloning is not None else 0.0
         cloning = (self.cloning, weight) if self.cloning is not None and weight > 0 else None
-        stats = ppo_update(self.agent, self.optimizer, batch, self.config, self.generator, cloning)
+        policy = self.global_step > self.config.critic_warmup  # global_step: the env steps up to this batch's end
+        stats = ppo_update(self.agent, self.optimizer, batch, self.config, self.generator, cloning, policy)
         if self.cloning is not None:  # the same columns in every row of the metrics, after the weight is 0 too
             stats["cloning_weight"] = weight
             stats.setdefault("cloning_loss", math.nan)
