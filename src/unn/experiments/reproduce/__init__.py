@@ -27,8 +27,8 @@ per catcher worker, ~2.3k per double-catcher worker, ~2 min per 2000-preset eval
 table1 2 h, table3 1.5 h, fig5 45 min (nothing after table1), fig6 45 min (25 min after table1);
 measured with the tuned files: table2 4 h after table1 (7.8 worker-hours of its own), table4 2.2 h
 (4.3 worker-hours), fig8 1.4 h (nothing after table4). ``--dry-run`` lists what is left to run in ``--out``.
-``adapt``: quick 5.4 min of CPU (18 min of wall time at load average 8-10); full not run,
-estimated 8-10 h.
+``adapt``: quick 5.4 min of CPU (18 min of wall time at load average 8-10); full 0.43-0.97 h of
+job time per arm3 row (measured on 4 of its 14 rows), 5-7 h for all 14 with 2 workers (estimated).
 """
 
 from __future__ import annotations
