@@ -170,6 +170,14 @@ def test_critic_warmup_trains_the_critic_alone_for_its_env_steps():
         PPOConfig(critic_warmup=-1)
 
 
+def test_with_update_statistics_off_the_policys_input_statistics_stay_and_the_critics_learn():
+    untrained, _ = _train_notice(-1, seed=3, iterations=0)
+    for update, moved in ((False, False), (True, True)):
+        agent, _ = _train_notice(-1, seed=3, config=PPOConfig(num_steps=32, update_statistics=update), iterations=2)
+        assert torch.equal(untrained.notice.norm.mean, agent.notice.norm.mean) is not moved
+        assert not torch.equal(untrained.critic.norm.mean, agent.critic.norm.mean)
+
+
 @pytest.mark.slow
 def test_notice_learns_to_beat_random():
     agent, _ = _train_notice(300_000, seed=0)

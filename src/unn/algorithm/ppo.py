@@ -88,6 +88,10 @@ class PPOConfig:
     """Env steps at the start during which only the critic learns (the policy's losses are left out). A run that
     starts from a trained policy with a new critic (fine-tuning a notice, C bases fitted to a deployed base)
     otherwise takes its first policy steps on that critic's noise. 0: none."""
+    update_statistics: bool = True
+    """The policy's input statistics absorb each rollout (the critic's always do). False: they stay as the run
+    starts, for a policy whose weights were fitted or trained on them: moving them moves what a warm-started
+    output base computes without any gradient step (README, the adapt study)."""
 
     def __post_init__(self) -> None:
         for name in ("num_steps", "num_minibatches", "update_epochs"):
@@ -413,7 +417,8 @@ class PPO:
         critic_raw = torch.cat(raw_critic)
         critic_x = critic.norm(critic_raw)  # elementwise: the same as per step
         values = torch.stack([critic(c) for c in critic_x.split(self.num_envs)])
-        agent.update_statistics(torch.cat([step.raw for step in steps]))
+        if cfg.update_statistics:
+            agent.update_statistics(torch.cat([step.raw for step in steps]))
         critic.norm.update(critic_raw)
 
         last_value = critic(self._critic_x(self.obs))
