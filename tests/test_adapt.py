@@ -229,6 +229,7 @@ def untrained_notice(path: Path) -> Path:
         (["--robot", "arm3", "--change", "{weak}", "--evaluations", "0"], "--evaluations"),
         (["--robot", "arm3", "--change", "{weak}", "--presets", "5000"], "at most 2000 presets"),
         (["--robot", "arm3", "arm4", "--change", "{weak}"], "takes 1 robot"),
+        (["--robot", "arm3", "--change", "{weak}", "--c-init", "B"], "argument --c-init: invalid choice: 'B'"),
     ],
 )
 def test_adapt_refuses_bad_input_before_writing(tmp_path, capsys, argv, message):

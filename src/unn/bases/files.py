@@ -49,7 +49,7 @@ class BasesConfig:
     fit_samples: int = 200_000
     """Type B: samples drawn uniformly over the joint ranges and speeds to fit on."""
     init_steps: int = 2000
-    """Type C: fitting steps of the output base's initialization (a Jacobian-transpose controller)."""
+    """Type C: fitting steps of the output base's initialization (`c_init`)."""
     init_samples: int = 100_000
     """Type C: samples of that initialization."""
     c_init: str = "forward_model"
