@@ -412,9 +412,7 @@ class RLOutputBase(GaussianNet):
         or learned), so nothing but the forward model is used. Also primes the input statistics
         on the samples. Returns the fit RMSE (joint action units).
         """
-        rng = np.random.default_rng(seed)
-        robot_obs = sample_robot_obs(self.arm, rng, samples)
-        instruction = rng.uniform(-1.0, 1.0, (samples, len(INSTRUCTION)))
+        instruction, robot_obs = self._init_samples(samples, seed)
         jac = forward_model_jacobian(input_base, robot_obs, self.arm.n_joints)
         # k = 1/4 s/m^2: the instruction range is 8 m/s, and with k = 1 nearly every target saturated.
         twist = instruction * np.asarray(INSTRUCTION_SCALE) * JACOBIAN_TRANSPOSE_GAIN
@@ -429,10 +427,14 @@ class RLOutputBase(GaussianNet):
         Samples as `initialize_from_forward_model`'s (uniform over the joint ranges, speeds and
         instructions); primes the input statistics on them. Returns the fit RMSE (joint action units).
         """
+        instruction, robot_obs = self._init_samples(samples, seed)
+        return self._fit_mean(instruction, robot_obs, base.joint_actions(instruction, robot_obs), steps, seed)
+
+    def _init_samples(self, samples: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+        """Instructions uniform over [-1, 1] and robot observations uniform over the joint ranges and speeds."""
         rng = np.random.default_rng(seed)
         robot_obs = sample_robot_obs(self.arm, rng, samples)
-        instruction = rng.uniform(-1.0, 1.0, (samples, len(INSTRUCTION)))
-        return self._fit_mean(instruction, robot_obs, base.joint_actions(instruction, robot_obs), steps, seed)
+        return rng.uniform(-1.0, 1.0, (samples, len(INSTRUCTION))), robot_obs
 
     def _fit_mean(
         self, instruction: np.ndarray, robot_obs: np.ndarray, target: np.ndarray, steps: int, seed: int
